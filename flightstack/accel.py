@@ -1,0 +1,57 @@
+"""Compile the pure math modules with numba, unchanged.
+
+The math modules import numpy only and are written so that the same source runs in CPython
+(the reference, used by tests and the firmware) and under ``numba.njit`` (the fast path of
+``flightstack sim``). This module is *not* a math module: it imports numba.
+
+numba resolves a callee by reading the caller's globals at compile time, so a plain Python
+callee would fail to type. :func:`compile_modules` therefore rebuilds every function of the
+given modules over a copy of its module globals in which every function of those modules is
+replaced by its compiled twin. Compilation is lazy and cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import types
+
+try:  # numba is a hard dependency, but keep the reference path usable without it
+    import numba
+except ImportError:  # pragma: no cover - exercised only on broken installs
+    numba = None
+
+
+def available() -> bool:
+    """True when numba can be imported."""
+    return numba is not None
+
+
+def compile_modules(names: list[str]) -> dict[str, object]:
+    """Return ``{function_name: compiled_function}`` for every function defined in ``names``.
+
+    Function names must be unique across the given modules. Without numba the plain functions
+    are returned, so callers need no second code path.
+    """
+    mods = [importlib.import_module(n) for n in names]
+    funcs: dict[tuple[str, str], types.FunctionType] = {}
+    for m in mods:
+        for k, v in vars(m).items():
+            if isinstance(v, types.FunctionType) and v.__module__ == m.__name__:
+                funcs[(m.__name__, k)] = v
+    if numba is None:
+        return {k: f for (_, k), f in funcs.items()}
+    new_globals = {m.__name__: dict(vars(m)) for m in mods}
+    twin: dict[types.FunctionType, object] = {}
+    for (mn, k), f in funcs.items():
+        g = types.FunctionType(f.__code__, new_globals[mn], k, f.__defaults__, f.__closure__)
+        twin[f] = numba.njit(cache=True)(g)
+    for g in new_globals.values():
+        for k, v in list(g.items()):
+            if isinstance(v, types.FunctionType) and v in twin:
+                g[k] = twin[v]
+    out: dict[str, object] = {}
+    for (_, k), f in funcs.items():
+        if k in out:
+            raise ValueError(f"function name {k!r} defined twice in {names}")
+        out[k] = twin[f]
+    return out
