@@ -1,0 +1,145 @@
+"""Desired attitude Eq. (46), attitude-command filter, and the FTSM attitude law Eq. (47)-(50).
+
+Huang et al. 2020, doi:10.1016/j.jfranklin.2020.01.014, Section 4. numpy only,
+kernel-compatible (docs/architecture.md). Per-vehicle functions on ``(3,)`` arrays.
+
+Symbols (paper -> code):
+
+=====================  ======================  ==============================================
+paper                  code                    meaning
+=====================  ======================  ==============================================
+U_ia = R_i U_i / m_i   Ua                      u_i / m_i, the specific force demand (world)
+phi_id, theta_id       Theta_d[0], Theta_d[1]  Eq. (46)
+psi_id                 psi_d                   desired yaw (Section 5: 0.1 rad)
+e_iTheta               e                       Eq. (47) ``Theta - Theta_d`` (yaw wrapped)
+s_iTheta               s                       Eq. (48)
+beta2, b, lambda       beta2, b, lam           surface gains
+eta4, eta5, alpha2     eta4, eta5, alpha2      reaching law
+J, C                   flightstack.euler       Eq. (4), (5)
+tau_i, tau_hat_di      tau_Theta, tau_d_hat    generalised torque (Euler coordinates), estimate
+=====================  ======================  ==============================================
+
+Eq. (50) needs ``Theta_dot_d`` and ``Theta_ddot_d``, which the paper does not give: a
+critically damped second-order command filter of natural frequency ``wn`` supplies them
+(:func:`command_filter_step`, exact discretisation). PAPER-NOTES.md: ~50 rad/s drove theta
+through 90 deg, ~10 rad/s did not.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+from flightstack.euler import coriolis_matrix, inertia_matrix
+from flightstack.mathutil import sig
+from flightstack.position_law import remark4_sat
+
+
+class AttitudeParams(NamedTuple):
+    """Gains of Eq. (48)-(50), Remark 4's attitude twin, and the engineered limits."""
+
+    beta2: float
+    b: float
+    lam: float
+    eta4: float
+    eta5: float
+    alpha2: float
+    #: Remark 4's saturation applied to ``|e|^(lambda-1) e_dot`` (the paper: "similar solution").
+    u_s: float
+    #: Command-filter natural frequency, rad/s.
+    wn: float
+    #: Largest commanded tilt, rad (pi/2 = literal, Eq. (46) unclamped but for the flip).
+    tilt_max: float
+    #: Smallest vertical specific-force demand kept by Eq. (46), m/s^2 (0 = literal).
+    ua3_min: float
+
+
+def wrap_pi(x):
+    """Wrap an angle to [-pi, pi)."""
+    return (x + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def limit_tilt(Ua, tilt_max, ua3_min):
+    """Engineered limit on the specific-force demand before Eq. (46).
+
+    Keeps ``Ua[2] >= ua3_min`` (Eq. (46) flips the thrust when the vertical demand is <= 0)
+    and scales the horizontal part so that the tilt ``atan(|Ua_xy| / Ua3) <= tilt_max``.
+    """
+    out = Ua.copy()
+    if out[2] < ua3_min:
+        out[2] = ua3_min
+    hx = np.sqrt(out[0] * out[0] + out[1] * out[1])
+    hmax = out[2] * np.tan(tilt_max)
+    if hx > hmax and hx > 0.0:
+        out[0] *= hmax / hx
+        out[1] *= hmax / hx
+    return out
+
+
+def desired_attitude(Ua, psi_d):
+    """Eq. (46): desired roll and pitch that point the thrust along ``Ua``.
+
+    ``phi_d = asin((Ua1 S(psi_d) - Ua2 C(psi_d)) / ||Ua||)``,
+    ``theta_d = atan((Ua1 C(psi_d) + Ua2 S(psi_d)) / Ua3)``. ``Ua3`` must be > 0.
+    Returns ``Theta_d (3,)``.
+    """
+    nrm = np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
+    sp = np.sin(psi_d)
+    cp = np.cos(psi_d)
+    Theta_d = np.zeros(3)
+    # phi_d = arcsin((U1 S psi_d - U2 C psi_d) / ||U||)
+    arg = (Ua[0] * sp - Ua[1] * cp) / nrm
+    Theta_d[0] = np.arcsin(min(1.0, max(-1.0, arg)))
+    # theta_d = arctan((U1 C psi_d + U2 S psi_d) / U3)
+    Theta_d[1] = np.arctan((Ua[0] * cp + Ua[1] * sp) / Ua[2])
+    Theta_d[2] = psi_d
+    return Theta_d
+
+
+class FilterState(NamedTuple):
+    """Attitude-command filter state: filtered command and its rate, ``(N, 3)`` each."""
+
+    x: np.ndarray
+    xd: np.ndarray
+
+
+def command_filter_step(x, xd, r, wn, dt):
+    """Exact step of ``x_ddot = wn^2 (r - x) - 2 wn x_dot`` with ``r`` held over ``dt``.
+
+    Critically damped; with ``e = x - r``: ``e(t) = (e0 + (e0_dot + wn e0) t) exp(-wn t)``.
+    Returns ``(x, x_dot, x_ddot)`` at the end of the step, each ``(3,)``.
+    """
+    e0 = x - r
+    B = xd + wn * e0
+    ex = np.exp(-wn * dt)
+    # e(t) = (e0 + B t) exp(-wn t)
+    e1 = (e0 + B * dt) * ex
+    # e_dot(t) = (e0_dot - wn B t) exp(-wn t)
+    ed1 = (xd - wn * B * dt) * ex
+    # x_ddot = -wn^2 e - 2 wn e_dot
+    edd1 = -wn * wn * e1 - 2.0 * wn * ed1
+    return r + e1, ed1, edd1
+
+
+def attitude_law(Theta, Theta_dot, Theta_d, dTheta_d, ddTheta_d, I_diag, tau_d_hat, params):
+    """Eq. (47)-(50): FTSM attitude law, the generalised torque ``tau_Theta`` of Eq. (3).
+
+    ``e = Theta - Theta_d`` (47); ``s = beta2 e + b sig^lambda(e) + e_dot`` (48);
+    ``tau = -J [(beta2 I + b lambda diag(|e|^(lambda-1))) e_dot + eta4 s + eta5 sig^alpha2(s)]
+            + J Theta_ddot_d + C Theta_dot - tau_hat_d`` (50), with ``|e|^(lambda-1) e_dot``
+    saturated as Remark 4 prescribes. Returns ``(tau_Theta (3,), s (3,))``.
+    """
+    e = Theta - Theta_d
+    e[2] = wrap_pi(e[2])
+    de = Theta_dot - dTheta_d
+    # s = beta2 e + b sig^lambda(e) + e_dot                                     (48)
+    s = params.beta2 * e + params.b * sig(e, params.lam) + de
+    # |e|^(lambda-1) e_dot, saturated (Remark 4's twin)
+    uf = remark4_sat(e.reshape(1, 3), de.reshape(1, 3), params.lam, params.u_s)[0]
+    J = inertia_matrix(Theta, I_diag)
+    C = coriolis_matrix(Theta, Theta_dot, I_diag)
+    # (beta2 I + b lambda diag(|e|^(lambda-1))) e_dot + eta4 s + eta5 sig^alpha2(s)
+    inner = params.beta2 * de + params.b * params.lam * uf + params.eta4 * s \
+        + params.eta5 * sig(s, params.alpha2)
+    # tau = -J inner + J Theta_ddot_d + C Theta_dot - tau_hat_d                 (50)
+    tau_Theta = -J @ inner + J @ ddTheta_d + C @ Theta_dot - tau_d_hat
+    return tau_Theta, s

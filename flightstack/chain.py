@@ -1,0 +1,280 @@
+"""The coupled chain of ``flightstack sim``: laws -> Eq. (46) -> Eq. (50) -> mixer -> plant.
+
+Kernel-compatible (docs/architecture.md): numpy only, no clocks or I/O; compiled with numba by
+:mod:`flightstack.sim`. One control step per ``dt_control``, the plant integrated with RK4 at
+``dt_plant`` in between, the rotor commands held (zero-order hold), as firmware would do.
+
+Per control step k, at time t_k with the plant in state x_k:
+
+1. measurements (ideal sensors): position, velocity, attitude, Euler rates, specific force,
+   rotor speeds (ESC telemetry) and the applied force and torque they produce;
+2. observers Eq. (27) and Eq. (36) -> ``d_hat``, ``tau_d_hat``;
+3. APF gradients and rates Eq. (16) from the vehicles', the leader's and the obstacle's positions;
+4. sigma / q switches (Eq. (42), hysteresis in the engineered variant);
+5. position law Eq. (69) -> ``u``;
+6. per vehicle: tilt limit, Eq. (46) -> raw ``Theta_d``; command filter -> ``Theta_d``,
+   its rate and acceleration; thrust ``T = ||u||`` (Eq. (7));
+7. attitude law Eq. (50) -> ``tau_Theta``; ``tau_B = W^-T tau_Theta``;
+8. mixer Eq. (6) with rotor limits -> rotor speed commands;
+9. plant RK4 substeps to t_{k+1}; the integral of ``tau_Theta - p`` over the period is kept
+   for the torque observer.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients, apf_potential
+from flightstack.attitude_law import (
+    attitude_law,
+    command_filter_step,
+    desired_attitude,
+    limit_tilt,
+    wrap_pi,
+)
+from flightstack.euler import body_torque_from_euler, coriolis_p_term, euler_torque_from_body
+from flightstack.observers import (
+    force_observer_init,
+    force_observer_step,
+    torque_observer_init,
+    torque_observer_step,
+)
+from flightstack.position_law import field_membership, position_law
+from mixers.allocation import speeds_from_wrench
+from sitl.dynamics import PlantState, applied_wrench, plant_rk4_step, specific_force_W
+
+
+class ChainConfig(NamedTuple):
+    """Everything constant over a flight (arrays are per vehicle where the name says so)."""
+
+    n_steps: int
+    substeps: int
+    log_every: int
+    dt_control: float
+    g: float
+    h: np.ndarray          # (N, 3) formation offsets
+    H: np.ndarray          # (N, N)
+    Hinv: np.ndarray       # (N, N)
+    mass: np.ndarray       # (N,)
+    inertia: np.ndarray    # (N, 3)
+    psi_d: float
+    thrust_min: float      # N, per vehicle
+    thrust_max: float      # N, per vehicle
+
+
+class Trajectories(NamedTuple):
+    """World signals precomputed on the time grids (by the caller, from scenario expressions)."""
+
+    p_t: np.ndarray        # (K+1, 3) leader position at control instants
+    v_t: np.ndarray        # (K+1, 3)
+    a_t: np.ndarray        # (K+1, 3)
+    p_o: np.ndarray        # (K+1, 3) obstacle centre at control instants
+    d_half: np.ndarray     # (2 K S + 1, 3) disturbance force at half plant steps
+    taud_half: np.ndarray  # (2 K S + 1, 3) disturbance torque at half plant steps
+
+
+class Telemetry(NamedTuple):
+    """Output buffers, one row per logged sample (filled in place by :func:`fly`)."""
+
+    t: np.ndarray
+    p_W: np.ndarray
+    v_W: np.ndarray
+    Theta: np.ndarray
+    Theta_d: np.ndarray
+    u_W: np.ndarray
+    u_applied_W: np.ndarray
+    thrust: np.ndarray
+    tau_B: np.ndarray
+    tau_applied_B: np.ndarray
+    omega: np.ndarray
+    omega_cmd: np.ndarray
+    rotor_sat: np.ndarray
+    d_W: np.ndarray
+    d_hat_W: np.ndarray
+    tau_d: np.ndarray
+    tau_d_hat: np.ndarray
+    U: np.ndarray
+    p_t: np.ndarray
+    v_t: np.ndarray
+    p_o: np.ndarray
+    e_form_W: np.ndarray
+    e_form: np.ndarray
+    e_psi: np.ndarray
+    dist_uav: np.ndarray
+    dist_leader: np.ndarray
+    dist_obstacle: np.ndarray
+    sigma: np.ndarray
+
+
+def tau_p_integrand(state, params):
+    """``tau_Theta - p`` of every vehicle (Eq. (32)'s known part), from the actual rotor speeds."""
+    n = state.p_W.shape[0]
+    out = np.empty((n, 3))
+    _, _, tau_B = applied_wrench(state, params)
+    for i in range(n):
+        tau_Th = euler_torque_from_body(state.Theta[i], tau_B[i])
+        out[i] = tau_Th - coriolis_p_term(state.Theta[i], state.Theta_dot[i], params.inertia[i])
+    return out
+
+
+def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, arm_l, tel):
+    """Fly the whole scenario from plant ``state``; fill ``tel``; return the final plant state.
+
+    Returns ``(state, n_logged, ok)``; ``ok`` is False when a non-finite value appeared (the
+    flight stops there, everything logged so far is kept).
+    """
+    n = state.p_W.shape[0]
+    npairs = n * (n - 1) // 2
+    dt = cfg.dt_control
+    hp = dt / cfg.substeps
+    fobs = force_observer_init(state.v_W, np.zeros((n, 3)))
+    tobs = torque_observer_init(state.Theta, state.Theta_dot, cfg.inertia, np.zeros((n, 3)))
+    filt_x = np.zeros((n, 3))
+    filt_xd = np.zeros((n, 3))
+    for i in range(n):
+        filt_x[i] = state.Theta[i]
+        filt_x[i, 2] = cfg.psi_d
+    in_any = np.zeros(n)
+    in_obs = np.zeros(n)
+    int_tau_p = np.zeros((n, 3))
+    omega_cmd = state.omega.copy()
+    sat = np.zeros((n, 4), dtype=np.bool_)
+    Theta_d_all = np.zeros((n, 3))
+    tau_B_cmd = np.zeros((n, 3))
+    thrust_cmd = np.zeros(n)
+    n_log = 0
+    ok = True
+    for k in range(cfg.n_steps + 1):
+        t = k * dt
+        base = 2 * k * cfg.substeps
+        d_now = traj.d_half[base]
+        taud_now = traj.taud_half[base]
+        d_W = np.empty((n, 3))
+        for i in range(n):
+            d_W[i] = d_now
+        # 1. measurements
+        u_app, T_app, tauB_app = applied_wrench(state, plant)
+        f_W = specific_force_W(state, d_W, plant)
+        # 2. observers
+        if k == 0:
+            d_hat = np.zeros((n, 3))
+            tau_d_hat = np.zeros((n, 3))
+        else:
+            fobs, d_hat = force_observer_step(fobs, state.v_W, f_W, u_app, cfg.mass, cfg.g,
+                                              fobs_p, dt)
+            tobs, tau_d_hat = torque_observer_step(tobs, state.Theta, state.Theta_dot,
+                                                   int_tau_p, cfg.inertia, tobs_p, dt)
+        # 3. APF
+        p_t = traj.p_t[k]
+        v_t = traj.v_t[k]
+        a_t = traj.a_t[k]
+        p_o = traj.p_o[k]
+        zero3 = np.zeros(3)
+        gF, gT, gO = apf_gradients(state.p_W, p_t, p_o, apf_p)
+        dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, p_o, zero3, apf_p)
+        d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
+        # 4. switches
+        in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
+                                          apf_p.delta_leader, apf_p.delta_obs,
+                                          in_any, in_obs, pos_p.hysteresis)
+        # 5. position law
+        pos = position_law(state.p_W, state.v_W, p_t, v_t, a_t, cfg.h, cfg.H, cfg.Hinv,
+                           cfg.mass, cfg.g, d_hat, gF, gT, gO, dgF, dgT, dgO,
+                           in_any, in_obs, pos_p)
+        for i in range(n):
+            # 6. Eq. (46) with the tilt limit, command filter, thrust (Eq. (7): u = R [0 0 T])
+            Ua = limit_tilt(pos.u_W[i] / cfg.mass[i], att_p.tilt_max, att_p.ua3_min)
+            Th_raw = desired_attitude(Ua, cfg.psi_d)
+            # unwrap the yaw command next to the filter state
+            Th_raw[2] = filt_x[i, 2] + wrap_pi(Th_raw[2] - filt_x[i, 2])
+            fx, fxd, fxdd = command_filter_step(filt_x[i], filt_xd[i], Th_raw, att_p.wn, dt)
+            T_i = cfg.mass[i] * np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
+            T_i = min(max(T_i, cfg.thrust_min), cfg.thrust_max)
+            # 7. attitude law, generalised -> body torque
+            tau_Th, _ = attitude_law(state.Theta[i], state.Theta_dot[i], filt_x[i], filt_xd[i],
+                                     fxdd, cfg.inertia[i], tau_d_hat[i], att_p)
+            tau_B = body_torque_from_euler(state.Theta[i], tau_Th)
+            # 8. mixer Eq. (6)
+            wrench = np.array([T_i, tau_B[0], tau_B[1], tau_B[2]])
+            om, sat_i, _ = speeds_from_wrench(wrench, kf, ktau, arm_l,
+                                              plant.omega_min, plant.omega_max)
+            omega_cmd[i] = om
+            sat[i] = sat_i
+            Theta_d_all[i] = filt_x[i]
+            tau_B_cmd[i] = tau_B
+            thrust_cmd[i] = T_i
+            filt_x[i] = fx
+            filt_xd[i] = fxd
+        # log (state at t_k and the commands computed from it)
+        if k % cfg.log_every == 0 and n_log < tel.t.shape[0]:
+            j = n_log
+            tel.t[j] = t
+            tel.p_W[j] = state.p_W
+            tel.v_W[j] = state.v_W
+            tel.Theta[j] = state.Theta
+            tel.Theta_d[j] = Theta_d_all
+            tel.u_W[j] = pos.u_W
+            tel.u_applied_W[j] = u_app
+            tel.thrust[j] = T_app
+            tel.tau_B[j] = tau_B_cmd
+            tel.tau_applied_B[j] = tauB_app
+            tel.omega[j] = state.omega
+            tel.omega_cmd[j] = omega_cmd
+            tel.rotor_sat[j] = sat
+            tel.d_W[j] = d_W
+            tel.d_hat_W[j] = d_hat
+            for i in range(n):
+                tel.tau_d[j, i] = taud_now
+                tel.e_psi[j, i] = wrap_pi(state.Theta[i, 2] - cfg.psi_d)
+                tel.e_form_W[j, i] = pos.e_w[i]
+                tel.e_form[j, i] = np.sqrt(pos.e_w[i, 0] ** 2 + pos.e_w[i, 1] ** 2
+                                           + pos.e_w[i, 2] ** 2)
+                tel.dist_leader[j, i] = d_lead[i]
+                tel.dist_obstacle[j, i] = d_obs[i]
+                tel.sigma[j, i] = pos.sigma[i]
+            tel.tau_d_hat[j] = tau_d_hat
+            tel.U[j] = apf_potential(state.p_W, p_t, p_o, apf_p)
+            tel.p_t[j] = p_t
+            tel.v_t[j] = v_t
+            tel.p_o[j] = p_o
+            c = 0
+            for i in range(n):
+                for m in range(i + 1, n):
+                    if c < npairs:
+                        tel.dist_uav[j, c] = d_uav[i, m]
+                    c += 1
+            n_log += 1
+        if not np.all(np.isfinite(state.p_W)) or not np.all(np.isfinite(omega_cmd)):
+            ok = False
+            break
+        if k == cfg.n_steps:
+            break
+        # 9. plant substeps, rotor commands held; integral of tau_Theta - p (trapezoid)
+        int_tau_p = np.zeros((n, 3))
+        f_prev = tau_p_integrand(state, plant)
+        for sstep in range(cfg.substeps):
+            b = base + 2 * sstep
+            d0 = np.empty((n, 3))
+            dm = np.empty((n, 3))
+            d1 = np.empty((n, 3))
+            q0 = np.empty((n, 3))
+            qm = np.empty((n, 3))
+            q1 = np.empty((n, 3))
+            for i in range(n):
+                d0[i] = traj.d_half[b]
+                dm[i] = traj.d_half[b + 1]
+                d1[i] = traj.d_half[b + 2]
+                q0[i] = traj.taud_half[b]
+                qm[i] = traj.taud_half[b + 1]
+                q1[i] = traj.taud_half[b + 2]
+            state = plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1, plant, hp)
+            f_next = tau_p_integrand(state, plant)
+            int_tau_p = int_tau_p + 0.5 * hp * (f_prev + f_next)
+            f_prev = f_next
+    return state, n_log, ok
+
+
+def initial_state(p0, omega_hover, n):
+    """Plant state at rest at ``p0`` (N, 3), level, rotors spinning at ``omega_hover``."""
+    return PlantState(p0.copy(), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)),
+                      np.full((n, 4), omega_hover))
