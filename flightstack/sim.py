@@ -211,7 +211,9 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
                   "danger_leader": ap.danger_leader_m, "sensing_leader": ap.sensing_leader_m,
                   "danger_obstacle": ap.danger_obstacle_m,
                   "sensing_obstacle": ap.sensing_obstacle_m},
-        "omega_min": scenario.airframe.omega_min, "omega_max": scenario.airframe.omega_max,
+        "omega_min_rad_s": scenario.airframe.omega_min,
+        "omega_max_rad_s": scenario.airframe.omega_max,
+        "obstacle_radius_m": scenario.obstacle.radius_m,
         "thrust_max_N": info["thrust_max_N"],
     }
     save_telemetry(out, tel, meta)

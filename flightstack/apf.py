@@ -1,0 +1,334 @@
+"""Repulsive artificial potential field (APF), Eqs. (10)-(18) of Huang et al. 2020.
+
+Y. Huang, W. Liu, B. Li, Y. Yang, B. Xiao, "Finite-time formation tracking control with collision
+avoidance for quadrotor UAVs", J. Franklin Inst. (2020), doi:10.1016/j.jfranklin.2020.01.014,
+Section 2.4. numpy only, kernel-compatible (``docs/architecture.md``): every function also runs
+compiled by ``flightstack.accel.compile_modules(["flightstack.mathutil", "flightstack.apf"])``.
+
+Symbol table (paper -> code)
+
+=====================  =================================================================
+X_i, X_t, X_o          ``p_W[i]`` (N, 3), ``p_t`` (3,), ``p_o`` (3,)  world frame W (ENU), m
+X_i-dot, X_t-dot, ...  ``v_W[i]``, ``v_t``, ``v_o``                    m/s
+d_ij, d_it, d_io       ``params.d_uav``, ``params.d_leader``, ``params.d_obs``  danger radius, m
+delta_ij, _it, _io     ``params.delta_uav``, ``.delta_leader``, ``.delta_obs``  sensing radius, m
+kappa_ij, _it, _io     ``params.kappa_uav``, ``.kappa_leader``, ``.kappa_obs``  weights
+(not in the paper)     ``params.r_obs``  radius of the spherical obstacle, m
+K_F, K_T, K_O          the switching weights of Eq. (12): kappa inside the sensing radius, else 0
+U_ij, U_it, U_io       :func:`apf_pair_potential`
+g_in                   :func:`apf_g` (Eq. (15)); its derivative d g / d r: :func:`apf_g_prime`
+grad_{X_i} U           ``grad_F + grad_T + grad_O`` from :func:`apf_gradients` (Eq. (16))
+grad_{X_t} U           :func:`apf_gradient_leader` (Eq. (17))
+grad_{X_o} U           :func:`apf_gradient_obstacle` (Eq. (18))
+=====================  =================================================================
+
+Obstacle distance. The obstacle is a sphere of radius ``r_obs``; its potential U_io uses the
+distance to the sphere's *surface*, ``s = ||X_i - X_o|| - r_obs`` (``/work/shared/PAPER-NOTES.md``:
+measured to the centre, no UAV of Section 5 ever enters the field). By the chain rule its gradient
+is ``grad_{X_i} U_io = K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||``; Eq. (14) is the case r_obs = 0.
+K_O of Eq. (12) switches on ``s < delta_io``. U_io still depends on X_i - X_o only, so Eq. (13),
+``grad_{X_o} U_io = -grad_{X_i} U_io``, and hence Eqs. (18), (21) hold unchanged.
+
+Pole at the danger radius. U = kappa (r^2 - delta^2)^2 / (r^2 - d^2)^2 has a pole at r = d. Every
+formula here evaluates it at the clamped distance ``max(r, d + EPS_R_APF)``, ``EPS_R_APF = 1e-3 m``:
+for r <= d + EPS_R_APF the potential is the (large, finite) value at d + EPS_R_APF (~6.9e6 kappa
+for d = 1 m, delta = 2.5 m) and the gradient keeps the magnitude it has there while pointing along
+X_i - X_n (pure repulsion, continuous at the clamp). Two coincident points (r < EPS_COINCIDENT_APF)
+have no direction: their gradient is zero. Inside the clamp the returned gradient is therefore a
+bounded repulsion, not the derivative of the (flat) clamped potential.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+#: Clamp of the distance fed to the pole of Eqs. (11), (15): r -> max(r, d + EPS_R_APF), m.
+EPS_R_APF = 1e-3
+#: Below this separation (m) two points count as coincident: their gradient has no direction.
+EPS_COINCIDENT_APF = 1e-12
+
+
+class APFParams(NamedTuple):
+    """Danger radii d, sensing radii delta (m), weights kappa (Eq. (12)) and obstacle radius (m).
+
+    Section 5 of the paper: d = 1, delta = 2.5 for all three fields, kappa_ij = kappa_it = 6.5,
+    kappa_io = 5.5, obstacle radius 2.2 m (see :func:`apf_params_paper`).
+    """
+
+    d_uav: float
+    delta_uav: float
+    kappa_uav: float
+    d_leader: float
+    delta_leader: float
+    kappa_leader: float
+    d_obs: float
+    delta_obs: float
+    kappa_obs: float
+    r_obs: float
+
+
+def apf_params_paper():
+    """The APF parameters of Section 5 (d = 1 m, delta = 2.5 m, kappa 6.5 / 6.5 / 5.5, 2.2 m)."""
+    return APFParams(1.0, 2.5, 6.5, 1.0, 2.5, 6.5, 1.0, 2.5, 5.5, 2.2)
+
+
+def apf_g(r, d, delta):
+    """Eq. (15): g(r) = 4 (delta^2 - d^2)(r^2 - delta^2) / (r^2 - d^2)^3.
+
+    ``r`` is a distance (m). With it, Eq. (14) reads grad_{X_i} U_in = kappa (X_i - X_n) g(r).
+    r is clamped at d + EPS_R_APF, which keeps the pole at r = d finite (module docstring).
+    """
+    rc = max(r, d + EPS_R_APF)
+    u = rc * rc
+    # g(r) = 4 (delta^2 - d^2)(r^2 - delta^2) / (r^2 - d^2)^3          (15)
+    return 4.0 * (delta * delta - d * d) * (u - delta * delta) / (u - d * d) ** 3
+
+
+def apf_g_prime(r, d, delta):
+    """d g / d r of Eq. (15): 8 (delta^2 - d^2) r (3 delta^2 - d^2 - 2 r^2) / (r^2 - d^2)^4.
+
+    Unclamped formula evaluated at the clamped distance max(r, d + EPS_R_APF); callers that need the
+    derivative of the clamped field (zero inside the clamp) handle that case themselves.
+    """
+    rc = max(r, d + EPS_R_APF)
+    u = rc * rc
+    # dg/dr = 2 r dg/du,  dg/du = 4 (delta^2 - d^2)(3 delta^2 - d^2 - 2 u) / (u - d^2)^4
+    return 8.0 * (delta * delta - d * d) * rc * (3.0 * delta * delta - d * d - 2.0 * u) / (
+        u - d * d
+    ) ** 4
+
+
+def apf_pair_potential(r, d, delta, kappa):
+    """Eqs. (11)-(12): K U_in = kappa (r^2 - delta^2)^2 / (r^2 - d^2)^2 for r < delta, else 0.
+
+    ``r`` is the distance (m) between the two bodies (to the surface for the obstacle). For
+    r <= d + EPS_R_APF the value at d + EPS_R_APF is returned: large and finite, never inf/NaN.
+    """
+    if r >= delta:
+        # K = 0 for ||X_i - X_n|| >= delta_in                          (12)
+        return 0.0
+    rc = max(r, d + EPS_R_APF)
+    u = rc * rc
+    # U_in = (||X_i - X_n||^2 - delta^2)^2 / (||X_i - X_n||^2 - d^2)^2,  K = kappa   (11), (12)
+    return kappa * (u - delta * delta) ** 2 / (u - d * d) ** 2
+
+
+def apf_pair_gradient(e_W, r_off, d, delta, kappa):
+    """Eqs. (12), (14): grad_{X_i} (K U_in) for e_W = X_i - X_n, distance s = ||e_W|| - r_off.
+
+    ``r_off`` = 0 for a UAV or the leader, the obstacle radius for the obstacle (surface distance):
+    grad = K e_W g(s) s / ||e_W||, i.e. K (X_i - X_n) g(||X_i - X_n||) when r_off = 0 (Eq. (14)).
+    Inside the clamp (s <= d + EPS_R_APF) the magnitude stays at its clamp value.
+    Returns a new (3,) array; zero outside the sensing radius or for coincident points.
+    """
+    out = np.zeros(3)
+    r = np.sqrt(e_W[0] * e_W[0] + e_W[1] * e_W[1] + e_W[2] * e_W[2])
+    s = r - r_off
+    if s >= delta or r < EPS_COINCIDENT_APF:
+        # K = 0 outside the sensing radius                              (12)
+        return out
+    sc = max(s, d + EPS_R_APF)
+    # grad_{X_i} U_in = kappa (X_i - X_n) g(s) s / ||X_i - X_n||        (14), chain rule for s
+    psi = kappa * apf_g(sc, d, delta) * sc / r
+    out[0] = e_W[0] * psi
+    out[1] = e_W[1] * psi
+    out[2] = e_W[2] * psi
+    return out
+
+
+def apf_pair_gradient_rate(e_W, e_dot_W, r_off, d, delta, kappa):
+    """d/dt of :func:`apf_pair_gradient` along e_W(t) with rate e_dot_W (Hessian times e_dot_W).
+
+    With grad = kappa e psi(r), psi(r) = m(s) / r, m(s) = s g(s), s = r - r_off:
+    d/dt grad = kappa [e_dot psi + e psi'(r) r_dot], r_dot = e . e_dot / r,
+    psi' = m'(s) / r - m / r^2, m'(s) = g(s) + s g'(s) (0 inside the clamp, where m is constant).
+    Zero outside the sensing radius (the rate jumps there: the Hessian of U is discontinuous at
+    s = delta although U and its gradient are continuous).
+    """
+    out = np.zeros(3)
+    r = np.sqrt(e_W[0] * e_W[0] + e_W[1] * e_W[1] + e_W[2] * e_W[2])
+    s = r - r_off
+    if s >= delta or r < EPS_COINCIDENT_APF:
+        return out
+    sc = max(s, d + EPS_R_APF)
+    # m(s) = s g(s)
+    m = sc * apf_g(sc, d, delta)
+    # m'(s) = g(s) + s g'(s), zero where the distance is clamped
+    dm = 0.0
+    if s > d + EPS_R_APF:
+        dm = apf_g(s, d, delta) + s * apf_g_prime(s, d, delta)
+    psi = m / r
+    dpsi = dm / r - m / (r * r)
+    # r_dot = (e . e_dot) / ||e||
+    r_dot = (e_W[0] * e_dot_W[0] + e_W[1] * e_dot_W[1] + e_W[2] * e_dot_W[2]) / r
+    # d/dt [kappa e psi(r)] = kappa [e_dot psi + e psi'(r) r_dot]
+    for k in range(3):
+        out[k] = kappa * (e_dot_W[k] * psi + e_W[k] * dpsi * r_dot)
+    return out
+
+
+def apf_distances(p_W, p_t, p_o, r_obs):
+    """Distances the fields of Eq. (11) use: UAV-UAV (N, N), UAV-leader (N,), UAV-obstacle surface.
+
+    The obstacle distance is ||X_i - X_o|| - r_obs (negative inside the sphere). Diagonal of the
+    UAV-UAV matrix is 0.
+    """
+    n = p_W.shape[0]
+    d_uav = np.zeros((n, n))
+    d_leader = np.zeros(n)
+    d_obs_surface = np.zeros(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = p_W[i, 0] - p_W[j, 0]
+            dy = p_W[i, 1] - p_W[j, 1]
+            dz = p_W[i, 2] - p_W[j, 2]
+            # ||X_i - X_j||
+            rij = np.sqrt(dx * dx + dy * dy + dz * dz)
+            d_uav[i, j] = rij
+            d_uav[j, i] = rij
+        dx = p_W[i, 0] - p_t[0]
+        dy = p_W[i, 1] - p_t[1]
+        dz = p_W[i, 2] - p_t[2]
+        # ||X_i - X_t||
+        d_leader[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
+        dx = p_W[i, 0] - p_o[0]
+        dy = p_W[i, 1] - p_o[1]
+        dz = p_W[i, 2] - p_o[2]
+        # s_i = ||X_i - X_o|| - r_obs
+        d_obs_surface[i] = np.sqrt(dx * dx + dy * dy + dz * dz) - r_obs
+    return d_uav, d_leader, d_obs_surface
+
+
+def apf_potential(p_W, p_t, p_o, params):
+    """Eq. (10): U = sum_{i<j} K_F U_ij + sum_i K_T U_it + sum_i K_O U_io (weights Eq. (12)).
+
+    U_io uses the surface distance ||X_i - X_o|| - r_obs. Returns a float (dimensionless).
+    """
+    d_uav, d_leader, d_obs_surface = apf_distances(p_W, p_t, p_o, params.r_obs)
+    n = p_W.shape[0]
+    u_total = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            # sum_{i<j} K_F U_ij                                        (10)
+            u_total += apf_pair_potential(
+                d_uav[i, j], params.d_uav, params.delta_uav, params.kappa_uav
+            )
+        # + sum_i K_T U_it                                              (10)
+        u_total += apf_pair_potential(
+            d_leader[i], params.d_leader, params.delta_leader, params.kappa_leader
+        )
+        # + sum_i K_O U_io                                              (10)
+        u_total += apf_pair_potential(
+            d_obs_surface[i], params.d_obs, params.delta_obs, params.kappa_obs
+        )
+    return u_total
+
+
+def apf_gradients(p_W, p_t, p_o, params):
+    """Eq. (16): the three weighted parts of grad_{X_i} U, each (N, 3).
+
+    grad_F[i] = sum_{j != i} K_F (X_i - X_j) g_ij,  grad_T[i] = K_T (X_i - X_t) g_it,
+    grad_O[i] = K_O (X_i - X_o) g_io(s_i) s_i / ||X_i - X_o|| (surface distance s_i), and
+    grad_{X_i} U = grad_F[i] + grad_T[i] + grad_O[i]. Each pair is evaluated once and enters
+    rows i and j with opposite signs (Eq. (13)), so sum_i grad_F = 0 (Eq. (20)).
+    """
+    n = p_W.shape[0]
+    grad_f = np.zeros((n, 3))
+    grad_t = np.zeros((n, 3))
+    grad_o = np.zeros((n, 3))
+    e = np.zeros(3)
+    for i in range(n):
+        for j in range(i + 1, n):
+            for k in range(3):
+                e[k] = p_W[i, k] - p_W[j, k]
+            # K_F (X_i - X_j) g_ij(||X_i - X_j||)                       (14), (16)
+            gij = apf_pair_gradient(e, 0.0, params.d_uav, params.delta_uav, params.kappa_uav)
+            for k in range(3):
+                grad_f[i, k] += gij[k]
+                # grad_{X_j} U_ij = -grad_{X_i} U_ij                    (13)
+                grad_f[j, k] -= gij[k]
+        for k in range(3):
+            e[k] = p_W[i, k] - p_t[k]
+        # K_T (X_i - X_t) g_it(||X_i - X_t||)                           (16)
+        git = apf_pair_gradient(
+            e, 0.0, params.d_leader, params.delta_leader, params.kappa_leader
+        )
+        for k in range(3):
+            e[k] = p_W[i, k] - p_o[k]
+        # K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||, s = ||X_i - X_o|| - r_obs   (16)
+        gio = apf_pair_gradient(
+            e, params.r_obs, params.d_obs, params.delta_obs, params.kappa_obs
+        )
+        for k in range(3):
+            grad_t[i, k] = git[k]
+            grad_o[i, k] = gio[k]
+    return grad_f, grad_t, grad_o
+
+
+def apf_gradient_leader(p_W, p_t, p_o, params):
+    """Eq. (17): grad_{X_t} U = -sum_i K_T (X_i - X_t) g_it, a (3,) array."""
+    grad_f, grad_t, grad_o = apf_gradients(p_W, p_t, p_o, params)
+    out = np.zeros(3)
+    for i in range(grad_t.shape[0]):
+        for k in range(3):
+            # grad_{X_t} U = -sum_i K_T (X_i - X_t) g_it                (17)
+            out[k] -= grad_t[i, k]
+    return out
+
+
+def apf_gradient_obstacle(p_W, p_t, p_o, params):
+    """Eq. (18): grad_{X_o} U = -sum_i K_O (X_i - X_o) g_io(s_i) s_i / ||X_i - X_o||, (3,)."""
+    grad_f, grad_t, grad_o = apf_gradients(p_W, p_t, p_o, params)
+    out = np.zeros(3)
+    for i in range(grad_o.shape[0]):
+        for k in range(3):
+            # grad_{X_o} U = -sum_i grad_{X_i} U_io                     (18)
+            out[k] -= grad_o[i, k]
+    return out
+
+
+def apf_gradient_rates(p_W, v_W, p_t, v_t, p_o, v_o, params):
+    """Exact time derivatives (dgrad_F, dgrad_T, dgrad_O), each (N, 3), of Eq. (16)'s three parts.
+
+    Along the motion X_i' = v_W[i], X_t' = v_t, X_o' = v_o: each pair term's Hessian times the
+    relative velocity (:func:`apf_pair_gradient_rate`), the obstacle in its surface-distance form.
+    Used for the P-dot term of Eq. (44). The weights K of Eq. (12) are piecewise constant, so the
+    rate is the one-sided derivative inside the sensing radius and zero outside it.
+    """
+    n = p_W.shape[0]
+    dgrad_f = np.zeros((n, 3))
+    dgrad_t = np.zeros((n, 3))
+    dgrad_o = np.zeros((n, 3))
+    e = np.zeros(3)
+    e_dot = np.zeros(3)
+    for i in range(n):
+        for j in range(i + 1, n):
+            for k in range(3):
+                e[k] = p_W[i, k] - p_W[j, k]
+                e_dot[k] = v_W[i, k] - v_W[j, k]
+            # d/dt [K_F (X_i - X_j) g_ij]
+            rij = apf_pair_gradient_rate(
+                e, e_dot, 0.0, params.d_uav, params.delta_uav, params.kappa_uav
+            )
+            for k in range(3):
+                dgrad_f[i, k] += rij[k]
+                # d/dt grad_{X_j} U_ij = -d/dt grad_{X_i} U_ij          (13)
+                dgrad_f[j, k] -= rij[k]
+        for k in range(3):
+            e[k] = p_W[i, k] - p_t[k]
+            e_dot[k] = v_W[i, k] - v_t[k]
+        # d/dt [K_T (X_i - X_t) g_it]
+        rit = apf_pair_gradient_rate(
+            e, e_dot, 0.0, params.d_leader, params.delta_leader, params.kappa_leader
+        )
+        for k in range(3):
+            e[k] = p_W[i, k] - p_o[k]
+            e_dot[k] = v_W[i, k] - v_o[k]
+        # d/dt [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
+        rio = apf_pair_gradient_rate(
+            e, e_dot, params.r_obs, params.d_obs, params.delta_obs, params.kappa_obs
+        )
+        for k in range(3):
+            dgrad_t[i, k] = rit[k]
+            dgrad_o[i, k] = rio[k]
+    return dgrad_f, dgrad_t, dgrad_o

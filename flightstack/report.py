@@ -1,0 +1,345 @@
+"""The report plots of a run folder (``flightstack report DIR``): the paper's Fig. 3-9 equivalents.
+
+Not a math module: it reads telemetry and writes PNGs with matplotlib's Agg canvas (no screen,
+no pyplot global state). Huang et al. 2020, doi:10.1016/j.jfranklin.2020.01.014: Fig. 3-4
+trajectories (``trajectories_3d``, ``profile_xz``, ``profile_yz``), Fig. 5-6 formation errors,
+Fig. 7 forces and torques, Fig. 8 observer errors, Fig. 9 distances with the radii ``d`` (danger)
+and ``delta`` (sensing). Vehicles are labelled ``UAV 1..N`` as in the paper (array index + 1).
+
+A figure whose series are absent from the telemetry is not drawn; :func:`draw_report` returns
+the files it wrote.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from flightstack.errors import ConfigError
+from flightstack.telemetry import load_telemetry, pair_list
+
+DPI = 100
+AXES = ("x", "y", "z")
+
+
+def _fig(nrows: int, ncols: int = 1, size: tuple[float, float] = (9.0, 7.0),
+         **kw: object) -> tuple[Figure, np.ndarray]:
+    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axs = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, axs
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def _colour(i: int) -> str:
+    return f"C{i % 10}"
+
+
+def _label(i: int) -> str:
+    return f"UAV {i + 1}"
+
+
+def _legend(ax: object, n_entries: int) -> None:
+    ax.legend(fontsize="small", ncol=max(1, (n_entries + 7) // 8), loc="best")
+
+
+def _title(meta: Mapping[str, object], what: str) -> str:
+    scen = meta.get("scenario", "?")
+    mode = meta.get("mode", "?")
+    return f"{what} — scenario {scen} ({mode})"
+
+
+def _draw_paths(ax: object, tel: Mapping[str, np.ndarray], cols: tuple[int, ...]) -> None:
+    """UAV paths, leader (black dashed) and obstacle centre (grey dots) on the given columns."""
+    p = tel["p_W"]
+    for i in range(p.shape[1]):
+        xs = [p[:, i, c] for c in cols]
+        ax.plot(*xs, color=_colour(i), label=_label(i))
+        ax.plot(*[x[:1] for x in xs], "o", color=_colour(i), ms=4)
+    if "p_t" in tel:
+        ax.plot(*[tel["p_t"][:, c] for c in cols], "k--", label="leader")
+    if "p_o" in tel:
+        ax.plot(*[tel["p_o"][:, c] for c in cols], ".", color="0.5", ms=2, label="obstacle centre")
+
+
+def trajectories_3d(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Fig. 3: 3-D paths of the UAVs, the leader and the obstacle centre (start = dot)."""
+    fig = Figure(figsize=(8.0, 7.0), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(projection="3d")
+    _draw_paths(ax, tel, (0, 1, 2))
+    radius = meta.get("obstacle_radius_m")
+    if radius is not None and "p_o" in tel and "dist_obstacle" in tel:
+        # The obstacle sphere where it came closest to the swarm.
+        k = int(np.nanargmin(np.min(tel["dist_obstacle"], axis=1)))
+        u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, np.pi, 12))
+        c = tel["p_o"][k]
+        r = float(radius)
+        ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
+                          c[2] + r * np.cos(v), color="0.6", lw=0.5,
+                          label=f"obstacle at t = {tel['t'][k]:.1f} s")
+    ax.set_xlabel("x (east), m")
+    ax.set_ylabel("y (north), m")
+    ax.set_zlabel("z (up), m")
+    ax.set_title(_title(meta, "Trajectories"))
+    _legend(ax, tel["p_W"].shape[1] + 3)
+    return _save(fig, out)
+
+
+def _profile(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path,
+             c0: int, name: str) -> Path:
+    fig, axs = _fig(1, 1, (8.0, 6.0))
+    ax = axs[0, 0]
+    _draw_paths(ax, tel, (c0, 2))
+    ax.set_xlabel(f"{AXES[c0]}, m")
+    ax.set_ylabel("z (up), m")
+    ax.set_title(_title(meta, f"Trajectories, {name} profile"))
+    ax.grid(True, alpha=0.3)
+    _legend(ax, tel["p_W"].shape[1] + 2)
+    return _save(fig, out)
+
+
+def profile_xz(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Fig. 4 (left): paths projected on the x-z plane."""
+    return _profile(tel, meta, out, 0, "x-z")
+
+
+def profile_yz(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Fig. 4 (right): paths projected on the y-z plane."""
+    return _profile(tel, meta, out, 1, "y-z")
+
+
+def _settle_line(ax: object, meta: Mapping[str, object]) -> None:
+    s = meta.get("settle_window_s")
+    if s is not None:
+        ax.axvline(float(s), color="0.4", ls=":", lw=1)
+
+
+def formation_errors(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                     out: Path) -> Path:
+    """Fig. 5-6: formation errors x, y, z (m) and yaw error (rad) per vehicle."""
+    t, e, e_psi = tel["t"], tel["e_form_W"], tel["e_psi"]
+    fig, axs = _fig(4, 1, (9.0, 9.0), sharex=True)
+    for c in range(3):
+        ax = axs[c, 0]
+        for i in range(e.shape[1]):
+            ax.plot(t, e[:, i, c], color=_colour(i), label=_label(i))
+        ax.set_ylabel(f"e_{AXES[c]}, m")
+    ax = axs[3, 0]
+    for i in range(e_psi.shape[1]):
+        ax.plot(t, e_psi[:, i], color=_colour(i), label=_label(i))
+    ax.set_ylabel("e_psi, rad")
+    ax.set_xlabel("t, s")
+    for ax in axs[:, 0]:
+        ax.grid(True, alpha=0.3)
+        _settle_line(ax, meta)
+    _legend(axs[0, 0], e.shape[1])
+    fig.suptitle(_title(meta, "Formation errors X_i - X_t - h_i, psi_i - psi_d"
+                        " (dotted: end of settle window)"))
+    return _save(fig, out)
+
+
+def _per_axis(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path,
+              applied: str, commanded: str | None, unit: str, what: str,
+              comp: tuple[str, ...] = AXES) -> Path:
+    t, a = tel["t"], tel[applied]
+    fig, axs = _fig(3, 1, (9.0, 8.0), sharex=True)
+    for c in range(3):
+        ax = axs[c, 0]
+        for i in range(a.shape[1]):
+            ax.plot(t, a[:, i, c], color=_colour(i), label=_label(i), lw=1.0)
+            if commanded is not None:
+                ax.plot(t, tel[commanded][:, i, c], color=_colour(i), ls="--", lw=0.8)
+        ax.set_ylabel(f"{comp[c]}, {unit}")
+        ax.grid(True, alpha=0.3)
+    axs[2, 0].set_xlabel("t, s")
+    _legend(axs[0, 0], a.shape[1])
+    note = " (solid: applied, dashed: commanded)" if commanded is not None else ""
+    fig.suptitle(_title(meta, what + note))
+    return _save(fig, out)
+
+
+def forces(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Fig. 7 (top): force u per world axis, applied solid, commanded (Eq. 45) dashed."""
+    cmd = "u_W" if "u_W" in tel else None
+    return _per_axis(tel, meta, out, "u_applied_W", cmd, "N", "Force u, world frame")
+
+
+def torques(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Fig. 7 (bottom): body torque per axis, applied solid, commanded dashed."""
+    cmd = "tau_B" if "tau_B" in tel else None
+    return _per_axis(tel, meta, out, "tau_applied_B", cmd, "N m", "Torque tau, body frame")
+
+
+def rotor_speeds(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Rotor speeds per vehicle (actual solid, commanded dashed) with the rotor limits."""
+    t, w = tel["t"], tel["omega"]
+    n = w.shape[1]
+    ncols = 1 if n == 1 else 2
+    nrows = (n + ncols - 1) // ncols
+    fig, axs = _fig(nrows, ncols, (10.0, max(6.0, 2.4 * nrows + 1.0)), sharex=True)
+    limits = [meta.get("omega_min_rad_s"), meta.get("omega_max_rad_s")]
+    for i in range(nrows * ncols):
+        ax = axs[i // ncols, i % ncols]
+        if i >= n:
+            ax.set_visible(False)
+            continue
+        for j in range(w.shape[2]):
+            ax.plot(t, w[:, i, j], color=_colour(j), lw=1.0, label=f"rotor {j + 1}")
+            if "omega_cmd" in tel:
+                ax.plot(t, tel["omega_cmd"][:, i, j], color=_colour(j), ls="--", lw=0.6)
+        for lim in limits:
+            if lim is not None:
+                ax.axhline(float(lim), color="r", ls=":", lw=1)
+        ax.set_title(_label(i), fontsize="medium")
+        ax.set_ylabel("omega, rad/s")
+        ax.grid(True, alpha=0.3)
+    for c in range(ncols):
+        axs[nrows - 1, c].set_xlabel("t, s")
+    _legend(axs[0, 0], w.shape[2])
+    fig.suptitle(_title(meta, "Rotor speeds (dashed: commanded, red dotted: limits)"))
+    return _save(fig, out)
+
+
+def distances(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Fig. 9: UAV-UAV, UAV-leader, UAV-obstacle-surface distances with sensing/danger radii."""
+    t = tel["t"]
+    radii = meta.get("radii") or {}
+    n = tel["dist_leader"].shape[1]
+    pairs = pair_list(n)
+    panels = (
+        ("dist_uav", "UAV-UAV", "uav", [f"UAV {i + 1}-{j + 1}" for i, j in pairs]),
+        ("dist_leader", "UAV-leader", "leader", [_label(i) for i in range(n)]),
+        ("dist_obstacle", "UAV-obstacle surface", "obstacle", [_label(i) for i in range(n)]),
+    )
+    fig, axs = _fig(3, 1, (9.0, 9.0), sharex=True)
+    for ax, (key, what, kind, labels) in zip(axs[:, 0], panels, strict=True):
+        d = tel[key]
+        for c in range(d.shape[1]):
+            ax.plot(t, d[:, c], color=_colour(c), lw=1.0, label=labels[c])
+        if d.shape[1] == 0:
+            ax.text(0.5, 0.5, "no pairs (one vehicle)", transform=ax.transAxes, ha="center")
+        for name, style in (("sensing", "--"), ("danger", ":")):
+            r = radii.get(f"{name}_{kind}")
+            if r is not None:
+                ax.axhline(float(r), color="k", ls=style, lw=1.2, label=f"{name} {float(r):g} m")
+        ax.set_ylabel(f"{what}, m")
+        ax.set_title(what, fontsize="medium")
+        ax.grid(True, alpha=0.3)
+        _legend(ax, d.shape[1] + 2)
+    axs[2, 0].set_xlabel("t, s")
+    fig.suptitle(_title(meta, "Distances (dashed: sensing radius, dotted: danger radius)"))
+    return _save(fig, out)
+
+
+def observer_errors(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                    out: Path) -> Path:
+    """Fig. 8: estimation errors d_hat - d (N, world) and tau_d_hat - tau_d (N m, Euler coords)."""
+    t = tel["t"]
+    ef = tel["d_hat_W"] - tel["d_W"]
+    et = tel["tau_d_hat"] - tel["tau_d"]
+    fig, axs = _fig(3, 2, (12.0, 8.0), sharex=True)
+    for c in range(3):
+        for i in range(ef.shape[1]):
+            axs[c, 0].plot(t, ef[:, i, c], color=_colour(i), lw=1.0, label=_label(i))
+            axs[c, 1].plot(t, et[:, i, c], color=_colour(i), lw=1.0, label=_label(i))
+        axs[c, 0].set_ylabel(f"force error {AXES[c]}, N")
+        axs[c, 1].set_ylabel(f"torque error {('phi', 'theta', 'psi')[c]}, N m")
+    for ax in axs.ravel():
+        ax.grid(True, alpha=0.3)
+    axs[0, 0].set_title("d_hat - d (world frame)", fontsize="medium")
+    axs[0, 1].set_title("tau_d_hat - tau_d (Euler-angle coordinates)", fontsize="medium")
+    axs[2, 0].set_xlabel("t, s")
+    axs[2, 1].set_xlabel("t, s")
+    _legend(axs[0, 0], ef.shape[1])
+    fig.suptitle(_title(meta, "Disturbance observer errors"))
+    return _save(fig, out)
+
+
+def potential(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
+    """Potential U (Eq. 10) and the tracking switch sigma_i (Eq. 42) per vehicle."""
+    t = tel["t"]
+    fig, axs = _fig(2, 1, (9.0, 6.0), sharex=True)
+    axs[0, 0].plot(t, tel["U"], "k", lw=1.0, label="U")
+    axs[0, 0].set_ylabel("U (Eq. 10), -")
+    axs[0, 0].set_title(_title(meta, "Potential U and tracking switch sigma"))
+    sigma = tel["sigma"]
+    for i in range(sigma.shape[1]):
+        # Offset each vehicle slightly so coincident steps stay readable.
+        axs[1, 0].step(t, sigma[:, i] + 0.03 * i, where="post", color=_colour(i),
+                       label=_label(i))
+    axs[1, 0].set_ylabel("sigma_i (1: tracking), -")
+    axs[1, 0].set_xlabel("t, s")
+    axs[1, 0].set_ylim(-0.1, 1.1 + 0.03 * sigma.shape[1])
+    for ax in axs[:, 0]:
+        ax.grid(True, alpha=0.3)
+    _legend(axs[0, 0], 1)
+    _legend(axs[1, 0], sigma.shape[1])
+    return _save(fig, out)
+
+
+Plot = Callable[[Mapping[str, np.ndarray], Mapping[str, object], Path], Path]
+
+# file name -> (function, series it needs)
+FIGURES: dict[str, tuple[Plot, tuple[str, ...]]] = {
+    "trajectories_3d.png": (trajectories_3d, ("p_W",)),
+    "profile_xz.png": (profile_xz, ("p_W",)),
+    "profile_yz.png": (profile_yz, ("p_W",)),
+    "formation_errors.png": (formation_errors, ("e_form_W", "e_psi")),
+    "forces.png": (forces, ("u_applied_W",)),
+    "torques.png": (torques, ("tau_applied_B",)),
+    "rotor_speeds.png": (rotor_speeds, ("omega",)),
+    "distances.png": (distances, ("dist_uav", "dist_leader", "dist_obstacle")),
+    "observer_errors.png": (observer_errors, ("d_W", "d_hat_W", "tau_d", "tau_d_hat")),
+    "potential.png": (potential, ("U", "sigma")),
+}
+
+
+def draw_figures(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                 out_dir: str | Path) -> list[Path]:
+    """Draw every figure of :data:`FIGURES` whose series are present; return the files written."""
+    out_dir = Path(out_dir)
+    if np.asarray(tel["t"]).shape[0] < 2:
+        raise ConfigError(str(out_dir), "t", np.asarray(tel["t"]).shape,
+                          "a report needs at least 2 samples")
+    arrays = {k: np.asarray(v, dtype=np.float64) for k, v in tel.items()}
+    written = []
+    for name, (draw, needs) in FIGURES.items():
+        if all(k in arrays for k in needs):
+            written.append(draw(arrays, meta, out_dir / name))
+    return written
+
+
+def draw_report(run_dir: str | Path) -> list[Path]:
+    """Load the telemetry of ``run_dir`` and write the report PNGs there; return their paths."""
+    tel, meta = load_telemetry(run_dir)
+    return draw_figures(tel, meta, run_dir)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m flightstack.report DIR``: draw the report of a run folder."""
+    parser = argparse.ArgumentParser(prog="python -m flightstack.report", description=__doc__)
+    parser.add_argument("run_dir", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        paths = draw_report(args.run_dir)
+    except ConfigError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    for p in paths:
+        sys.stdout.write(f"{p}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
