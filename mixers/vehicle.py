@@ -1,0 +1,117 @@
+"""Vehicle file (TOML) -> validated, frozen :class:`Airframe`.
+
+One vehicle file feeds both the mixer (Eq. (6), ``mixers.allocation``) and the plant
+(``sitl.dynamics``) of Huang et al. 2020 (doi:10.1016/j.jfranklin.2020.01.014), which gives
+none of these values; ``scenarios/quad_1200g.toml`` documents the chosen ones and their sources.
+
+File layout: a single ``[airframe]`` table holding exactly the keys of :data:`AIRFRAME_KEYS`.
+Every mistake raises :class:`flightstack.errors.ConfigError` naming file, key, value, reason.
+
+Symbol table (paper -> code): k_if -> ``kf``, k_itau -> ``ktau``, l_i -> ``arm_l``; rotor
+limits, motor lag and PWM range are not in the paper.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from flightstack.errors import ConfigError
+
+#: Keys of the ``[airframe]`` table: name -> (unit, description).
+AIRFRAME_KEYS: dict[str, tuple[str, str]] = {
+    "kf": ("N/(rad/s)^2", "rotor thrust coefficient, T_j = kf w_j^2 (Eq. (6))"),
+    "ktau": ("N m/(rad/s)^2", "rotor reaction-torque coefficient, Q_j = ktau w_j^2 (Eq. (6))"),
+    "arm_l": ("m", "rotor-to-centre distance l (Eq. (6))"),
+    "omega_min": ("rad/s", "lowest rotor speed in flight (armed idle)"),
+    "omega_max": ("rad/s", "highest rotor speed"),
+    "tau_motor": ("s", "first-order motor time constant"),
+    "pwm_min_us": ("us", "ESC pulse width at omega_min"),
+    "pwm_max_us": ("us", "ESC pulse width at omega_max"),
+}
+
+#: Keys that may be zero (all others must be strictly positive).
+_NON_NEGATIVE_KEYS = frozenset({"omega_min"})
+
+
+@dataclass(frozen=True)
+class Airframe:
+    """Rotor geometry, coefficients and limits of one quadrotor type (SI; PWM in us)."""
+
+    kf: float
+    ktau: float
+    arm_l: float
+    omega_min: float
+    omega_max: float
+    tau_motor: float
+    pwm_min_us: float
+    pwm_max_us: float
+    source: str
+
+    @property
+    def thrust_max(self) -> float:
+        """Total thrust with every rotor at ``omega_max`` [N] (Eq. (6))."""
+        return 4.0 * self.kf * self.omega_max**2
+
+    @property
+    def thrust_min(self) -> float:
+        """Total thrust with every rotor at ``omega_min`` [N] (Eq. (6))."""
+        return 4.0 * self.kf * self.omega_min**2
+
+
+def _number(file: str, key: str, value: object) -> float:
+    """A finite TOML int or float as ``float``; anything else raises ConfigError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(file, key, value, "must be a number")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(file, key, value, "must be finite")
+    return x
+
+
+def load_vehicle(path: str | Path) -> Airframe:
+    """Read and validate a vehicle file; raise ConfigError on any mistake."""
+    file = str(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except FileNotFoundError as exc:
+        raise ConfigError(file, "", None, "file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(file, "", None, f"not valid TOML: {exc}") from exc
+
+    for top in doc:
+        if top != "airframe":
+            raise ConfigError(file, top, doc[top], "unknown key (expected only [airframe])")
+    if "airframe" not in doc:
+        raise ConfigError(file, "airframe", None, "missing table [airframe]")
+    table = doc["airframe"]
+    if not isinstance(table, dict):
+        raise ConfigError(file, "airframe", table, "must be a table")
+
+    for key in table:
+        if key not in AIRFRAME_KEYS:
+            raise ConfigError(file, f"airframe.{key}", table[key],
+                              f"unknown key (known: {', '.join(AIRFRAME_KEYS)})")
+    values: dict[str, float] = {}
+    for key, (unit, _desc) in AIRFRAME_KEYS.items():
+        full = f"airframe.{key}"
+        if key not in table:
+            raise ConfigError(file, full, None, f"missing key [{unit}]")
+        x = _number(file, full, table[key])
+        if key in _NON_NEGATIVE_KEYS:
+            if x < 0.0:
+                raise ConfigError(file, full, table[key], f"must be >= 0 [{unit}]")
+        elif x <= 0.0:
+            raise ConfigError(file, full, table[key], f"must be > 0 [{unit}]")
+        values[key] = x
+
+    if values["omega_min"] >= values["omega_max"]:
+        raise ConfigError(file, "airframe.omega_min", table["omega_min"],
+                          f"must be < omega_max = {values['omega_max']}")
+    if values["pwm_min_us"] >= values["pwm_max_us"]:
+        raise ConfigError(file, "airframe.pwm_min_us", table["pwm_min_us"],
+                          f"must be < pwm_max_us = {values['pwm_max_us']}")
+    return Airframe(source=file, **values)
