@@ -156,21 +156,30 @@ def inertia_matrix_dot(Theta, Theta_dot, I_diag):  # noqa: N803
 
 
 def coriolis_matrix(Theta, Theta_dot, I_diag):  # noqa: N803
-    """Eq. (5), Coriolis/centrifugal matrix of the Euler-angle coordinates.
+    """Eq. (5), Coriolis/centrifugal matrix of the Euler-angle coordinates (Christoffel form).
 
-    ``C_kj = sum_i dJ_kj/dTheta_i Theta_dot_i - 1/2 sum_i Theta_dot_i dJ_ij/dTheta_k``, so that
-    ``C Theta_dot = J_dot Theta_dot - 1/2 grad_Theta(Theta_dot^T J Theta_dot)`` (Lagrange).
+    Eq. (5) fixes only ``C Theta_dot = J_dot Theta_dot - 1/2 grad_Theta(Theta_dot^T J Theta_dot)``
+    (Lagrange); the matrix itself is not unique. We take the Christoffel-symbol form
+    ``C_kj = 1/2 sum_i (dJ_kj/dTheta_i + dJ_ki/dTheta_j - dJ_ij/dTheta_k) Theta_dot_i``, the one
+    choice for which ``J_dot - 2C`` is skew-symmetric (the property the Lyapunov analysis of
+    FTSM attitude laws relies on). The printed reading
+    ``C_kj = sum_i dJ_kj/dTheta_i Theta_dot_i - 1/2 sum_i Theta_dot_i dJ_ij/dTheta_k``
+    gives the same ``C Theta_dot`` (tests check both).
     """
-    J_dot = inertia_matrix_dot(Theta, Theta_dot, I_diag)  # noqa: N806
-    C = J_dot.copy()  # noqa: N806
-    for k in range(2):  # dJ/dpsi = 0
-        dJ = inertia_matrix_partial(Theta, I_diag, k)  # noqa: N806
+    dJ0 = inertia_matrix_partial(Theta, I_diag, 0)  # noqa: N806
+    dJ1 = inertia_matrix_partial(Theta, I_diag, 1)  # noqa: N806
+    dJ2 = np.zeros((3, 3))  # noqa: N806 - J does not depend on psi
+    C = np.zeros((3, 3))  # noqa: N806
+    for k in range(3):
         for j in range(3):
             acc = 0.0
             for i in range(3):
-                acc += Theta_dot[i] * dJ[i, j]
-            # C_kj = J_dot_kj - 1/2 sum_i Theta_dot_i dJ_ij/dTheta_k
-            C[k, j] = C[k, j] - 0.5 * acc
+                dJi = dJ0 if i == 0 else (dJ1 if i == 1 else dJ2)  # noqa: N806
+                dJj = dJ0 if j == 0 else (dJ1 if j == 1 else dJ2)  # noqa: N806
+                dJk = dJ0 if k == 0 else (dJ1 if k == 1 else dJ2)  # noqa: N806
+                # c_kji = 1/2 (dJ_kj/dTheta_i + dJ_ki/dTheta_j - dJ_ij/dTheta_k)
+                acc += 0.5 * (dJi[k, j] + dJj[k, i] - dJk[i, j]) * Theta_dot[i]
+            C[k, j] = acc
     return C
 
 

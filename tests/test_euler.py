@@ -13,6 +13,7 @@ from flightstack.euler import (
     euler_torque_from_body,
     inertia_matrix,
     inertia_matrix_dot,
+    inertia_matrix_partial,
     rotation_matrix,
     solve3,
 )
@@ -182,6 +183,25 @@ def test_coriolis_matrix_identities(Theta, Theta_dot, I_diag):  # noqa: N803
     assert np.allclose(C @ Theta_dot, J_dot @ Theta_dot - 0.5 * grad, atol=1e-7)
     assert np.allclose(coriolis_p_term(Theta, Theta_dot, I_diag),
                        C @ Theta_dot - J_dot @ Theta_dot, atol=1e-14)
+
+
+@given(attitudes, rates, inertias)
+def test_coriolis_matrix_makes_jdot_minus_2c_skew(Theta, Theta_dot, I_diag):  # noqa: N803
+    """GIVEN Theta, Theta_dot, I WHEN C is the Christoffel form of Eq. (5) THEN J_dot - 2C is
+    skew-symmetric (every entry, not only the quadratic form), and C Theta_dot equals the
+    printed reading sum_i dJ_kj/dTheta_i Theta_dot_i - 1/2 sum_i Theta_dot_i dJ_ij/dTheta_k.
+
+    Tolerance 1e-12: sums of a few products of O(1) terms, rounding only.
+    """
+    C = coriolis_matrix(Theta, Theta_dot, I_diag)  # noqa: N806
+    J_dot = inertia_matrix_dot(Theta, Theta_dot, I_diag)  # noqa: N806
+    M = J_dot - 2 * C  # noqa: N806
+    assert np.allclose(M, -M.T, atol=1e-12)
+    printed = J_dot.copy()
+    for k in range(2):
+        dJ = inertia_matrix_partial(Theta, I_diag, k)  # noqa: N806
+        printed[k] -= 0.5 * (Theta_dot @ dJ)
+    assert np.allclose(C @ Theta_dot, printed @ Theta_dot, atol=1e-12)
 
 
 def test_coriolis_matrix_zero_at_rest():
