@@ -63,6 +63,10 @@ class PositionParams(NamedTuple):
     apf_rate_max: float
     #: Engineered: hysteresis of the sigma / q switches beyond the sensing radius, m (0 = literal).
     hysteresis: float
+    #: Engineered: True applies the APF and q terms per vehicle and sigma after [H (x) I3]^-1
+    #: (False = literal: everything through [H (x) I3]^-1, which spreads one UAV's repulsion to
+    #: every UAV, column 1 of H^-1 being all ones for the paper's H).
+    local_apf: bool
 
 
 def formation_errors(p_W, v_W, p_t, v_t, h, H):
@@ -244,14 +248,32 @@ def position_law(p_W, v_W, p_t, v_t, a_t, h, H, Hinv, mass, g, d_hat_W,
     for i in range(n):
         de_Xb[i] = e_scale[i] * de_X[i]
     sat_f = remark4_sat(e_Xb, de_Xb, params.k, params.u_s)
-    inner = np.empty((n, 3))
-    for i in range(n):
-        # sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + P_dot + eta1 s_X + eta2 sig^alpha1(s_X)
-        inner[i] = (sigma[i] * (params.beta1 * de_Xb[i] + params.a * params.k * sat_f[i])
-                    + P_dot[i] + params.eta1 * s_X[i]
-                    + params.eta2 * sig(s_X[i], params.alpha1))
-    acc = Hinv @ inner
     u_W = np.empty((n, 3))
+    if not params.local_apf:
+        inner = np.empty((n, 3))
+        for i in range(n):
+            # sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + P_dot + eta1 s_X + eta2 sig^alpha1(s_X)
+            inner[i] = (sigma[i] * (params.beta1 * de_Xb[i] + params.a * params.k * sat_f[i])
+                        + P_dot[i] + params.eta1 * s_X[i]
+                        + params.eta2 * sig(s_X[i], params.alpha1))
+        acc = Hinv @ inner
+    else:
+        # Engineered split of the same terms: the formation part of s_X goes through
+        # [H (x) I3]^-1 and is switched by sigma afterwards; the APF and q parts act per vehicle
+        # ([H (x) I3]^-1 (H (x) I3) Q = Q, so only the APF part changes).
+        s_form = params.beta1 * e_Xb + params.a * sig(e_Xb, params.k) + de_X
+        inner_f = np.empty((n, 3))
+        for i in range(n):
+            inner_f[i] = (params.beta1 * de_Xb[i] + params.a * params.k * sat_f[i]
+                          + params.eta1 * s_form[i] + params.eta2 * sig(s_form[i], params.alpha1))
+        acc_f = Hinv @ inner_f
+        acc = np.empty((n, 3))
+        for i in range(n):
+            s_loc = zgrad[i] + Q[i]
+            # a_i = sigma_i [H^-1 formation]_i + zeta d(grad U)/dt + Q_dot - X_ddot_t
+            #       + eta1 (zeta grad U + q) + eta2 sig^alpha1(zeta grad U + q)
+            acc[i] = (sigma[i] * acc_f[i] + zdgrad[i] + dQ[i] - a_t
+                      + params.eta1 * s_loc + params.eta2 * sig(s_loc, params.alpha1))
     for i in range(n):
         # u_i = -m_i [H^-1 (...)]_i + m_i g z_I - d_hat_i
         u_W[i] = -mass[i] * acc[i] - d_hat_W[i]

@@ -124,12 +124,12 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
     if eng:
         pos = PositionParams(en.beta1, en.a, ps.k, ps.zeta, en.eta1, ps.eta2, ps.alpha1, ps.u_s,
                              scn.obstacle.chi_mps, en.e_max, en.apf_max, en.apf_rate_max,
-                             en.hysteresis)
+                             en.hysteresis, en.local_apf)
         att = AttitudeParams(en.beta2, at.b, at.lam, en.eta4, at.eta5, at.alpha2, at.u_s,
                              en.filter_wn, math.radians(en.tilt_max_deg), en.ua3_min)
     else:
         pos = PositionParams(ps.beta1, ps.a, ps.k, ps.zeta, ps.eta1, ps.eta2, ps.alpha1, ps.u_s,
-                             scn.obstacle.chi_mps, inf, inf, inf, 0.0)
+                             scn.obstacle.chi_mps, inf, inf, inf, 0.0, False)
         att = AttitudeParams(at.beta2, at.b, at.lam, at.eta4, at.eta5, at.alpha2, at.u_s,
                              en.filter_wn, math.radians(89.0), 0.1)
     omega_hover = math.sqrt(float(mass.mean()) * scn.g / (4.0 * af.kf))

@@ -28,7 +28,7 @@ from flightstack.position_law import (
 H_PAPER = np.array([[2, 0, 0, -1], [-1, 1, 0, 0], [-1, -1, 2, 0], [0, -1, -1, 2]], float)
 OFFSETS = np.array([[-3, 3, 0], [3, 3, 0], [3, -3, 0], [-3, -3, 0]], float)
 INF = math.inf
-PAPER_POS = PositionParams(10.5, 4.1, 0.6, 50.0, 1.0, 0.1, 0.7, 1e9, 0.4, INF, INF, INF, 0.0)
+PAPER_POS = PositionParams(10.5, 4.1, 0.6, 50.0, 1.0, 0.1, 0.7, 1e9, 0.4, INF, INF, INF, 0.0, False)
 PAPER_ATT = AttitudeParams(4.0, 1.0, 0.6, 10.0, 0.1, 0.7, 1e9, 10.0, math.radians(89), 0.1)
 I_PAPER = np.array([0.015, 0.015, 0.026])
 

@@ -1,0 +1,176 @@
+"""The ``flightstack`` console script (argparse).
+
+Subcommands follow DESIGN.md's command line: ``sim`` (one process, deterministic reference) and
+``report`` work; ``run``, ``sitl``, ``vehicle`` and ``router`` are declared but not implemented.
+Exit status: 0 success, 2 bad input (``error: FILE: KEY = VALUE: REASON``), 1 failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+from flightstack import __version__
+from flightstack.errors import ConfigError
+
+#: Subcommands that are declared but not implemented yet -> the issue that tracks them.
+NOT_IMPLEMENTED = {
+    "run": "issue: multi-process run",
+    "sitl": "issue: SITL process serving MAVLink HIL links",
+    "vehicle": "issue: vehicle process (firmware loop)",
+    "router": "issue: Zenoh router",
+}
+
+
+def _positive_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(x) or x <= 0.0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return x
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if x < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return x
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``flightstack`` (exposed for tests and docs)."""
+    p = argparse.ArgumentParser(
+        prog="flightstack",
+        description="Finite-time formation tracking with collision avoidance for quadrotor "
+                    "swarms (Huang et al. 2020).")
+    p.add_argument("--version", action="version", version=f"flightstack {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    scen_help = "scenario: 'paper' (packaged) or a TOML file (default: paper)"
+
+    r = sub.add_parser("run", help="SITL + one process per vehicle + Zenoh bus (not yet)")
+    r.add_argument("--scenario", default="paper", help=scen_help)
+    r.add_argument("--out", type=Path, help="run folder")
+    r.add_argument("--duration", type=_positive_float, metavar="S")
+    r.add_argument("--rate", type=_positive_float, metavar="HZ")
+    r.add_argument("--realtime", action="store_true")
+
+    s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
+    s.add_argument("--scenario", default="paper", help=scen_help)
+    s.add_argument("--out", type=Path, metavar="DIR",
+                   help="run folder (default: runs/<scenario>-<UTC timestamp>)")
+    s.add_argument("--duration", type=_positive_float, metavar="S",
+                   help="simulated seconds (default: the scenario's duration_s)")
+    s.add_argument("--dt", type=_positive_float, metavar="S",
+                   help="control period (default: the scenario's timing.dt_control_s)")
+    s.add_argument("--variant", choices=("engineered", "literal"),
+                   help="default: the scenario's variant")
+    s.add_argument("--ideal-force", action="store_true",
+                   help="apply the position law's force directly (no attitude loop)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    rep = sub.add_parser("report", help="draw the plots of a run folder")
+    rep.add_argument("dir", type=Path, metavar="DIR")
+
+    si = sub.add_parser("sitl", help="the SITL process (not yet)")
+    si.add_argument("--scenario", default="paper", help=scen_help)
+
+    v = sub.add_parser("vehicle", help="one vehicle process (not yet)")
+    v.add_argument("--id", type=_nonneg_int, required=True, metavar="I")
+    v.add_argument("--scenario", default="paper", help=scen_help)
+
+    ro = sub.add_parser("router", help="a Zenoh router for swarms across machines (not yet)")
+    ro.add_argument("--listen", metavar="ENDPOINT")
+    return p
+
+
+def _fmt(v: object, none: str = "n/a") -> str:
+    if v is None:
+        return none
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}: {_fmt(x, none)}" for k, x in v.items())
+    return str(v)
+
+
+def format_summary(metrics: dict) -> str:
+    """A few lines summarising a metrics dict (keys of DESIGN.md's ``metrics.json``).
+
+    ``None`` reads "never" for formation times (never settled) and "n/a" elsewhere.
+    """
+    rows = [
+        ("completed", "completed", "n/a"),
+        ("formation time [s] (by error bound [m])", "formation_time_s", "never"),
+        ("final formation error [m]", "final_formation_error_m", "n/a"),
+        ("min distance [m]", "min_distance_m", "n/a"),
+        ("collision", "collision", "n/a"),
+        ("observer RMS", "observer_rms", "n/a"),
+        ("wall time [s]", "wall_s", "n/a"),
+        ("realtime factor", "realtime_factor", "n/a"),
+    ]
+    return "\n".join(f"  {label}: {_fmt(metrics[k], none)}" for label, k, none in rows
+                     if k in metrics)
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from flightstack.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    out = args.out
+    if out is None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"{scenario.name}-{stamp}"
+    from flightstack.sim import run_sim
+
+    metrics = run_sim(scenario, out, duration_s=args.duration, dt_control_s=args.dt,
+                      variant=args.variant, ideal_force=args.ideal_force,
+                      progress=not args.no_progress)
+    print(f"flightstack sim: scenario {scenario.name}, run folder {out}")
+    print(format_summary(metrics))
+    if metrics.get("completed") is False:
+        print(f"error: the flight did not complete (the chain stopped on an invalid state); "
+              f"{out} holds what was logged", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    if not args.dir.is_dir():
+        print(f"error: {args.dir}: not a run folder (no such directory)", file=sys.stderr)
+        return 2
+    from flightstack.report import draw_report
+
+    for path in draw_report(args.dir):
+        print(path)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    if args.command in NOT_IMPLEMENTED:
+        print(f"flightstack {args.command}: not implemented yet "
+              f"({NOT_IMPLEMENTED[args.command]})", file=sys.stderr)
+        return 1
+    try:
+        if args.command == "sim":
+            return _cmd_sim(args)
+        return _cmd_report(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

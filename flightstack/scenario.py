@@ -1,0 +1,654 @@
+"""Scenario file (TOML) -> validated, frozen :class:`Scenario`.
+
+A scenario is Huang et al. 2020 Section 5 (doi:10.1016/j.jfranklin.2020.01.014) as data: the
+topology of Fig. 2, masses, offsets ``h_i``, initial positions ``X_i(0)``, the leader and
+obstacle trajectories, the disturbances and every gain. ``scenarios/paper.toml`` is the paper's;
+``docs/scenarios.md`` documents the format, every key and the expression grammar.
+
+Each TOML table maps to a frozen dataclass. The loader is generic: a section's keys, types,
+shapes and ranges come from its dataclass fields (``param(...)`` metadata), so adding a field
+adds a validated key. Every mistake raises :class:`~flightstack.errors.ConfigError` with the
+file, the dotted key (``position.beta1``), the value and the reason.
+
+Symbol table (paper -> code):
+``a_ij`` -> ``topology.adjacency[i, j]`` (1 when UAV i receives from UAV j); ``a_i0`` / ``B`` ->
+``topology.leader`` / ``topology.B``; ``L`` -> ``topology.laplacian``; ``H = L + B`` ->
+``topology.H`` (Eq. (40)); ``m_i`` -> ``vehicles.mass_kg``; ``I`` -> ``vehicles.inertia_kgm2``
+(its diagonal);
+``h_i`` -> ``vehicles.offsets_m[i]``; ``X_i(0)`` -> ``vehicles.initial_position_m[i]``;
+``psi_id`` -> ``vehicles.yaw_desired_rad``; ``d_i(t)``, ``tau_di(t)`` ->
+``disturbances.force_N``, ``disturbances.torque_Nm``; ``X_t(t)`` -> ``leader.position_m``
+(``leader.position_c1_m``); ``X_o(t)``, ``chi`` -> ``obstacle.position_m``,
+``obstacle.chi_mps``; ``d``, ``delta``, ``kappa`` -> ``apf.*``; observer,
+position-law and attitude-law gains keep the paper's names (``lambda`` -> ``lam``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import MISSING, dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from flightstack.errors import ConfigError
+from flightstack.expr import Expr, compile_expr
+
+if TYPE_CHECKING:  # imported lazily at run time (load_scenario)
+    from mixers.vehicle import Airframe
+
+#: Name of the packaged scenario -> file inside the ``scenarios`` package.
+PACKAGED = {"paper": "paper.toml"}
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "<missing>"
+
+
+_MISSING_VALUE = _Missing()
+
+
+def param(*, default: Any = MISSING, key: str | None = None, unit: str = "",
+          doc: str = "", gt: float | None = None, ge: float | None = None,
+          lt: float | None = None, le: float | None = None,
+          shape: tuple | None = None, choices: tuple | None = None,
+          binary: bool = False):
+    """A dataclass field carrying what the loader validates and the docs print.
+
+    ``key``: TOML key when it differs from the field name; ``gt/ge/lt/le``: range (applied
+    elementwise to arrays); ``shape``: array shape, with ``"N"`` for the number of vehicles;
+    ``choices``: allowed strings; ``binary``: array entries must be 0 or 1.
+    """
+    md = {"key": key, "unit": unit, "doc": doc, "gt": gt, "ge": ge, "lt": lt, "le": le,
+          "shape": shape, "choices": choices, "binary": binary}
+    if default is MISSING:
+        return field(metadata=md)
+    return field(default=default, metadata=md)
+
+
+# --------------------------------------------------------------------------------------------
+# Section dataclasses. Field names are the TOML keys unless ``key=`` says otherwise.
+
+
+@dataclass(frozen=True)
+class ScenarioHeader:
+    """The ``[scenario]`` table."""
+
+    name: str = param(doc="scenario name (used in run-folder names and metrics.json)")
+    duration_s: float = param(unit="s", gt=0.0, doc="simulated flight time")
+    vehicle: str = param(doc="vehicle file, relative to the scenario file's folder")
+    settle_window_s: float | None = param(
+        default=None, unit="s", gt=0.0,
+        doc="formation time is judged on [0, settle_window_s]; the whole flight when absent")
+    g: float = param(default=9.80665, unit="m/s^2", gt=0.0, doc="gravity")
+    variant: str = param(default="engineered", choices=("engineered", "literal"),
+                         doc="'engineered' (what flies) or 'literal' (the paper as printed)")
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The ``[timing]`` table; ``plant_substeps`` and ``log_every`` are derived."""
+
+    dt_control_s: float = param(unit="s", gt=0.0, doc="control (observers, laws) sample period")
+    dt_plant_s: float = param(unit="s", gt=0.0, doc="plant RK4 step; divides dt_control_s")
+    dt_log_s: float = param(unit="s", gt=0.0, doc="telemetry period; a multiple of dt_control_s")
+    plant_substeps: int = field(init=False, default=0)
+    log_every: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        # The loader checks that both ratios are integers (to 1e-9); here they are rounded.
+        object.__setattr__(self, "plant_substeps", round(self.dt_control_s / self.dt_plant_s))
+        object.__setattr__(self, "log_every", round(self.dt_log_s / self.dt_control_s))
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The ``[topology]`` table; ``laplacian``, ``B`` and ``H = L + B`` (Eq. (40)) are derived."""
+
+    adjacency: np.ndarray = param(shape=("N", "N"), binary=True,
+                                  doc="a_ij = 1 when UAV i receives from UAV j")
+    leader: np.ndarray = param(shape=("N",), binary=True,
+                               doc="a_i0 = 1 when UAV i hears the leader")
+    laplacian: np.ndarray = field(init=False, default=None, repr=False)  # type: ignore[assignment]
+    B: np.ndarray = field(init=False, default=None, repr=False)  # type: ignore[assignment]
+    H: np.ndarray = field(init=False, default=None, repr=False)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        # L = D - A, D = diag(sum_j a_ij): Laplacian of the directed graph (rows = receivers)
+        lap = np.diag(self.adjacency.sum(axis=1)) - self.adjacency
+        # B = diag(a_10, ..., a_N0)
+        pin = np.diag(self.leader.astype(np.float64))
+        # H = L + B  (Eq. (40))
+        h = lap + pin
+        for name, arr in (("laplacian", lap), ("B", pin), ("H", h)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def n(self) -> int:
+        """Number of vehicles N."""
+        return int(self.adjacency.shape[0])
+
+
+@dataclass(frozen=True)
+class Vehicles:
+    """The ``[vehicles]`` table (per-vehicle rows in UAV order 1..N)."""
+
+    mass_kg: np.ndarray = param(unit="kg", shape=("N",), gt=0.0, doc="m_i")
+    inertia_kgm2: np.ndarray = param(unit="kg m^2", shape=(3,), gt=0.0,
+                                     doc="diagonal of I, the same for every UAV")
+    offsets_m: np.ndarray = param(unit="m", shape=("N", 3),
+                                  doc="formation offsets h_i from the leader")
+    initial_position_m: np.ndarray = param(unit="m", shape=("N", 3),
+                                           doc="X_i(0); velocities, attitudes, rates start at 0")
+    yaw_desired_rad: float = param(unit="rad", doc="psi_id, the same for every UAV")
+
+
+@dataclass(frozen=True)
+class Disturbances:
+    """The ``[disturbances]`` table: ``d_i(t)`` (world) and ``tau_di(t)`` (Euler coordinates)."""
+
+    # Field names are the TOML keys, unit suffix included (hence the mixedCase noqa).
+    force_N: tuple[Expr, Expr, Expr] = param(unit="N", shape=(3,),  # noqa: N815
+                                             doc="d_i(t), world frame, every UAV")
+    torque_Nm: tuple[Expr, Expr, Expr] = param(unit="N m", shape=(3,),  # noqa: N815
+                                               doc="tau_di(t), Euler-angle coordinates, every UAV")
+
+
+@dataclass(frozen=True)
+class Leader:
+    """The ``[leader]`` table: ``X_t(t)`` as printed and its C^1 reading."""
+
+    position_m: tuple[Expr, Expr, Expr] = param(unit="m", shape=(3,),
+                                                doc="X_t(t) as printed (literal variant)")
+    position_c1_m: tuple[Expr, Expr, Expr] = param(unit="m", shape=(3,),
+                                                   doc="C^1 X_t(t) (engineered variant)")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """The ``[obstacle]`` table: a moving sphere."""
+
+    radius_m: float = param(unit="m", gt=0.0, doc="sphere radius; distances are to its surface")
+    position_m: tuple[Expr, Expr, Expr] = param(unit="m", shape=(3,),
+                                                doc="X_o(t), the sphere's centre")
+    chi_mps: float = param(unit="m/s", ge=0.0, doc="chi of Eq. (38): bound on |X_o-dot| components")
+
+
+@dataclass(frozen=True)
+class Apf:
+    """The ``[apf]`` table: danger radii d, sensing radii delta, gains kappa (Eqs. (38)-(39))."""
+
+    danger_uav_m: float = param(unit="m", gt=0.0)
+    sensing_uav_m: float = param(unit="m", gt=0.0)
+    kappa_uav: float = param(gt=0.0)
+    danger_leader_m: float = param(unit="m", gt=0.0)
+    sensing_leader_m: float = param(unit="m", gt=0.0)
+    kappa_leader: float = param(gt=0.0)
+    danger_obstacle_m: float = param(unit="m", gt=0.0)
+    sensing_obstacle_m: float = param(unit="m", gt=0.0)
+    kappa_obstacle: float = param(gt=0.0)
+
+
+@dataclass(frozen=True)
+class ObserverForce:
+    """The ``[observer.force]`` table: Eq. (27) gains, ``0 < alpha11 < 1``."""
+
+    k11: float = param(gt=0.0)
+    k12: float = param(gt=0.0)
+    k13: float = param(gt=0.0)
+    k14: float = param(gt=0.0)
+    alpha11: float = param(gt=0.0, lt=1.0)
+
+
+@dataclass(frozen=True)
+class ObserverTorque:
+    """The ``[observer.torque]`` table: Eq. (36) gains, ``0 < alpha21 < 1``."""
+
+    k21: float = param(gt=0.0)
+    k22: float = param(gt=0.0)
+    k23: float = param(gt=0.0)
+    k24: float = param(gt=0.0)
+    alpha21: float = param(gt=0.0, lt=1.0)
+
+
+@dataclass(frozen=True)
+class PositionGains:
+    """The ``[position]`` table: Eqs. (41)-(45); ``0 < k < 1``, ``0 < alpha1 < 1``."""
+
+    beta1: float = param(gt=0.0)
+    a: float = param(gt=0.0)
+    k: float = param(gt=0.0, lt=1.0)
+    zeta: float = param(gt=0.0)
+    eta1: float = param(gt=0.0)
+    eta2: float = param(gt=0.0)
+    alpha1: float = param(gt=0.0, lt=1.0)
+    u_s: float = param(gt=0.0, doc="saturation level of Remark 4 (not given by the paper)")
+
+
+@dataclass(frozen=True)
+class AttitudeGains:
+    """The ``[attitude]`` table: Eqs. (47)-(50); ``0 < lambda < 1``, ``0 < alpha2 < 1``."""
+
+    beta2: float = param(gt=0.0)
+    b: float = param(gt=0.0)
+    lam: float = param(key="lambda", gt=0.0, lt=1.0)
+    eta4: float = param(gt=0.0)
+    eta5: float = param(gt=0.0)
+    alpha2: float = param(gt=0.0, lt=1.0)
+    u_s: float = param(gt=0.0, doc="attitude twin of Remark 4's u_s")
+
+
+@dataclass(frozen=True)
+class EngineeredParams:
+    """The optional ``[engineered]`` table: choices of the engineered variant (flightstack.sim).
+
+    Every key has a default (the values of ``scenarios/paper.toml``), so the table may be left
+    out; ``docs/equations.md`` ("Engineered variant") gives the reasoning for each. A new key is
+    one more ``param(default=..., unit=..., gt=...)`` field here.
+    """
+
+    leader_c1: bool = param(default=True, doc="fly leader.position_c1_m instead of position_m")
+    beta1: float = param(default=3.0, gt=0.0, doc="position gain (replaces position.beta1)")
+    a: float = param(default=1.0, gt=0.0, doc="position gain (replaces position.a)")
+    eta1: float = param(default=3.0, gt=0.0, doc="position gain (replaces position.eta1)")
+    beta2: float = param(default=12.0, gt=0.0, doc="attitude gain (replaces attitude.beta2)")
+    eta4: float = param(default=25.0, gt=0.0, doc="attitude gain (replaces attitude.eta4)")
+    e_max: float = param(default=0.6, unit="m", gt=0.0, doc="row-norm bound of e_X in s_X")
+    apf_max: float = param(default=3.0, unit="m/s", gt=0.0,
+                           doc="row-norm bound of zeta grad U in s_X")
+    apf_rate_max: float = param(default=10.0, unit="m/s^2", gt=0.0,
+                                doc="row-norm bound of the APF part of P-dot")
+    hysteresis: float = param(default=0.2, unit="m", ge=0.0,
+                              doc="sigma / q switch hysteresis beyond the sensing radius")
+    filter_wn: float = param(default=10.0, unit="rad/s", gt=0.0,
+                             doc="attitude-command filter natural frequency")
+    tilt_max_deg: float = param(default=35.0, unit="deg", gt=0.0, lt=90.0,
+                                doc="largest commanded tilt")
+    ua3_min: float = param(default=3.0, unit="m/s^2", gt=0.0,
+                           doc="smallest vertical specific-force demand (Eq. (46))")
+    thrust_max_frac: float = param(default=0.85, gt=0.0, le=1.0,
+                                   doc="collective thrust limit as a fraction of the rotors' max")
+    local_apf: bool = param(default=True,
+                            doc="APF and q terms per vehicle, sigma after H^-1 (position_law)")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. ``path`` is the file it came from."""
+
+    name: str
+    path: Path
+    duration_s: float
+    settle_window_s: float
+    g: float
+    variant: str
+    vehicle_file: Path
+    timing: Timing
+    topology: Topology
+    vehicles: Vehicles
+    disturbances: Disturbances
+    leader: Leader
+    obstacle: Obstacle
+    apf: Apf
+    observer_force: ObserverForce
+    observer_torque: ObserverTorque
+    position: PositionGains
+    attitude: AttitudeGains
+    engineered: EngineeredParams
+    airframe: Airframe
+
+    @property
+    def n(self) -> int:
+        """Number of vehicles N."""
+        return self.topology.n
+
+
+# --------------------------------------------------------------------------------------------
+# Generic section parser.
+
+
+def toml_key(f: dataclasses.Field) -> str:
+    """The TOML key of a dataclass field."""
+    return f.metadata.get("key") or f.name
+
+
+def _base_type(tp: Any) -> tuple[Any, bool]:
+    """``(type, optional)`` of an annotation, unwrapping ``X | None``."""
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], True
+    return tp, False
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_range(file: str, key: str, value: Any, arr: np.ndarray, md: dict) -> None:
+    for name, ok, words in (("gt", np.greater, "> "), ("ge", np.greater_equal, ">= "),
+                            ("lt", np.less, "< "), ("le", np.less_equal, "<= ")):
+        bound = md.get(name)
+        if bound is not None and not np.all(ok(arr, bound)):
+            raise ConfigError(file, key, value, f"must be {words}{bound:g}")
+
+
+def _parse_array(file: str, key: str, value: Any, md: dict, dims: dict) -> np.ndarray:
+    shape = md.get("shape")
+    if shape is None:  # pragma: no cover - a programming error in a section dataclass
+        raise TypeError(f"array field {key} declares no shape")
+
+    def check(v: Any, depth: int) -> None:
+        if depth < len(shape):
+            if not isinstance(v, list):
+                raise ConfigError(file, key, value, f"must be a {len(shape)}-D array "
+                                  f"(nested lists) of shape {_shape_text(shape)}")
+            for x in v:
+                check(x, depth + 1)
+        elif not _is_number(v):
+            raise ConfigError(file, key, value, f"entries must be numbers, got {v!r}")
+
+    check(value, 0)
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except ValueError:
+        raise ConfigError(file, key, value, "ragged array: rows of different lengths") from None
+    if arr.ndim != len(shape):
+        raise ConfigError(file, key, value, f"must have shape {_shape_text(shape)}")
+    for axis, (want, got) in enumerate(zip(shape, arr.shape, strict=True)):
+        if isinstance(want, str):
+            if want not in dims:
+                dims[want] = (got, key)
+            n, origin = dims[want]
+            if got != n and origin == key:
+                raise ConfigError(file, key, value, f"must have shape {_shape_text(shape)} "
+                                  f"(the same {want} on every such axis), got {arr.shape}")
+            if got != n:
+                raise ConfigError(file, key, value,
+                                  f"axis {axis} has length {got}, but {origin} gives "
+                                  f"{want} = {n} (the number of vehicles)")
+        elif got != want:
+            raise ConfigError(file, key, value,
+                              f"must have shape {_shape_text(shape)}, got {arr.shape}")
+    if arr.size == 0:
+        raise ConfigError(file, key, value, "must not be empty")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(file, key, value, "entries must be finite")
+    if md.get("binary") and not np.all((arr == 0.0) | (arr == 1.0)):
+        raise ConfigError(file, key, value, "entries must be 0 or 1")
+    _check_range(file, key, value, arr, md)
+    arr.setflags(write=False)
+    return arr
+
+
+def _shape_text(shape: tuple) -> str:
+    return "(" + ", ".join(str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _parse_value(file: str, key: str, value: Any, tp: Any, md: dict, dims: dict) -> Any:
+    if tp is float:
+        if not _is_number(value):
+            raise ConfigError(file, key, value, "must be a number")
+        x = float(value)
+        if not math.isfinite(x):
+            raise ConfigError(file, key, value, "must be finite")
+        _check_range(file, key, value, np.float64(x), md)
+        return x
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(file, key, value, "must be an integer")
+        _check_range(file, key, value, np.float64(value), md)
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(file, key, value, "must be true or false")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(file, key, value, "must be a string")
+        choices = md.get("choices")
+        if choices and value not in choices:
+            raise ConfigError(file, key, value, f"must be one of {', '.join(choices)}")
+        return value
+    if tp is np.ndarray:
+        return _parse_array(file, key, value, md, dims)
+    if tp is Expr:
+        return compile_expr(value, file, key)
+    if typing.get_origin(tp) is tuple and all(a is Expr for a in typing.get_args(tp)):
+        n = len(typing.get_args(tp))
+        if not isinstance(value, list) or len(value) != n:
+            raise ConfigError(file, key, value, f"must be a list of {n} expressions (strings)")
+        return tuple(compile_expr(v, file, f"{key}[{i}]") for i, v in enumerate(value))
+    raise TypeError(f"unsupported field type {tp!r} for {key}")  # pragma: no cover
+
+
+def parse_section(cls: type, table: Any, file: str, prefix: str,
+                  dims: dict | None = None) -> Any:
+    """Build the frozen dataclass ``cls`` from the TOML ``table`` named ``prefix``.
+
+    Unknown keys, missing keys without default, wrong types, non-finite numbers, values out of
+    range and wrong shapes raise ``ConfigError(file, "prefix.key", value, reason)``. ``dims``
+    binds symbolic dimensions such as ``"N"`` across sections: ``{"N": (n, "where from")}``.
+    """
+    dims = {} if dims is None else dims
+    if not isinstance(table, dict):
+        raise ConfigError(file, prefix, table, "must be a table ([" + prefix + "])")
+    hints = typing.get_type_hints(cls)
+    fields = [f for f in dataclasses.fields(cls) if f.init]
+    by_key = {toml_key(f): f for f in fields}
+    for k in table:
+        if k not in by_key:
+            near = difflib.get_close_matches(k, list(by_key), n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            known = ", ".join(by_key) if by_key else "none"
+            raise ConfigError(file, f"{prefix}.{k}", table[k],
+                              f"unknown key{hint} (known keys: {known})")
+    kwargs = {}
+    for k, f in by_key.items():
+        dotted = f"{prefix}.{k}"
+        tp, _ = _base_type(hints[f.name])
+        if k not in table:
+            if f.default is MISSING and f.default_factory is MISSING:
+                raise ConfigError(file, dotted, _MISSING_VALUE, "required key is missing")
+            continue
+        kwargs[f.name] = _parse_value(file, dotted, table[k], tp, dict(f.metadata), dims)
+    return cls(**kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# Loader.
+
+_SECTIONS = ("scenario", "timing", "topology", "vehicles", "disturbances", "leader", "obstacle",
+             "apf", "observer", "position", "attitude", "engineered")
+
+
+def resolve_scenario_path(name_or_path: str | Path) -> Path:
+    """``"paper"`` -> the packaged ``scenarios/paper.toml``; anything else is a file path."""
+    key = str(name_or_path)
+    if key in PACKAGED:
+        return Path(str(resources.files("scenarios").joinpath(PACKAGED[key])))
+    return Path(name_or_path)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Read, validate and return a scenario; raise ConfigError naming file, key and reason."""
+    path = resolve_scenario_path(name_or_path)
+    file = str(path)
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        known = ", ".join(PACKAGED)
+        raise ConfigError(file, "<file>", str(name_or_path),
+                          f"scenario file not found (packaged scenarios: {known})") from None
+    except IsADirectoryError:
+        raise ConfigError(file, "<file>", str(name_or_path), "is a directory") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(file, "<file>", str(name_or_path), f"not valid TOML: {exc}") from None
+
+    for k in doc:
+        if k not in _SECTIONS:
+            near = difflib.get_close_matches(k, _SECTIONS, n=1)
+            hint = f"; did you mean [{near[0]}]?" if near else ""
+            raise ConfigError(file, k, doc[k], f"unknown section{hint}")
+    for k in _SECTIONS:
+        if k not in doc and k != "engineered":
+            raise ConfigError(file, k, _MISSING_VALUE, f"required section [{k}] is missing")
+
+    dims: dict = {}
+    header = parse_section(ScenarioHeader, doc["scenario"], file, "scenario", dims)
+    timing = check_timing(file, parse_section(Timing, doc["timing"], file, "timing", dims))
+    topology = parse_section(Topology, doc["topology"], file, "topology", dims)
+    check_topology(file, topology)
+    vehicles = parse_section(Vehicles, doc["vehicles"], file, "vehicles", dims)
+    disturbances = parse_section(Disturbances, doc["disturbances"], file, "disturbances", dims)
+    leader = parse_section(Leader, doc["leader"], file, "leader", dims)
+    obstacle = parse_section(Obstacle, doc["obstacle"], file, "obstacle", dims)
+    apf = parse_section(Apf, doc["apf"], file, "apf", dims)
+    check_apf(file, apf)
+    obs = doc["observer"]
+    if not isinstance(obs, dict):
+        raise ConfigError(file, "observer", obs, "must hold the tables [observer.force] and "
+                          "[observer.torque]")
+    for k in obs:
+        if k not in ("force", "torque"):
+            raise ConfigError(file, f"observer.{k}", obs[k],
+                              "unknown table (known: observer.force, observer.torque)")
+    for k in ("force", "torque"):
+        if k not in obs:
+            raise ConfigError(file, f"observer.{k}", _MISSING_VALUE,
+                              f"required section [observer.{k}] is missing")
+    observer_force = parse_section(ObserverForce, obs["force"], file, "observer.force", dims)
+    observer_torque = parse_section(ObserverTorque, obs["torque"], file, "observer.torque", dims)
+    position = parse_section(PositionGains, doc["position"], file, "position", dims)
+    attitude = parse_section(AttitudeGains, doc["attitude"], file, "attitude", dims)
+    engineered = parse_section(EngineeredParams, doc.get("engineered", {}), file, "engineered",
+                               dims)
+
+    duration = header.duration_s
+    settle = header.settle_window_s if header.settle_window_s is not None else duration
+    if settle > duration:
+        raise ConfigError(file, "scenario.settle_window_s", settle,
+                          f"must not exceed scenario.duration_s = {duration:g}")
+    if timing.dt_log_s > duration:
+        raise ConfigError(file, "timing.dt_log_s", timing.dt_log_s,
+                          f"must not exceed scenario.duration_s = {duration:g}")
+    _check_expressions_finite(file, duration, timing.dt_log_s,
+                              [("disturbances.force_N", disturbances.force_N),
+                               ("disturbances.torque_Nm", disturbances.torque_Nm),
+                               ("leader.position_m", leader.position_m),
+                               ("leader.position_c1_m", leader.position_c1_m),
+                               ("obstacle.position_m", obstacle.position_m)])
+
+    vehicle_file = (path.parent / header.vehicle)
+    if not vehicle_file.is_file():
+        raise ConfigError(file, "scenario.vehicle", header.vehicle,
+                          f"vehicle file not found: {vehicle_file}")
+    from mixers.vehicle import load_vehicle  # lazy: the mixer package is not needed to parse
+
+    airframe = load_vehicle(vehicle_file)
+    return Scenario(
+        name=header.name, path=path, duration_s=duration, settle_window_s=settle, g=header.g,
+        variant=header.variant, vehicle_file=vehicle_file, timing=timing, topology=topology,
+        vehicles=vehicles, disturbances=disturbances, leader=leader, obstacle=obstacle, apf=apf,
+        observer_force=observer_force, observer_torque=observer_torque, position=position,
+        attitude=attitude, engineered=engineered, airframe=airframe,
+    )
+
+
+def _integer_ratio(num: float, den: float) -> int | None:
+    """``num / den`` when it is an integer >= 1 (to 1e-9 relative), else ``None``."""
+    r = num / den
+    k = round(r)
+    if k >= 1 and abs(r - k) <= 1e-9 * max(1.0, r):
+        return int(k)
+    return None
+
+
+def check_timing(file: str, timing: Timing) -> Timing:
+    """Raise ConfigError unless dt_plant_s divides dt_control_s and dt_log_s is a multiple."""
+    sub = _integer_ratio(timing.dt_control_s, timing.dt_plant_s)
+    if sub is None:
+        raise ConfigError(file, "timing.dt_plant_s", timing.dt_plant_s,
+                          f"must divide timing.dt_control_s = {timing.dt_control_s:g} "
+                          "an integer number of times")
+    every = _integer_ratio(timing.dt_log_s, timing.dt_control_s)
+    if every is None:
+        raise ConfigError(file, "timing.dt_log_s", timing.dt_log_s,
+                          f"must be an integer multiple of timing.dt_control_s = "
+                          f"{timing.dt_control_s:g}")
+    assert (sub, every) == (timing.plant_substeps, timing.log_every)
+    return timing
+
+
+def check_topology(file: str, topo: Topology) -> None:
+    """Raise ConfigError unless the diagonal is 0 and every UAV is reachable from the leader.
+
+    Reachability (a spanning tree rooted at the leader) is what makes ``H = L + B`` of
+    Eq. (40) nonsingular.
+    """
+    adj = topo.adjacency
+    if adj.shape[0] != adj.shape[1]:  # pragma: no cover - the ("N", "N") shape enforces it
+        raise ConfigError(file, "topology.adjacency", adj.tolist(), "must be square")
+    if np.any(np.diag(adj) != 0.0):
+        raise ConfigError(file, "topology.adjacency", adj.tolist(),
+                          "diagonal must be 0 (a UAV does not receive from itself)")
+    # Information flows j -> i when a_ij = 1; start from the UAVs that hear the leader.
+    n = adj.shape[0]
+    reached = {i for i in range(n) if topo.leader[i] == 1.0}
+    frontier = list(reached)
+    while frontier:
+        j = frontier.pop()
+        for i in range(n):
+            if adj[i, j] == 1.0 and i not in reached:
+                reached.add(i)
+                frontier.append(i)
+    missing = sorted(set(range(n)) - reached)
+    if missing:
+        uavs = ", ".join(str(i + 1) for i in missing)
+        raise ConfigError(file, "topology", {"adjacency": adj.tolist(),
+                                             "leader": topo.leader.tolist()},
+                          f"H = L + B is singular: UAV(s) {uavs} (1-based) cannot be reached "
+                          "from the leader through the graph")
+    # Reachability is equivalent to a nonsingular H (an M-matrix); keep the check honest.
+    if np.linalg.matrix_rank(topo.H) < n:  # pragma: no cover
+        raise ConfigError(file, "topology", topo.H.tolist(), "H = L + B is singular")
+
+
+def check_apf(file: str, apf: Apf) -> None:
+    """Raise ConfigError unless every sensing radius exceeds its danger radius."""
+    for what in ("uav", "leader", "obstacle"):
+        d = getattr(apf, f"danger_{what}_m")
+        delta = getattr(apf, f"sensing_{what}_m")
+        if not delta > d:
+            raise ConfigError(file, f"apf.sensing_{what}_m", delta,
+                              f"sensing radius must exceed the danger radius apf.danger_{what}_m"
+                              f" = {d:g}")
+
+
+def _check_expressions_finite(file: str, duration: float, dt: float,
+                              groups: list[tuple[str, tuple[Expr, ...]]]) -> None:
+    t = np.arange(0.0, duration + 0.5 * dt, dt)
+    for key, exprs in groups:
+        for i, e in enumerate(exprs):
+            v = e.evaluate(t)
+            bad = ~np.isfinite(v)
+            if np.any(bad):
+                t_bad = float(t[np.argmax(bad)])
+                raise ConfigError(file, f"{key}[{i}]", e.text,
+                                  f"not finite at t = {t_bad:g} s (checked on [0, {duration:g}] "
+                                  f"every {dt:g} s)")
+
+
+def eval_vector(exprs: tuple[Expr, ...], t) -> np.ndarray:
+    """Evaluate a tuple of expressions at times ``t``: array of shape ``t.shape + (len,)``."""
+    return np.stack([e.evaluate(t) for e in exprs], axis=-1)
