@@ -1,0 +1,106 @@
+"""The paper scenario flown in the suite through the coupled chain (shortened), and the run folder.
+
+The full 90 s figures are in docs/results.md; here the first 16 s (the transient from the printed
+start, where the collision risk and the formation time are decided) are flown and judged.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from flightstack.metrics import compute_metrics, formation_time
+from flightstack.scenario import load_scenario
+from flightstack.sim import fly_scenario, run_sim
+
+PAPER = load_scenario("paper")
+
+
+@pytest.fixture(scope="module")
+def engineered_16s():
+    tel, info = fly_scenario(PAPER, duration_s=16.0)
+    return tel, info
+
+
+def test_engineered_flight_forms_within_15s_without_collision(engineered_16s):
+    """GIVEN the paper's printed start, a 1.2 kg vehicle's rotor limits and the coupled chain
+    WHEN the engineered variant flies 16 s THEN every UAV is within 0.1 m of its slot from some
+    t <= 15 s on, no distance ever falls below the 1 m danger radius, and the flight stays finite.
+    """
+    tel, info = engineered_16s
+    assert info["ok"]
+    t_form = formation_time(tel["t"], tel["e_form"], 0.1, None)
+    assert t_form is not None and t_form <= 15.0
+    assert tel["dist_uav"].min() > 1.0
+    assert tel["dist_leader"].min() > 1.0
+    assert tel["dist_obstacle"].min() > 1.0
+    # rotor commands stayed inside the airframe's limits
+    af = PAPER.airframe
+    assert tel["omega_cmd"].min() >= af.omega_min - 1e-9
+    assert tel["omega_cmd"].max() <= af.omega_max + 1e-9
+
+
+def test_engineered_flight_observers_meet_their_rms(engineered_16s):
+    """GIVEN the same flight WHEN the observers' estimates are compared with the true
+    disturbances after 5 s THEN RMS errors are <= 0.05 N and <= 0.005 N m (the issue's bounds)."""
+    tel, _ = engineered_16s
+    m = tel["t"] > 5.0
+    rms_f = math.sqrt(np.mean(np.sum((tel["d_hat_W"] - tel["d_W"]) ** 2, axis=-1)[m]))
+    rms_t = math.sqrt(np.mean(np.sum((tel["tau_d_hat"] - tel["tau_d"]) ** 2, axis=-1)[m]))
+    assert rms_f <= 0.05
+    assert rms_t <= 0.005
+
+
+def test_engineered_attitude_tracks_and_thrust_stays_within_limits(engineered_16s):
+    """GIVEN the same flight THEN the tilt never exceeds the engineered 35 deg command limit by
+    more than 10 deg, and the yaw settles on psi_d = 0.1 rad (|e_psi| < 0.02 rad over 14-16 s)."""
+    tel, _ = engineered_16s
+    tilt = np.degrees(np.arccos(np.cos(tel["Theta"][..., 0]) * np.cos(tel["Theta"][..., 1])))
+    assert tilt.max() < PAPER.engineered.tilt_max_deg + 10.0
+    late = tel["t"] >= 14.0
+    assert np.abs(tel["e_psi"][late]).max() < 0.02
+
+
+def test_literal_variant_is_not_what_flies():
+    """GIVEN the paper's law and gains as printed through the same coupled chain WHEN flown for
+    3 s THEN it fails the issue's bar (it tumbles: PAPER-NOTES.md predicts divergence), which is
+    why the engineered variant exists. The comparison is recorded in docs/results.md."""
+    tel, info = fly_scenario(PAPER, duration_s=3.0, variant="literal")
+    tilt = np.degrees(np.abs(tel["Theta"][..., :2])).max()
+    worst = np.nanmax(tel["e_form"][-1])
+    assert (not info["ok"]) or tilt > 90.0 or worst > 5.0
+
+
+def test_compiled_chain_equals_plain_python():
+    """GIVEN the chain compiled by numba and the same functions in CPython WHEN both fly 0.1 s
+    THEN every logged position agrees to 1e-9 m (the compiled path is the same math)."""
+    fast, _ = fly_scenario(PAPER, duration_s=0.1)
+    slow, _ = fly_scenario(PAPER, duration_s=0.1, compiled=False)
+    assert fast["p_W"].shape == slow["p_W"].shape
+    np.testing.assert_allclose(fast["p_W"], slow["p_W"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(fast["omega_cmd"], slow["omega_cmd"], atol=1e-6, rtol=0)
+
+
+def test_run_sim_writes_the_run_folder(tmp_path):
+    """GIVEN a 1 s flight WHEN run_sim writes its folder THEN metrics.json has DESIGN.md's keys,
+    agrees with the telemetry, and the plots exist."""
+    metrics = run_sim(PAPER, tmp_path, duration_s=1.0, progress=False)
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("schema", "scenario", "mode", "n_vehicles", "duration_s", "wall_s",
+                "realtime_factor", "formation_time_s", "final_formation_error_m",
+                "min_distance_m", "collision", "peak_force_N", "peak_torque_Nm",
+                "observer_rms", "settle_window_s"):
+        assert key in on_disk, key
+    assert on_disk["mode"] == "sim" and on_disk["n_vehicles"] == 4
+    assert on_disk["duration_s"] == pytest.approx(1.0)
+    assert set(on_disk["formation_time_s"]) == {"0.1", "0.05", "0.01"}
+    assert on_disk["final_formation_error_m"] == pytest.approx(metrics["final_formation_error_m"])
+    tel = np.load(tmp_path / "telemetry.npz")
+    assert on_disk["min_distance_m"]["uav_uav"] == pytest.approx(float(tel["dist_uav"].min()))
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    again = compute_metrics({k: tel[k] for k in tel.files}, meta)
+    assert again["collision"] == on_disk["collision"]
+    for png in ("trajectories_3d.png", "formation_errors.png", "distances.png",
+                "rotor_speeds.png", "observer_errors.png"):
+        assert (tmp_path / png).stat().st_size > 1000, png
