@@ -19,10 +19,10 @@ from flightstack.errors import ConfigError
 
 #: Subcommands that are declared but not implemented yet -> the issue that tracks them.
 NOT_IMPLEMENTED = {
-    "run": "issue: multi-process run",
-    "sitl": "issue: SITL process serving MAVLink HIL links",
-    "vehicle": "issue: vehicle process (firmware loop)",
-    "router": "issue: Zenoh router",
+    "run": "issue 3: the multi-process SITL flight",
+    "sitl": "issue 3: SITL process serving MAVLink HIL links",
+    "vehicle": "issue 3: vehicle process (firmware loop)",
+    "router": "issue 3: Zenoh router",
 }
 
 
