@@ -75,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--variant", choices=("engineered", "literal"),
                    help="default: the scenario's variant")
     s.add_argument("--ideal-force", action="store_true",
-                   help="apply the position law's force directly (no attitude loop)")
+                   help="diagnostic: u applied directly as a force (not available yet; exits 2)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rep = sub.add_parser("report", help="draw the plots of a run folder")
