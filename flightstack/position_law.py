@@ -181,7 +181,9 @@ def remark4_sat(e_X, de_X, k, u_s):
 
 
 def sliding_variable(e_X, de_X, zeta_grad_U, HQ, sigma, params):
-    """Eq. (41): ``s_X = sigma (beta1 e_X + a sig^k(e_X) + e_dot_X) + zeta nabla_X U + (H (x) I3) Q``.
+    """Eq. (41): the sliding-mode-surface-like variable.
+
+    ``s_X = sigma (beta1 e_X + a sig^k(e_X) + e_dot_X) + zeta nabla_X U + (H (x) I3) Q``.
 
     ``zeta_grad_U`` is ``zeta nabla_X U`` (already bounded in the engineered variant), ``HQ`` is
     ``(H (x) I3) Q``. ``sigma`` is ``(N,)``, 1 = formation tracking.

@@ -36,7 +36,8 @@ vec3 = st.lists(st.floats(-5, 5), min_size=3, max_size=3).map(np.array)
 
 
 def test_formation_errors_equal_kronecker_form():
-    """GIVEN random positions WHEN Eq. (40) is formed THEN it equals (H (x) I3)(X - 1 (x) Xt - h)."""
+    """GIVEN random positions WHEN Eq. (40) is formed
+    THEN it equals (H (x) I3)(X - 1 (x) Xt - h)."""
     rng = np.random.default_rng(1)
     p, v = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
     p_t, v_t = rng.normal(size=3), rng.normal(size=3)
@@ -76,7 +77,8 @@ def test_q_term_equals_printed_q_bar():
 
 
 def test_remark4_saturation_cases():
-    """GIVEN |e|^(k-1)|e_dot| below/above u_s, and e = 0 WHEN Eq. (68) THEN u_f, u_s sign, u_s sign."""
+    """GIVEN |e|^(k-1)|e_dot| below/above u_s, and e = 0 WHEN Eq. (68)
+    THEN u_f, u_s sign, u_s sign."""
     k, us = 0.6, 5.0
     e = np.array([[0.5, 1e-6, 0.0]])
     de = np.array([[1.0, -1.0, 2.0]])
@@ -135,7 +137,8 @@ def test_desired_attitude_reproduces_direction_of_u(u, psi_d):
 
 
 def test_limit_tilt_bounds_the_angle_and_keeps_heading():
-    """GIVEN a steep or downward demand WHEN limited THEN tilt <= max, Ua3 >= min, xy direction kept."""
+    """GIVEN a steep or downward demand WHEN limited
+    THEN tilt <= max, Ua3 >= min, xy direction kept."""
     out = limit_tilt(np.array([30.0, 40.0, 1.0]), math.radians(30), 3.0)
     assert out[2] == 3.0
     assert math.isclose(math.atan2(math.hypot(out[0], out[1]), out[2]), math.radians(30))

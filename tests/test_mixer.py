@@ -184,7 +184,8 @@ def test_golden_yaw_demand_too_big_keeps_thrust_and_roll_pitch():
     By hand: mean w^2 = m g / (4 kf) = 207 183 (rad/s)^2, c = 0.2/(kf l) = 62 598,
     d = -31 299. Rotors 2, 4 carry mean - y +- d/2, so y <= mean - |d|/2 - w_min^2 and
     rotors 1, 3 need y <= w_max^2 - mean - |c|/2: y_max = min(181 533, 324 018) = 181 533
-    -> tau3 = 4 ktau y_max = 0.61866 N m (ktau = 8.52e-7). Rotor 2 (mean - y + d/2, d < 0) sits at w_min.
+    -> tau3 = 4 ktau y_max = 0.61866 N m (ktau = 8.52e-7).
+    Rotor 2 (mean - y + d/2, d < 0) sits at w_min.
     """
     mean = M_G / (4 * KF)
     c = 0.2 / (KF * L)
@@ -257,7 +258,8 @@ def test_compiled_mixer_equals_python():
 
 def test_vehicle_file_values_are_plausible():
     """GIVEN scenarios/quad_1200g.toml WHEN loaded THEN the thrust-to-weight of the 1.2 kg
-    vehicle is 2.5-3, ktau/kf is 0.01-0.06 m (prop data .. PX4 iris momentConstant), the motor lag 0.02-0.04 s, idle > 0, PWM 1000-2000,
+    vehicle is 2.5-3, ktau/kf is 0.01-0.06 m (prop data .. PX4 iris momentConstant),
+    the motor lag 0.02-0.04 s, idle > 0, PWM 1000-2000,
     and hover needs < 70 % of w_max (roll/pitch authority left at hover)."""
     assert isinstance(AF, Airframe)
     assert 2.5 <= AF.thrust_max / M_G <= 3.0
