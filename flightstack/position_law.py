@@ -24,7 +24,7 @@ M, d_hat               mass, d_hat_W               masses, observed disturbance 
 
 Readings and choices (see docs/equations.md):
 
-- Eq. (41): sigma multiplies only ``beta1 e_X + a sig^k(e_X) + e_dot_X`` (Eqs. (44), (60), (62)).
+- Eq. (41): sigma multiplies only ``beta1 e_X + a sig^k(e_X)`` (Eqs. (44), (60), (62)).
 - Eq. (42): with ``nabla_Xt U_it = -nabla_Xi U_it`` and ``nabla_Xo U_io = -nabla_Xi U_io`` the
   printed q-bar simplifies to ``q_i = (K_o nabla_Xi U_io / nabla_Xi U) (.) (X_dot_t + chi
   sign(nabla_Xi U_io))`` componentwise; the division is made safe (:func:`safe_div`).
@@ -63,7 +63,7 @@ class PositionParams(NamedTuple):
     apf_rate_max: float
     #: Engineered: hysteresis of the sigma / q switches beyond the sensing radius, m (0 = literal).
     hysteresis: float
-    #: Engineered: True applies the APF and q terms per vehicle and sigma after [H (x) I3]^-1
+    #: Engineered: True applies the APF and q terms per vehicle, not through [H (x) I3]^-1
     #: (False = literal: everything through [H (x) I3]^-1, which spreads one UAV's repulsion to
     #: every UAV, column 1 of H^-1 being all ones for the paper's H).
     local_apf: bool
@@ -183,17 +183,20 @@ def remark4_sat(e_X, de_X, k, u_s):
 def sliding_variable(e_X, de_X, zeta_grad_U, HQ, sigma, params):
     """Eq. (41): the sliding-mode-surface-like variable.
 
-    ``s_X = sigma (beta1 e_X + a sig^k(e_X) + e_dot_X) + zeta nabla_X U + (H (x) I3) Q``.
+    ``s_X = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X + zeta nabla_X U + (H (x) I3) Q``.
 
-    ``zeta_grad_U`` is ``zeta nabla_X U`` (already bounded in the engineered variant), ``HQ`` is
-    ``(H (x) I3) Q``. ``sigma`` is ``(N,)``, 1 = formation tracking.
+    sigma multiplies only ``beta1 e_X + a sig^k(e_X)`` (PAPER-NOTES.md): Eq. (44) keeps
+    ``(H (x) I3) X_ddot`` outside sigma, so ``e_dot_X`` is outside it, and Eq. (60) keeps it in
+    the sigma = 0 case. Inside a field the surface is then ``e_dot_X + zeta nabla U + HQ``: a
+    velocity-level repulsion. ``zeta_grad_U`` is ``zeta nabla_X U`` (bounded in the engineered
+    variant), ``HQ`` is ``(H (x) I3) Q``, ``sigma`` is ``(N,)``, 1 = formation tracking.
     """
     n = e_X.shape[0]
     s_X = np.empty((n, 3))
-    ftsm = params.beta1 * e_X + params.a * sig(e_X, params.k) + de_X
+    ftsm = params.beta1 * e_X + params.a * sig(e_X, params.k)
     for i in range(n):
-        # s_X = sigma (beta1 e_X + a sig^k(e_X) + e_dot_X) + zeta grad U + (H (x) I3) Q
-        s_X[i] = sigma[i] * ftsm[i] + zeta_grad_U[i] + HQ[i]
+        # s_X = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X + zeta grad U + (H (x) I3) Q
+        s_X[i] = sigma[i] * ftsm[i] + de_X[i] + zeta_grad_U[i] + HQ[i]
     return s_X
 
 
@@ -261,20 +264,21 @@ def position_law(p_W, v_W, p_t, v_t, a_t, h, H, Hinv, mass, g, d_hat_W,
         acc = Hinv @ inner
     else:
         # Engineered split of the same terms: the formation part of s_X goes through
-        # [H (x) I3]^-1 and is switched by sigma afterwards; the APF and q parts act per vehicle
-        # ([H (x) I3]^-1 (H (x) I3) Q = Q, so only the APF part changes).
-        s_form = params.beta1 * e_Xb + params.a * sig(e_Xb, params.k) + de_X
+        # [H (x) I3]^-1; the APF and q parts act per vehicle ([H (x) I3]^-1 (H (x) I3) Q = Q,
+        # so only the APF part and the split of the sig^alpha1 term change).
+        zero = np.zeros((n, 3))
+        s_form = sliding_variable(e_Xb, de_X, zero, zero, sigma, params)
         inner_f = np.empty((n, 3))
         for i in range(n):
-            inner_f[i] = (params.beta1 * de_Xb[i] + params.a * params.k * sat_f[i]
+            inner_f[i] = (sigma[i] * (params.beta1 * de_Xb[i] + params.a * params.k * sat_f[i])
                           + params.eta1 * s_form[i] + params.eta2 * sig(s_form[i], params.alpha1))
         acc_f = Hinv @ inner_f
         acc = np.empty((n, 3))
         for i in range(n):
             s_loc = zgrad[i] + Q[i]
-            # a_i = sigma_i [H^-1 formation]_i + zeta d(grad U)/dt + Q_dot - X_ddot_t
+            # a_i = [H^-1 formation]_i + zeta d(grad U)/dt + Q_dot - X_ddot_t
             #       + eta1 (zeta grad U + q) + eta2 sig^alpha1(zeta grad U + q)
-            acc[i] = (sigma[i] * acc_f[i] + zdgrad[i] + dQ[i] - a_t
+            acc[i] = (acc_f[i] + zdgrad[i] + dQ[i] - a_t
                       + params.eta1 * s_loc + params.eta2 * sig(s_loc, params.alpha1))
     for i in range(n):
         # u_i = -m_i [H^-1 (...)]_i + m_i g z_I - d_hat_i

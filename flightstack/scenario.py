@@ -257,13 +257,13 @@ class EngineeredParams:
     """
 
     leader_c1: bool = param(default=True, doc="fly leader.position_c1_m instead of position_m")
-    beta1: float = param(default=3.0, gt=0.0, doc="position gain (replaces position.beta1)")
+    beta1: float = param(default=2.0, gt=0.0, doc="position gain (replaces position.beta1)")
     a: float = param(default=1.0, gt=0.0, doc="position gain (replaces position.a)")
-    eta1: float = param(default=3.0, gt=0.0, doc="position gain (replaces position.eta1)")
-    beta2: float = param(default=12.0, gt=0.0, doc="attitude gain (replaces attitude.beta2)")
-    eta4: float = param(default=25.0, gt=0.0, doc="attitude gain (replaces attitude.eta4)")
-    e_max: float = param(default=0.6, unit="m", gt=0.0, doc="row-norm bound of e_X in s_X")
-    apf_max: float = param(default=3.0, unit="m/s", gt=0.0,
+    eta1: float = param(default=2.0, gt=0.0, doc="position gain (replaces position.eta1)")
+    beta2: float = param(default=6.0, gt=0.0, doc="attitude gain (replaces attitude.beta2)")
+    eta4: float = param(default=12.0, gt=0.0, doc="attitude gain (replaces attitude.eta4)")
+    e_max: float = param(default=2.0, unit="m", gt=0.0, doc="row-norm bound of e_X in s_X")
+    apf_max: float = param(default=5.0, unit="m/s", gt=0.0,
                            doc="row-norm bound of zeta grad U in s_X")
     apf_rate_max: float = param(default=10.0, unit="m/s^2", gt=0.0,
                                 doc="row-norm bound of the APF part of P-dot")
@@ -275,10 +275,10 @@ class EngineeredParams:
                                 doc="largest commanded tilt")
     ua3_min: float = param(default=3.0, unit="m/s^2", gt=0.0,
                            doc="smallest vertical specific-force demand (Eq. (46))")
-    thrust_max_frac: float = param(default=0.85, gt=0.0, le=1.0,
+    thrust_max_frac: float = param(default=0.7, gt=0.0, le=1.0,
                                    doc="collective thrust limit as a fraction of the rotors' max")
     local_apf: bool = param(default=True,
-                            doc="APF and q terms per vehicle, sigma after H^-1 (position_law)")
+                            doc="APF and q terms per vehicle, not through H^-1 (position_law)")
 
 
 @dataclass(frozen=True)

@@ -87,7 +87,7 @@ def test_paper_values_and_shapes(paper_scenario):
     s = paper_scenario
     assert isinstance(s, Scenario)
     assert (s.name, s.n, s.variant) == ("paper", 4, "engineered")
-    assert (s.duration_s, s.settle_window_s) == (90.0, 40.0)
+    assert (s.duration_s, s.settle_window_s) == (90.0, 30.0)
     assert s.timing.plant_substeps == 4 and s.timing.log_every == 5
     np.testing.assert_array_equal(s.vehicles.mass_kg, [1.2] * 4)
     np.testing.assert_array_equal(s.vehicles.inertia_kgm2, [0.015, 0.015, 0.026])
@@ -221,7 +221,7 @@ def test_missing_key_without_default(tmp_path):
      "vehicles.mass_kg", "must be numbers"),
     ('variant = "engineered"', 'variant = "fast"', "scenario.variant", "one of"),
     ("duration_s = 90.0", "duration_s = -90.0", "scenario.duration_s", "> 0"),
-    ("settle_window_s = 40.0", "settle_window_s = 100.0", "scenario.settle_window_s",
+    ("settle_window_s = 30.0", "settle_window_s = 100.0", "scenario.settle_window_s",
      "must not exceed"),
     ("dt_plant_s = 0.0005", "dt_plant_s = 0.0007", "timing.dt_plant_s", "must divide"),
     ("dt_log_s = 0.01", "dt_log_s = 0.003", "timing.dt_log_s", "multiple"),
