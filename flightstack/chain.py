@@ -32,7 +32,7 @@ from flightstack.attitude_law import (
     limit_tilt,
     wrap_pi,
 )
-from flightstack.euler import body_torque_from_euler, coriolis_p_term, euler_torque_from_body
+from flightstack.euler import body_torque_from_euler, coriolis_terms, euler_torque_from_body_trig
 from flightstack.observers import (
     force_observer_init,
     force_observer_step,
@@ -40,7 +40,7 @@ from flightstack.observers import (
     torque_observer_step,
 )
 from flightstack.position_law import field_membership, position_law
-from mixers.allocation import speeds_from_wrench
+from mixers.allocation import speeds_from_wrench, wrench_tuple_from_speeds
 from sitl.dynamics import PlantState, applied_wrench, plant_rk4_step, specific_force_W
 
 
@@ -107,13 +107,30 @@ class Telemetry(NamedTuple):
 
 
 def tau_p_integrand(state, params):
-    """``tau_Theta - p`` of every vehicle (Eq. (32)'s known part), from the actual rotor speeds."""
+    """``tau_Theta - p`` of every vehicle (Eq. (32)'s known part), from the actual rotor speeds.
+
+    Scalar per vehicle (no small-array temporaries); same operations and order as
+    ``euler_torque_from_body(Theta, tau_B) - coriolis_p_term(Theta, Theta_dot, I)`` with
+    ``tau_B`` from :func:`sitl.dynamics.applied_wrench`, so bit-identical to that composition.
+    """
     n = state.p_W.shape[0]
     out = np.empty((n, 3))
-    _, _, tau_B = applied_wrench(state, params)
     for i in range(n):
-        tau_Th = euler_torque_from_body(state.Theta[i], tau_B[i])
-        out[i] = tau_Th - coriolis_p_term(state.Theta[i], state.Theta_dot[i], params.inertia[i])
+        # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
+        _thrust, tau1, tau2, tau3 = wrench_tuple_from_speeds(state.omega[i], params.kf,
+                                                             params.ktau, params.arm_l)
+        c_phi = np.cos(state.Theta[i, 0])
+        s_phi = np.sin(state.Theta[i, 0])
+        c_th = np.cos(state.Theta[i, 1])
+        s_th = np.sin(state.Theta[i, 1])
+        # tau_Theta = W^T tau_B
+        t0, t1, t2 = euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th, (tau1, tau2, tau3))
+        # p = (C - J_dot) Theta_dot   (Eqs. (5), (32))
+        _c, p = coriolis_terms(c_phi, s_phi, c_th, s_th, state.Theta_dot[i], params.inertia[i])
+        # integrand = tau_Theta - p
+        out[i, 0] = t0 - p[0]
+        out[i, 1] = t1 - p[1]
+        out[i, 2] = t2 - p[2]
     return out
 
 
@@ -144,6 +161,13 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
     thrust_cmd = np.zeros(n)
     n_log = 0
     ok = True
+    # disturbance work buffers of the plant substeps (filled per substep, read-only downstream)
+    d0 = np.empty((n, 3))
+    dm = np.empty((n, 3))
+    d1 = np.empty((n, 3))
+    q0 = np.empty((n, 3))
+    qm = np.empty((n, 3))
+    q1 = np.empty((n, 3))
     for k in range(cfg.n_steps + 1):
         t = k * dt
         base = 2 * k * cfg.substeps
@@ -254,12 +278,8 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
         f_prev = tau_p_integrand(state, plant)
         for sstep in range(cfg.substeps):
             b = base + 2 * sstep
-            d0 = np.empty((n, 3))
-            dm = np.empty((n, 3))
-            d1 = np.empty((n, 3))
-            q0 = np.empty((n, 3))
-            qm = np.empty((n, 3))
-            q1 = np.empty((n, 3))
+            # d0 .. q1 are work buffers allocated once before the loop, refilled here
+            # (plant_rk4_step only reads them)
             for i in range(n):
                 d0[i] = traj.d_half[b]
                 dm[i] = traj.d_half[b + 1]

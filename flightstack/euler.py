@@ -257,3 +257,149 @@ def solve3(A, b):  # noqa: N803
             acc -= M[r, c] * x[c]
         x[r] = acc / M[r, r]
     return x
+
+
+# --- allocation-free forms for the compiled hot loop (same arithmetic, same order) ------------
+# The functions below take the trigonometric values and return tuples of floats instead of
+# small arrays: in compiled code a (3, 3) temporary costs a heap allocation, a tuple does not.
+# Each performs the same floating-point operations in the same order as its array twin above,
+# so results are bit-identical (zero entries contribute exact zeros).
+
+
+def inertia_partial_entries(c_phi, s_phi, c_th, s_th, I_diag):  # noqa: N803
+    """Nonzero entries of ``dJ/dphi``, ``dJ/dtheta`` of Eq. (4) (as :func:`inertia_matrix_partial`).
+
+    Returns ``((dJ11/dphi, dJ12/dphi, dJ22/dphi), (dJ02/dtheta, dJ12/dtheta, dJ22/dtheta))``
+    (0-based indices; the matrices are symmetric, everything else is zero).
+    """
+    i11 = I_diag[0]
+    i22 = I_diag[1]
+    i33 = I_diag[2]
+    # dJ22/dphi = 2 (I33 - I22) S phi C phi
+    a11 = 2.0 * (i33 - i22) * s_phi * c_phi
+    # dJ23/dphi = (I22 - I33) (C^2 phi - S^2 phi) C theta
+    a12 = (i22 - i33) * (c_phi * c_phi - s_phi * s_phi) * c_th
+    # dJ33/dphi = 2 (I22 - I33) S phi C phi C^2 theta
+    a22 = 2.0 * (i22 - i33) * s_phi * c_phi * c_th * c_th
+    # dJ13/dtheta = -I11 C theta
+    b02 = -i11 * c_th
+    # dJ23/dtheta = -(I22 - I33) C phi S phi S theta
+    b12 = -(i22 - i33) * c_phi * s_phi * s_th
+    # dJ33/dtheta = 2 S theta C theta (I11 - I22 S^2 phi - I33 C^2 phi)
+    b22 = 2.0 * s_th * c_th * (i11 - i22 * s_phi * s_phi - i33 * c_phi * c_phi)
+    return (a11, a12, a22), (b02, b12, b22)
+
+
+def inertia_partial_entry(d_phi, d_theta, i, r, c):
+    """Entry ``[r, c]`` of ``dJ/dTheta_i`` (Eq. (4)) from :func:`inertia_partial_entries`."""
+    if i == 0:
+        if r == 1 and c == 1:
+            return d_phi[0]
+        if (r == 1 and c == 2) or (r == 2 and c == 1):
+            return d_phi[1]
+        if r == 2 and c == 2:
+            return d_phi[2]
+    elif i == 1:
+        if (r == 0 and c == 2) or (r == 2 and c == 0):
+            return d_theta[0]
+        if (r == 1 and c == 2) or (r == 2 and c == 1):
+            return d_theta[1]
+        if r == 2 and c == 2:
+            return d_theta[2]
+    return 0.0
+
+
+def coriolis_row(d_phi, d_theta, Theta_dot, k):  # noqa: N803
+    """Row ``k`` of Eqs. (5), (32): ``((C Theta_dot)_k, ((C - J_dot) Theta_dot)_k)``.
+
+    Same Christoffel form and operation order as :func:`coriolis_matrix`,
+    :func:`inertia_matrix_dot` and :func:`coriolis_p_term`, without array temporaries.
+    """
+    c_row = 0.0
+    p_row = 0.0
+    for j in range(3):
+        acc = 0.0
+        for i in range(3):
+            # c_kji = 1/2 (dJ_kj/dTheta_i + dJ_ki/dTheta_j - dJ_ij/dTheta_k)
+            acc += 0.5 * (inertia_partial_entry(d_phi, d_theta, i, k, j)
+                          + inertia_partial_entry(d_phi, d_theta, j, k, i)
+                          - inertia_partial_entry(d_phi, d_theta, k, i, j)) * Theta_dot[i]
+        # J_dot = dJ/dphi phi_dot + dJ/dtheta theta_dot
+        jd = (inertia_partial_entry(d_phi, d_theta, 0, k, j) * Theta_dot[0]
+              + inertia_partial_entry(d_phi, d_theta, 1, k, j) * Theta_dot[1])
+        if j == 0:
+            c_row = acc * Theta_dot[0]
+            p_row = (acc - jd) * Theta_dot[0]
+        else:
+            # (C Theta_dot)_k = sum_j C_kj Theta_dot_j;  p = (C - J_dot) Theta_dot
+            c_row = c_row + acc * Theta_dot[j]
+            p_row = p_row + (acc - jd) * Theta_dot[j]
+    return c_row, p_row
+
+
+def coriolis_terms(c_phi, s_phi, c_th, s_th, Theta_dot, I_diag):  # noqa: N803
+    """Eqs. (5), (32): ``C Theta_dot`` and ``p = (C - J_dot) Theta_dot`` as two 3-tuples.
+
+    Bit-identical to ``euler_matvec3(coriolis_matrix(...), Theta_dot)`` and
+    :func:`coriolis_p_term` (see :func:`coriolis_row`).
+    """
+    d_phi, d_theta = inertia_partial_entries(c_phi, s_phi, c_th, s_th, I_diag)
+    c0, p0 = coriolis_row(d_phi, d_theta, Theta_dot, 0)
+    c1, p1 = coriolis_row(d_phi, d_theta, Theta_dot, 1)
+    c2, p2 = coriolis_row(d_phi, d_theta, Theta_dot, 2)
+    return (c0, c1, c2), (p0, p1, p2)
+
+
+def euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th, tau_B):  # noqa: N803
+    """Eq. (3)'s torque ``tau_Theta = W(Theta)^T tau_B`` as a 3-tuple, from the trig values."""
+    # tau_Theta = W^T tau_B, W = [[1, 0, -S theta], [0, C phi, S phi C theta],
+    #                             [0, -S phi, C phi C theta]]
+    t0 = 1.0 * tau_B[0] + 0.0 * tau_B[1] + 0.0 * tau_B[2]
+    t1 = 0.0 * tau_B[0] + c_phi * tau_B[1] + (-s_phi) * tau_B[2]
+    t2 = (-s_th) * tau_B[0] + (s_phi * c_th) * tau_B[1] + (c_phi * c_th) * tau_B[2]
+    return t0, t1, t2
+
+
+def solve3_scalar(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
+    """:func:`solve3` on scalars: ``A x = b``, partial pivoting, same operations; a 3-tuple."""
+    r0 = (a00, a01, a02, b0)
+    r1 = (a10, a11, a12, b1)
+    r2 = (a20, a21, a22, b2)
+    # column 0: pivot, floor, eliminate
+    piv = 0
+    best = abs(r0[0])
+    if abs(r1[0]) > best:
+        best = abs(r1[0])
+        piv = 1
+    if abs(r2[0]) > best:
+        piv = 2
+    if piv == 1:
+        r0, r1 = r1, r0
+    elif piv == 2:
+        r0, r2 = r2, r0
+    p = r0[0]
+    if abs(p) < SOLVE3_PIVOT_FLOOR:
+        p = SOLVE3_PIVOT_FLOOR if p >= 0.0 else -SOLVE3_PIVOT_FLOOR
+    r0 = (p, r0[1], r0[2], r0[3])
+    f = r1[0] / p
+    r1 = (r1[0] - f * r0[0], r1[1] - f * r0[1], r1[2] - f * r0[2], r1[3] - f * r0[3])
+    f = r2[0] / p
+    r2 = (r2[0] - f * r0[0], r2[1] - f * r0[1], r2[2] - f * r0[2], r2[3] - f * r0[3])
+    # column 1
+    if abs(r2[1]) > abs(r1[1]):
+        r1, r2 = r2, r1
+    p = r1[1]
+    if abs(p) < SOLVE3_PIVOT_FLOOR:
+        p = SOLVE3_PIVOT_FLOOR if p >= 0.0 else -SOLVE3_PIVOT_FLOOR
+    r1 = (r1[0], p, r1[2], r1[3])
+    f = r2[1] / p
+    r2 = (r2[0], r2[1] - f * r1[1], r2[2] - f * r1[2], r2[3] - f * r1[3])
+    # column 2
+    p = r2[2]
+    if abs(p) < SOLVE3_PIVOT_FLOOR:
+        p = SOLVE3_PIVOT_FLOOR if p >= 0.0 else -SOLVE3_PIVOT_FLOOR
+    # back substitution
+    x2 = r2[3] / p
+    x1 = (r1[3] - r1[2] * x2) / r1[1]
+    x0 = (r0[3] - r0[1] * x1 - r0[2] * x2) / r0[0]
+    return x0, x1, x2

@@ -58,20 +58,30 @@ def allocation_matrix(kf, ktau, arm_l):
 
 def wrench_from_speeds(omega, kf, ktau, arm_l):
     """Eq. (6) forward: rotor speeds ``omega`` (4,) rad/s -> ``[T, tau_B1, tau_B2, tau_B3]``."""
+    thrust, tau1, tau2, tau3 = wrench_tuple_from_speeds(omega, kf, ktau, arm_l)
+    wrench = np.zeros(4)
+    wrench[0] = thrust
+    wrench[1] = tau1
+    wrench[2] = tau2
+    wrench[3] = tau3
+    return wrench
+
+
+def wrench_tuple_from_speeds(omega, kf, ktau, arm_l):
+    """Eq. (6) forward as a tuple ``(T, tau_B1, tau_B2, tau_B3)`` (no array: hot-loop form)."""
     s1 = omega[0] * omega[0]
     s2 = omega[1] * omega[1]
     s3 = omega[2] * omega[2]
     s4 = omega[3] * omega[3]
-    wrench = np.zeros(4)
     # T = kf (w1^2 + w2^2 + w3^2 + w4^2)
-    wrench[0] = kf * (s1 + s2 + s3 + s4)
+    thrust = kf * (s1 + s2 + s3 + s4)
     # tau_B1 = kf l (w1^2 - w3^2)
-    wrench[1] = kf * arm_l * (s1 - s3)
+    tau1 = kf * arm_l * (s1 - s3)
     # tau_B2 = kf l (w2^2 - w4^2)
-    wrench[2] = kf * arm_l * (s2 - s4)
+    tau2 = kf * arm_l * (s2 - s4)
     # tau_B3 = ktau (w1^2 - w2^2 + w3^2 - w4^2)
-    wrench[3] = ktau * (s1 - s2 + s3 - s4)
-    return wrench
+    tau3 = ktau * (s1 - s2 + s3 - s4)
+    return thrust, tau1, tau2, tau3
 
 
 def squared_speeds_from_wrench(wrench, kf, ktau, arm_l):

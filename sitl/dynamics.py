@@ -37,14 +37,11 @@ from typing import NamedTuple
 import numpy as np
 
 from flightstack.euler import (
-    coriolis_matrix,
-    euler_matvec3,
-    euler_torque_from_body,
-    inertia_matrix,
-    rotation_matrix,
-    solve3,
+    coriolis_terms,
+    euler_torque_from_body_trig,
+    solve3_scalar,
 )
-from mixers.allocation import wrench_from_speeds
+from mixers.allocation import wrench_tuple_from_speeds
 
 
 class PlantParams(NamedTuple):
@@ -82,14 +79,35 @@ def applied_wrench(state, params):
     tau_B = np.zeros((n, 3))  # noqa: N806
     for i in range(n):
         # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
-        wrench = wrench_from_speeds(state.omega[i], params.kf, params.ktau, params.arm_l)
-        R_WB = rotation_matrix(state.Theta[i])  # noqa: N806
-        thrust[i] = wrench[0]
-        for a in range(3):
-            # u = R_WB [0, 0, T]   (Eq. (7))
-            u_W[i, a] = R_WB[a, 2] * wrench[0]
-            tau_B[i, a] = wrench[1 + a]
+        T, tau1, tau2, tau3 = wrench_tuple_from_speeds(  # noqa: N806 - paper symbol
+            state.omega[i], params.kf, params.ktau, params.arm_l)
+        r02, r12, r22 = thrust_direction_W(state.Theta[i])
+        thrust[i] = T
+        # u = R_WB [0, 0, T]   (Eq. (7))
+        u_W[i, 0] = r02 * T
+        u_W[i, 1] = r12 * T
+        u_W[i, 2] = r22 * T
+        tau_B[i, 0] = tau1
+        tau_B[i, 1] = tau2
+        tau_B[i, 2] = tau3
     return u_W, thrust, tau_B
+
+
+def thrust_direction_W(Theta):  # noqa: N802 N803 - frame suffix, paper symbol
+    """Third column of Eq. (1)'s ``R_WB`` (the body z axis in the world), as a 3-tuple.
+
+    Same expressions as :func:`flightstack.euler.rotation_matrix` (``r13, r23, r33``).
+    """
+    c_phi = np.cos(Theta[0])
+    s_phi = np.sin(Theta[0])
+    c_th = np.cos(Theta[1])
+    s_th = np.sin(Theta[1])
+    c_psi = np.cos(Theta[2])
+    s_psi = np.sin(Theta[2])
+    # r13 = C psi S theta C phi + S psi S phi, r23 = S psi S theta C phi - C psi S phi,
+    # r33 = C theta C phi
+    return (c_psi * s_th * c_phi + s_psi * s_phi, s_psi * s_th * c_phi - c_psi * s_phi,
+            c_th * c_phi)
 
 
 def specific_force_W(state, d_W, params):  # noqa: N802 N803 - frame suffix
@@ -112,37 +130,66 @@ def plant_derivative(state, omega_cmd, d_W, tau_d, params):  # noqa: N803
 
     ``omega_cmd`` (N, 4) rad/s is clipped to the rotor limits; ``d_W`` (N, 3) N world frame;
     ``tau_d`` (N, 3) N m in Euler-angle coordinates (Eq. (3)).
+
+    Written with scalars per vehicle (no small-array temporaries: they dominate the compiled
+    cost); the operations and their order are those of :func:`applied_wrench`,
+    :func:`flightstack.euler.euler_torque_from_body`, :func:`flightstack.euler.inertia_matrix`,
+    :func:`flightstack.euler.coriolis_matrix` and :func:`flightstack.euler.solve3`, so the
+    result is bit-identical to composing them.
     """
     n = state.p_W.shape[0]
-    p_dot = np.zeros((n, 3))
-    v_dot = np.zeros((n, 3))
-    Theta_dot = np.zeros((n, 3))  # noqa: N806
-    Theta_ddot = np.zeros((n, 3))  # noqa: N806
-    omega_dot = np.zeros((n, 4))
-    u_W, _thrust, tau_B = applied_wrench(state, params)  # noqa: N806
+    p_dot = np.empty((n, 3))
+    v_dot = np.empty((n, 3))
+    Theta_dot = np.empty((n, 3))  # noqa: N806
+    Theta_ddot = np.empty((n, 3))  # noqa: N806
+    omega_dot = np.empty((n, 4))
     for i in range(n):
         m = params.mass[i]
-        Theta = state.Theta[i].copy()  # noqa: N806
-        Td = state.Theta_dot[i].copy()  # noqa: N806
+        Theta = state.Theta[i]  # noqa: N806
+        Td = state.Theta_dot[i]  # noqa: N806
+        c_phi = np.cos(Theta[0])
+        s_phi = np.sin(Theta[0])
+        c_th = np.cos(Theta[1])
+        s_th = np.sin(Theta[1])
+        # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
+        T, tau1, tau2, tau3 = wrench_tuple_from_speeds(  # noqa: N806 - paper symbol
+            state.omega[i], params.kf, params.ktau, params.arm_l)
+        r02, r12, r22 = thrust_direction_W(Theta)
         for a in range(3):
             # X_dot = v
             p_dot[i, a] = state.v_W[i, a]
-            # m v_dot = u + d - m g z_I   (Eq. (2))
-            v_dot[i, a] = (u_W[i, a] + d_W[i, a]) / m
+        # m v_dot = u + d - m g z_I   (Eq. (2)), u = R_WB [0, 0, T]   (Eq. (7))
+        v_dot[i, 0] = (r02 * T + d_W[i, 0]) / m
+        v_dot[i, 1] = (r12 * T + d_W[i, 1]) / m
+        v_dot[i, 2] = (r22 * T + d_W[i, 2]) / m
         v_dot[i, 2] -= params.g
         # tau_Theta = W^T tau_B   (Eq. (3)'s torque)
-        tau_Theta = euler_torque_from_body(Theta, tau_B[i].copy())  # noqa: N806
-        J = inertia_matrix(Theta, params.inertia[i])  # noqa: N806
-        C = coriolis_matrix(Theta, Td, params.inertia[i])  # noqa: N806
-        c_term = euler_matvec3(C, Td)
-        rhs = np.zeros(3)
-        for a in range(3):
-            rhs[a] = tau_Theta[a] + tau_d[i, a] - c_term[a]
+        tT0, tT1, tT2 = euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th,  # noqa: N806
+                                                    (tau1, tau2, tau3))
+        # J(Theta) = W^T I W   (Eq. (4)); C(Theta, Theta_dot) Theta_dot   (Eq. (5))
+        i11 = params.inertia[i, 0]
+        i22 = params.inertia[i, 1]
+        i33 = params.inertia[i, 2]
+        # J11 = I11, J12 = J21 = 0, J13 = J31 = -I11 S theta
+        j02 = -i11 * s_th
+        # J22 = I22 C^2 phi + I33 S^2 phi
+        j11 = i22 * c_phi * c_phi + i33 * s_phi * s_phi
+        # J23 = J32 = (I22 - I33) C phi S phi C theta
+        j12 = (i22 - i33) * c_phi * s_phi * c_th
+        # J33 = I11 S^2 theta + I22 S^2 phi C^2 theta + I33 C^2 phi C^2 theta
+        j22 = i11 * s_th * s_th + (i22 * s_phi * s_phi + i33 * c_phi * c_phi) * c_th * c_th
+        c_term, _p = coriolis_terms(c_phi, s_phi, c_th, s_th, Td, params.inertia[i])
         # J Theta_ddot = tau_Theta + tau_d - C Theta_dot   (Eq. (3))
-        acc = solve3(J, rhs)
-        for a in range(3):
-            Theta_dot[i, a] = Td[a]
-            Theta_ddot[i, a] = acc[a]
+        acc0, acc1, acc2 = solve3_scalar(i11, 0.0, j02, 0.0, j11, j12, j02, j12, j22,
+                                         tT0 + tau_d[i, 0] - c_term[0],
+                                         tT1 + tau_d[i, 1] - c_term[1],
+                                         tT2 + tau_d[i, 2] - c_term[2])
+        Theta_dot[i, 0] = Td[0]
+        Theta_dot[i, 1] = Td[1]
+        Theta_dot[i, 2] = Td[2]
+        Theta_ddot[i, 0] = acc0
+        Theta_ddot[i, 1] = acc1
+        Theta_ddot[i, 2] = acc2
         for j in range(4):
             cmd = min(max(omega_cmd[i, j], params.omega_min), params.omega_max)
             # omega_dot = (clip(omega_cmd, omega_min, omega_max) - omega) / tau_motor
