@@ -193,9 +193,11 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     out.mkdir(parents=True, exist_ok=True)
     if progress:
         print(f"flying {scenario.name} ({variant or scenario.variant}) ...", file=sys.stderr)
-    # warm the compiled kernel first so that wall_s measures flight, not compilation
+    # Compile (or load from numba's disk cache) with a 10 ms flight first, so that wall_s and
+    # realtime_factor measure the flight, not the compilation (reported as compile_s).
     t0 = time.perf_counter()
-    kernel(True)
+    fly_scenario(scenario, duration_s=0.01, dt_control_s=dt_control_s, variant=variant)
+    compile_s = time.perf_counter() - t0
     tel, info = fly_scenario(scenario, duration_s=duration_s, dt_control_s=dt_control_s,
                              variant=variant)
     compile_and_fly = time.perf_counter() - t0
@@ -206,7 +208,7 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
         "settle_window_s": scenario.settle_window_s, "wall_s": info["wall_s"],
         "dt_control_s": info["dt_control_s"], "dt_plant_s": info["dt_plant_s"],
         "dt_log_s": info["dt_log_s"], "ok": info["ok"],
-        "wall_with_compile_s": compile_and_fly,
+        "wall_with_compile_s": compile_and_fly, "compile_s": compile_s,
         "radii": {"danger_uav": ap.danger_uav_m, "sensing_uav": ap.sensing_uav_m,
                   "danger_leader": ap.danger_leader_m, "sensing_leader": ap.sensing_leader_m,
                   "danger_obstacle": ap.danger_obstacle_m,
