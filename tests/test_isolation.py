@@ -18,18 +18,12 @@ from pathlib import Path
 
 import pytest
 
+from flightstack.sim import KERNEL_MODULES
+
 REPO = Path(__file__).resolve().parents[1]
 
-MATH_MODULES = [
-    "flightstack.mathutil",
-    "flightstack.euler",
-    "flightstack.apf",
-    "flightstack.observers",
-    "flightstack.position_law",
-    "flightstack.attitude_law",
-    "mixers.allocation",
-    "sitl.dynamics",
-]
+#: Every module the sim compiles is a math module: the list is defined once, in flightstack.sim.
+MATH_MODULES = list(KERNEL_MODULES)
 
 #: Top-level modules a math module must not cause to be imported.
 FORBIDDEN = {
