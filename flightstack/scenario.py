@@ -282,6 +282,53 @@ class EngineeredParams:
 
 
 @dataclass(frozen=True)
+class SitlParams:
+    """The optional ``[sitl]`` table: the SITL process (``flightstack sitl``), see docs/sitl.md."""
+
+    home_lat_deg: float = param(default=47.397742, unit="deg", ge=-85.0, le=85.0,
+                                doc="latitude of the world origin (PX4 SITL's default home)")
+    home_lon_deg: float = param(default=8.545594, unit="deg", ge=-180.0, le=180.0,
+                                doc="longitude of the world origin")
+    home_alt_m: float = param(default=488.0, unit="m", doc="altitude AMSL of the world origin")
+    noise: bool = param(default=True, doc="sensor noise and biases on (the vehicle file's "
+                        "[sensors] table); false gives ideal sensors")
+    seed: int = param(default=1, ge=0, doc="seed of every sensor noise stream")
+    gps_rate_hz: float = param(default=10.0, unit="Hz", gt=0.0,
+                               doc="HIL_GPS rate; the physics rate is an integer multiple")
+    world_rate_hz: float = param(default=100.0, unit="Hz", gt=0.0,
+                                 doc="FOLLOW_TARGET / OBSTACLE_DISTANCE_3D rate")
+    obstacle_range_m: float = param(default=10.0, unit="m", gt=0.0,
+                                    doc="obstacle sensor range, to the obstacle's surface")
+    step_timeout_s: float = param(default=10.0, unit="s", gt=0.0,
+                                  doc="lockstep: longest wait for a vehicle's actuator answer")
+
+
+@dataclass(frozen=True)
+class FirmwareParams:
+    """The optional ``[firmware]`` table: the vehicle process (``flightstack vehicle``)."""
+
+    law: str = param(default="exchange", choices=("exchange", "jacobi"),
+                     doc="distributed law: the paper's H^-1 with exchanged terms, or a "
+                     "neighbour-only Jacobi solve of H a = r (docs/distributed.md)")
+    estimator: str = param(default="kf", choices=("kf", "truth"),
+                           doc="position/velocity: filterpy KF (accelerometer + GPS) or "
+                           "HIL_STATE_QUATERNION ground truth")
+    attitude: str = param(default="truth", choices=("truth", "filter"),
+                          doc="attitude: HIL_STATE_QUATERNION or the gyro/accel/mag filter")
+    position_divider: int = param(default=1, ge=1, le=50,
+                                  doc="position law and bus at the loop rate / this")
+    observer_lpf_wn: float = param(default=30.0, unit="rad/s", ge=0.0,
+                                   doc="first-order low-pass on the disturbance estimates "
+                                   "(0 = off); used only with sensor noise on")
+    bus_timeout_s: float = param(default=2.0, unit="s", gt=0.0,
+                                 doc="lockstep: longest wait for a neighbour's step k-1")
+    bus_base_port: int = param(default=7450, ge=1024, le=65000,
+                               doc="vehicle i listens on tcp/127.0.0.1:(bus_base_port + i)")
+    hil_base_port: int = param(default=4560, ge=1024, le=65000,
+                               doc="SITL serves vehicle i on TCP 127.0.0.1:(hil_base_port + i)")
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario. ``path`` is the file it came from."""
 
@@ -305,6 +352,8 @@ class Scenario:
     attitude: AttitudeGains
     engineered: EngineeredParams
     airframe: Airframe
+    sitl: SitlParams = SitlParams()
+    firmware: FirmwareParams = FirmwareParams()
 
     @property
     def n(self) -> int:
@@ -468,7 +517,10 @@ def parse_section(cls: type, table: Any, file: str, prefix: str,
 # Loader.
 
 _SECTIONS = ("scenario", "timing", "topology", "vehicles", "disturbances", "leader", "obstacle",
-             "apf", "observer", "position", "attitude", "engineered")
+             "apf", "observer", "position", "attitude", "engineered", "sitl", "firmware")
+
+#: Sections that may be left out (every key has a default).
+_OPTIONAL_SECTIONS = ("engineered", "sitl", "firmware")
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
@@ -501,7 +553,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             hint = f"; did you mean [{near[0]}]?" if near else ""
             raise ConfigError(file, k, doc[k], f"unknown section{hint}")
     for k in _SECTIONS:
-        if k not in doc and k != "engineered":
+        if k not in doc and k not in _OPTIONAL_SECTIONS:
             raise ConfigError(file, k, _MISSING_VALUE, f"required section [{k}] is missing")
 
     dims: dict = {}
@@ -533,6 +585,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     attitude = parse_section(AttitudeGains, doc["attitude"], file, "attitude", dims)
     engineered = parse_section(EngineeredParams, doc.get("engineered", {}), file, "engineered",
                                dims)
+    sitl = parse_section(SitlParams, doc.get("sitl", {}), file, "sitl", dims)
+    firmware = parse_section(FirmwareParams, doc.get("firmware", {}), file, "firmware", dims)
 
     duration = header.duration_s
     settle = header.settle_window_s if header.settle_window_s is not None else duration
@@ -561,7 +615,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         variant=header.variant, vehicle_file=vehicle_file, timing=timing, topology=topology,
         vehicles=vehicles, disturbances=disturbances, leader=leader, obstacle=obstacle, apf=apf,
         observer_force=observer_force, observer_torque=observer_torque, position=position,
-        attitude=attitude, engineered=engineered, airframe=airframe,
+        attitude=attitude, engineered=engineered, airframe=airframe, sitl=sitl,
+        firmware=firmware,
     )
 
 

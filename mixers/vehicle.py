@@ -4,7 +4,8 @@ One vehicle file feeds both the mixer (Eq. (6), ``mixers.allocation``) and the p
 (``sitl.dynamics``) of Huang et al. 2020 (doi:10.1016/j.jfranklin.2020.01.014), which gives
 none of these values; ``scenarios/quad_1200g.toml`` documents the chosen ones and their sources.
 
-File layout: a single ``[airframe]`` table holding exactly the keys of :data:`AIRFRAME_KEYS`.
+File layout: an ``[airframe]`` table holding exactly the keys of :data:`AIRFRAME_KEYS`, and an
+optional ``[sensors]`` table read by :func:`sitl.sensors.load_sensors` (noise, biases, rates).
 Every mistake raises :class:`flightstack.errors.ConfigError` naming file, key, value, reason.
 
 Symbol table (paper -> code): k_if -> ``kf``, k_itau -> ``ktau``, l_i -> ``arm_l``; rotor
@@ -83,8 +84,9 @@ def load_vehicle(path: str | Path) -> Airframe:
         raise ConfigError(file, "", None, f"not valid TOML: {exc}") from exc
 
     for top in doc:
-        if top != "airframe":
-            raise ConfigError(file, top, doc[top], "unknown key (expected only [airframe])")
+        if top not in ("airframe", "sensors"):
+            raise ConfigError(file, top, doc[top],
+                              "unknown key (expected [airframe] and optionally [sensors])")
     if "airframe" not in doc:
         raise ConfigError(file, "airframe", None, "missing table [airframe]")
     table = doc["airframe"]

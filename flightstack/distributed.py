@@ -1,0 +1,236 @@
+"""The distributed position law and the per-vehicle control step of the firmware.
+
+Huang et al. 2020, doi:10.1016/j.jfranklin.2020.01.014, Eq. (39)-(46), (50), (69) and Eq. (6),
+evaluated for ONE vehicle ``i`` from what that vehicle knows: its own estimate, the neighbours'
+states of the previous bus step, the leader and the obstacle it senses. Kernel-compatible
+(docs/architecture.md); compiled with the other math modules by the vehicle process.
+
+Eq. (45)/(69) apply ``[H (x) I3]^-1`` to the stacked terms of every vehicle (PAPER-NOTES.md:
+``H^-1`` is dense). With the engineered split of :func:`flightstack.position_law.position_law`
+(``local_apf``) the command of vehicle i is
+
+    a_i = [H^-1 r]_i + l_i,    u_i = -m_i a_i + m_i g z_I - d_hat_i,
+
+where ``r_j`` (the formation part, :func:`local_formation_terms`) depends on vehicle j's and its
+in-neighbours' states only, and ``l_i`` (APF and obstacle terms) on vehicle i's own sensing.
+Two ways to get ``[H^-1 r]_i`` (docs/distributed.md):
+
+- ``exchange`` (the paper's law): every vehicle publishes ``r_j``; vehicle i forms
+  ``sum_j (H^-1)_ij r_j`` from all of them (its own of this step, the others' of the previous
+  bus step). Needs every vehicle's term, not only the neighbours'.
+- ``jacobi`` (neighbour-only): vehicle i keeps ``x_i``, the i-th block of the solution of
+  ``H x = r``, and updates it once per step from its in-neighbours' published ``x_j``:
+  ``x_i <- (r_i - sum_{j != i} H_ij x_j) / H_ii`` (a Jacobi sweep distributed over the swarm;
+  H = L + B is a nonsingular M-matrix when the leader reaches every vehicle, so it converges).
+
+Symbols (paper -> code) as in :mod:`flightstack.position_law`; ``r_all``/``x_all`` rows are the
+exchanged terms (N, 3).
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients, apf_potential
+from flightstack.attitude_law import (
+    attitude_law,
+    command_filter_step,
+    desired_attitude,
+    limit_tilt,
+    wrap_pi,
+)
+from flightstack.euler import body_torque_from_euler
+from flightstack.mathutil import sig
+from flightstack.position_law import (
+    clip_rows,
+    field_membership,
+    q_term,
+    q_term_rate,
+    remark4_sat,
+)
+from mixers.allocation import speeds_from_wrench
+
+#: Codes of the two distributed laws (kernel functions take ints, not strings).
+LAW_EXCHANGE = 0
+LAW_JACOBI = 1
+
+
+class LocalTerms(NamedTuple):
+    """What vehicle i computes of Eq. (39)-(45) from its own knowledge (all (3,) but sigma)."""
+
+    r: np.ndarray       # formation part, goes through [H (x) I3]^-1
+    l: np.ndarray       # APF / obstacle part, applied locally
+    e_w: np.ndarray     # X_i - X_t - h_i
+    e_X: np.ndarray     # row i of (H (x) I3) e_w
+    sigma: float
+
+
+def local_formation_terms(i, p_W, v_W, p_t, v_t, a_t, h, H, grad_F, grad_T, grad_O,
+                          dgrad_F, dgrad_T, dgrad_O, in_any_i, in_obs_i, params):
+    """Row i of Eq. (39)-(45) with the engineered split (``params.local_apf``).
+
+    ``p_W``, ``v_W`` (N, 3): the states vehicle i knows (its own estimate in row i, the
+    neighbours' last bus messages elsewhere; rows j with ``H[i, j] == 0`` are not read).
+    ``grad_*`` / ``dgrad_*``: vehicle i's APF gradient parts and rates (3,).
+    Returns :class:`LocalTerms` such that, for the whole swarm at one instant,
+    ``-m_i ([H^-1 r]_i + l_i) + m_i g z - d_hat_i`` is row i of ``position_law``'s u.
+    """
+    n = p_W.shape[0]
+    e_X = np.zeros((1, 3))
+    de_X = np.zeros((1, 3))
+    for j in range(n):
+        if H[i, j] != 0.0:
+            # e_X,i = sum_j H_ij (X_j - X_t - h_j) ;  e_dot_X,i = sum_j H_ij (X_dot_j - X_dot_t)
+            e_X[0] = e_X[0] + H[i, j] * (p_W[j] - p_t - h[j])
+            de_X[0] = de_X[0] + H[i, j] * (v_W[j] - v_t)
+    e_w = p_W[i] - p_t - h[i]
+    e_Xb, e_scale = clip_rows(e_X, params.e_max)
+    g_U = np.zeros((1, 3))
+    dg_U = np.zeros((1, 3))
+    g_O = np.zeros((1, 3))
+    dg_O = np.zeros((1, 3))
+    g_U[0] = grad_F + grad_T + grad_O
+    dg_U[0] = dgrad_F + dgrad_T + dgrad_O
+    g_O[0] = grad_O
+    dg_O[0] = dgrad_O
+    in_obs = np.array([in_obs_i])
+    # sigma_i = 0 if nabla_Xi U != 0, 1 otherwise  (Eq. (42))
+    sigma = 1.0 - in_any_i
+    Q = q_term(g_O, g_U, v_t, params.chi, in_obs)
+    dQ = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)
+    zgrad, zscale = clip_rows(params.zeta * g_U, params.apf_max)
+    zdgrad = np.zeros((1, 3))
+    zdgrad[0] = params.zeta * zscale[0] * dg_U[0]
+    zdgrad, _ = clip_rows(zdgrad, params.apf_rate_max)
+    de_Xb = np.zeros((1, 3))
+    de_Xb[0] = e_scale[0] * de_X[0]
+    sat_f = remark4_sat(e_Xb, de_Xb, params.k, params.u_s)
+    # s_form = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X          (Eq. (41), formation part)
+    s_form = sigma * (params.beta1 * e_Xb[0] + params.a * sig(e_Xb[0], params.k)) + de_X[0]
+    # r_i = sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + eta1 s + eta2 sig^alpha1(s)   (Eq. (69))
+    r = (sigma * (params.beta1 * de_Xb[0] + params.a * params.k * sat_f[0])
+         + params.eta1 * s_form + params.eta2 * sig(s_form, params.alpha1))
+    s_loc = zgrad[0] + Q[0]
+    # l_i = zeta d(grad U)/dt + q_dot - X_ddot_t + eta1 (zeta grad U + q) + eta2 sig^alpha1(.)
+    l_i = (zdgrad[0] + dQ[0] - a_t + params.eta1 * s_loc
+           + params.eta2 * sig(s_loc, params.alpha1))
+    return LocalTerms(r, l_i, e_w, e_X[0], sigma)
+
+
+def exchange_row(i, r_i, r_all, Hinv):
+    """The paper's Eq. (45) row i: ``[H^-1 r]_i = sum_j (H^-1)_ij r_j`` (own ``r_i`` in row i)."""
+    n = r_all.shape[0]
+    out = np.zeros(3)
+    for j in range(n):
+        # [H^-1 r]_i = sum_j (H^-1)_ij r_j
+        if j == i:
+            out = out + Hinv[i, j] * r_i
+        else:
+            out = out + Hinv[i, j] * r_all[j]
+    return out
+
+
+def jacobi_row(i, r_i, x_all, H):
+    """One distributed Jacobi sweep of ``H x = r``, row i: ``x_i = (r_i - sum_{j!=i} H_ij x_j) / H_ii``.
+
+    ``x_all`` holds the in-neighbours' latest published ``x_j`` (rows with ``H[i, j] == 0`` are
+    not read).
+    """
+    n = x_all.shape[0]
+    acc = r_i.copy()
+    for j in range(n):
+        if j != i and H[i, j] != 0.0:
+            acc = acc - H[i, j] * x_all[j]
+    # x_i = (r_i - sum_{j != i} H_ij x_j) / H_ii
+    return acc / H[i, i]
+
+
+class VehicleLawConfig(NamedTuple):
+    """Constants of one vehicle's control step."""
+
+    i: int
+    law: int            # LAW_EXCHANGE or LAW_JACOBI
+    h: np.ndarray       # (N, 3)
+    H: np.ndarray       # (N, N)
+    Hinv: np.ndarray    # (N, N)
+    mass: float
+    inertia: np.ndarray  # (3,)
+    g: float
+    psi_d: float
+    thrust_min: float
+    thrust_max: float
+    kf: float
+    ktau: float
+    arm_l: float
+    omega_min: float
+    omega_max: float
+
+
+class VehicleLawOutput(NamedTuple):
+    """One control step of vehicle i: commands, new controller state, what to publish."""
+
+    omega_cmd: np.ndarray   # (4,) rotor speed commands, rad/s
+    sat: np.ndarray         # (4,) bool, rotors at a limit
+    u_W: np.ndarray         # (3,) Eq. (69) force
+    thrust: float
+    tau_B: np.ndarray       # (3,) commanded body torque
+    Theta_d: np.ndarray     # (3,) filtered attitude command used this step
+    filt_x: np.ndarray      # command filter state for the next step
+    filt_xd: np.ndarray
+    in_any: float
+    in_obs: float
+    r: np.ndarray           # this step's formation term (published)
+    x: np.ndarray           # [H^-1 r]_i as used (published; the Jacobi state)
+    e_w: np.ndarray
+    sigma: float
+    U: float                # potential of the swarm as vehicle i knows it
+
+
+def vehicle_law_step(p_W, v_W, p_t, v_t, a_t, p_o, Theta, Theta_dot, d_hat, tau_d_hat,
+                     filt_x, filt_xd, in_any_prev, in_obs_prev, r_all, x_all, cfg, apf_p,
+                     pos_p, att_p, dt):
+    """Vehicle ``cfg.i``'s control step: APF (Eq. (16)), switches (Eq. (42)), the distributed
+    Eq. (69), tilt limit and Eq. (46), command filter, Eq. (50), ``tau_B = W^-T tau_Theta`` and
+    the Eq. (6) mixer. ``p_W``/``v_W`` (N, 3) as in :func:`local_formation_terms`; ``r_all``,
+    ``x_all`` (N, 3) the others' published terms of the previous bus step.
+    """
+    i = cfg.i
+    n = p_W.shape[0]
+    zero3 = np.zeros(3)
+    gF, gT, gO = apf_gradients(p_W, p_t, p_o, apf_p)
+    dgF, dgT, dgO = apf_gradient_rates(p_W, v_W, p_t, v_t, p_o, zero3, apf_p)
+    d_uav, d_lead, d_obs = apf_distances(p_W, p_t, p_o, apf_p.r_obs)
+    prev_any = np.zeros(n)
+    prev_obs = np.zeros(n)
+    prev_any[i] = in_any_prev
+    prev_obs[i] = in_obs_prev
+    in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
+                                      apf_p.delta_leader, apf_p.delta_obs, prev_any, prev_obs,
+                                      pos_p.hysteresis)
+    terms = local_formation_terms(i, p_W, v_W, p_t, v_t, a_t, cfg.h, cfg.H, gF[i], gT[i],
+                                  gO[i], dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i], pos_p)
+    if cfg.law == LAW_JACOBI:
+        x_i = jacobi_row(i, terms.r, x_all, cfg.H)
+    else:
+        x_i = exchange_row(i, terms.r, r_all, cfg.Hinv)
+    # u_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I - d_hat_i      (Eq. (69))
+    u_W = -cfg.mass * (x_i + terms.l) - d_hat
+    u_W[2] += cfg.mass * cfg.g
+    # Eq. (46) with the tilt limit, command filter; thrust T = ||u|| (Eq. (7))
+    Ua = limit_tilt(u_W / cfg.mass, att_p.tilt_max, att_p.ua3_min)
+    Th_raw = desired_attitude(Ua, cfg.psi_d)
+    Th_raw[2] = filt_x[2] + wrap_pi(Th_raw[2] - filt_x[2])
+    fx, fxd, fxdd = command_filter_step(filt_x, filt_xd, Th_raw, att_p.wn, dt)
+    T_i = cfg.mass * np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
+    T_i = min(max(T_i, cfg.thrust_min), cfg.thrust_max)
+    # Eq. (50), then tau_B = W^-T tau_Theta
+    tau_Th, _ = attitude_law(Theta, Theta_dot, filt_x, filt_xd, fxdd, cfg.inertia, tau_d_hat,
+                             att_p)
+    tau_B = body_torque_from_euler(Theta, tau_Th)
+    # Eq. (6) mixer with the rotor limits
+    wrench = np.array([T_i, tau_B[0], tau_B[1], tau_B[2]])
+    om, sat, _ = speeds_from_wrench(wrench, cfg.kf, cfg.ktau, cfg.arm_l, cfg.omega_min,
+                                    cfg.omega_max)
+    U = apf_potential(p_W, p_t, p_o, apf_p)
+    return VehicleLawOutput(om, sat, u_W, T_i, tau_B, filt_x.copy(), fx, fxd, in_any[i],
+                            in_obs[i], terms.r, x_i, terms.e_w, terms.sigma, U)

@@ -1,0 +1,127 @@
+"""Sensor models of the SITL: IMU, magnetometer, barometer and GPS, seeded.
+
+The values live in the vehicle file's ``[sensors]`` table (``scenarios/quad_1200g.toml`` cites
+their sources); every key has a default. Noise is white Gaussian per sample, biases are drawn
+once per vehicle at start (turn-on bias). One ``numpy.random.Generator`` per vehicle, seeded with
+``(seed, vehicle_id)``, draws in a fixed order, so a run is reproducible sample for sample.
+
+Frames: inputs are the plant's truth (world ENU, body FLU); outputs stay in W/B. The conversion
+to MAVLink's NED/FRD is :mod:`comms.frames`' job (at the HIL encoder), nowhere here.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightstack.scenario import param, parse_section
+
+#: Earth's magnetic field at the default home (Zurich, WMM 2025: ~0.216 G north, ~0.424 G
+#: down, declination ~3 deg, neglected), world ENU, gauss.
+MAG_FIELD_W = (0.0, 0.216, -0.424)
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """The ``[sensors]`` table of a vehicle file (discrete-time standard deviations)."""
+
+    accel_noise_std: float = param(
+        default=0.0416, unit="m/s^2", ge=0.0,
+        doc="white noise per sample; PX4 SITL's 0.00186 m/s^2/sqrt(Hz) at 500 Hz")
+    accel_bias_std: float = param(default=0.01, unit="m/s^2", ge=0.0, doc="turn-on bias")
+    gyro_noise_std: float = param(
+        default=0.0042, unit="rad/s", ge=0.0,
+        doc="white noise per sample; PX4 SITL's 0.000187 rad/s/sqrt(Hz) at 500 Hz")
+    gyro_bias_std: float = param(default=0.001, unit="rad/s", ge=0.0, doc="turn-on bias")
+    mag_noise_std: float = param(default=0.002, unit="gauss", ge=0.0, doc="white noise")
+    baro_noise_std: float = param(default=0.05, unit="m", ge=0.0,
+                                  doc="white noise of the pressure altitude")
+    gps_pos_std: float = param(default=0.02, unit="m", ge=0.0,
+                               doc="horizontal position noise (RTK-class receiver)")
+    gps_alt_std: float = param(default=0.03, unit="m", ge=0.0, doc="vertical position noise")
+    gps_vel_std: float = param(default=0.02, unit="m/s", ge=0.0, doc="velocity noise")
+
+
+def load_sensors(vehicle_file: str | Path) -> SensorModel:
+    """The ``[sensors]`` table of ``vehicle_file`` (defaults when absent); ConfigError on mistakes."""
+    file = str(vehicle_file)
+    with open(vehicle_file, "rb") as fh:
+        doc = tomllib.load(fh)
+    return parse_section(SensorModel, doc.get("sensors", {}), file, "sensors", {})
+
+
+def pressure_hpa(alt_amsl_m: float) -> float:
+    """ISA troposphere: static pressure at ``alt_amsl_m`` (hPa)."""
+    # p = 1013.25 (1 - 2.25577e-5 h)^5.25588
+    return 1013.25 * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
+
+
+@dataclass
+class ImuSample:
+    """One sensor sample of one vehicle in the paper's frames (body FLU, world ENU)."""
+
+    f_B: np.ndarray       # specific force, m/s^2
+    w_B: np.ndarray       # body rate, rad/s
+    m_B: np.ndarray       # magnetic field, gauss
+    pressure_hpa: float
+    pressure_alt_m: float  # above home
+
+
+@dataclass
+class GpsSample:
+    """A GPS fix in world ENU relative to home."""
+
+    p_W: np.ndarray
+    v_W: np.ndarray
+
+
+class SensorSuite:
+    """Noise and bias state of one vehicle's sensors (the only mutable part of the sensor model)."""
+
+    def __init__(self, model: SensorModel, seed: int, vehicle_id: int, noise: bool,
+                 home_alt_m: float) -> None:
+        self.model = model
+        self.noise = noise
+        self.home_alt_m = home_alt_m
+        self.rng = np.random.default_rng([seed, vehicle_id])
+        if noise:
+            self.accel_bias = self.rng.normal(0.0, model.accel_bias_std, 3)
+            self.gyro_bias = self.rng.normal(0.0, model.gyro_bias_std, 3)
+        else:
+            self.accel_bias = np.zeros(3)
+            self.gyro_bias = np.zeros(3)
+        self.mag_W = np.array(MAG_FIELD_W)
+
+    def imu(self, R_WB: np.ndarray, f_W: np.ndarray, w_B: np.ndarray, z_W: float) -> ImuSample:
+        """Accelerometer, gyro, magnetometer and barometer from the truth at one instant."""
+        f_B = R_WB.T @ f_W
+        m_B = R_WB.T @ self.mag_W
+        alt = z_W
+        if self.noise:
+            m = self.model
+            f_B = f_B + self.accel_bias + self.rng.normal(0.0, m.accel_noise_std, 3)
+            w_B = w_B + self.gyro_bias + self.rng.normal(0.0, m.gyro_noise_std, 3)
+            m_B = m_B + self.rng.normal(0.0, m.mag_noise_std, 3)
+            alt = alt + self.rng.normal(0.0, m.baro_noise_std)
+        else:
+            w_B = w_B.copy()
+        return ImuSample(f_B, w_B, m_B, pressure_hpa(self.home_alt_m + alt), alt)
+
+    def gps(self, p_W: np.ndarray, v_W: np.ndarray) -> GpsSample:
+        """A GPS fix from the true position and velocity."""
+        if not self.noise:
+            return GpsSample(p_W.copy(), v_W.copy())
+        m = self.model
+        dp = np.array([self.rng.normal(0.0, m.gps_pos_std), self.rng.normal(0.0, m.gps_pos_std),
+                       self.rng.normal(0.0, m.gps_alt_std)])
+        dv = self.rng.normal(0.0, m.gps_vel_std, 3)
+        return GpsSample(p_W + dp, v_W + dv)
+
+
+def eph_cm(model: SensorModel, noise: bool) -> int:
+    """HIL_GPS ``eph`` (horizontal dilution x 100, here the 1-sigma error in cm, >= 1)."""
+    return max(1, int(math.ceil(100.0 * model.gps_pos_std))) if noise else 1

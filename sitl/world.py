@@ -1,0 +1,182 @@
+"""The SITL's world: N quadrotor plants, their sensors, the leader, the obstacle, disturbances.
+
+Owns simulated time. One lockstep step ``k`` (period ``dt``, the scenario's control period):
+
+1. :meth:`World.samples` gives what each vehicle senses at ``t_k`` (IMU every step, GPS at its
+   rate, the leader and the obstacle at the world rate, the ground truth) in the paper's frames;
+2. the vehicles answer with rotor speed commands;
+3. :meth:`World.step` integrates the plants to ``t_{k+1}`` with the commands held (RK4 at the
+   plant step, exactly as :func:`flightstack.chain.fly` does).
+
+No I/O: :mod:`sitl.server` carries the samples over MAVLink, :mod:`flightstack.replay` in
+memory. The plant, world signals and grids come from :func:`flightstack.sim.build`, so
+``sim``, the replay and ``run`` fly one definition of the scenario.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.euler import euler_rate_matrix, rotation_matrix
+from flightstack.sim import build, kernel
+from sitl.sensors import GpsSample, ImuSample, SensorSuite, load_sensors
+
+#: Ground-truth channels the world records at every telemetry sample.
+TRUTH_FIELDS = ("t", "p_W", "v_W", "Theta", "omega", "d_W", "tau_d", "p_t", "v_t", "p_o",
+                "u_applied_W", "thrust", "tau_applied_B")
+
+
+@dataclass
+class VehicleSample:
+    """Everything vehicle i receives at one step (world ENU / body FLU, SI)."""
+
+    t_usec: int
+    imu: ImuSample
+    gps: GpsSample | None
+    leader: tuple[np.ndarray, np.ndarray, np.ndarray] | None   # p_t, v_t, a_t
+    obstacle: np.ndarray | None       # obstacle centre, when within sensor range
+    truth_p_W: np.ndarray
+    truth_v_W: np.ndarray
+    truth_Theta: np.ndarray
+    truth_w_B: np.ndarray
+    truth_a_W: np.ndarray
+
+
+class World:
+    """The scenario's plants and world signals, stepped in lockstep."""
+
+    def __init__(self, scn, *, duration_s: float | None = None, noise: bool | None = None,
+                 compiled: bool = True) -> None:
+        built = build(scn, duration_s=duration_s)
+        (self.state, self.cfg, self.traj, self.plant, self.apf, _fo, _to, _pos, _att,
+         _afr, self.n_log, self.info) = built
+        self.scn = scn
+        self.n = self.state.p_W.shape[0]
+        self.dt = self.cfg.dt_control
+        self.k = 0
+        self.kern = kernel(compiled)
+        sp = scn.sitl
+        self.noise = sp.noise if noise is None else bool(noise)
+        model = load_sensors(scn.vehicle_file)
+        self.sensor_model = model
+        self.suites = [SensorSuite(model, sp.seed, i, self.noise, sp.home_alt_m)
+                       for i in range(self.n)]
+        self.gps_every = max(1, round(1.0 / (sp.gps_rate_hz * self.dt)))
+        self.world_every = max(1, round(1.0 / (sp.world_rate_hz * self.dt)))
+        self.obstacle_range = sp.obstacle_range_m
+        self.log = {name: np.zeros(self._shape(name)) for name in TRUTH_FIELDS}
+        self.n_logged = 0
+        self._buf = [np.empty((self.n, 3)) for _ in range(6)]
+
+    def _shape(self, name: str) -> tuple[int, ...]:
+        n, m = self.n_log, self.n
+        return {"t": (n,), "omega": (n, m, 4), "thrust": (n, m), "p_t": (n, 3),
+                "v_t": (n, 3), "p_o": (n, 3)}.get(name, (n, m, 3))
+
+    @property
+    def n_steps(self) -> int:
+        """Number of physics steps of the flight (samples are ``n_steps + 1``)."""
+        return self.cfg.n_steps
+
+    @property
+    def t(self) -> float:
+        """Simulated time of the current sample, s."""
+        return self.k * self.dt
+
+    @property
+    def t_usec(self) -> int:
+        """Simulated time of the current sample, integer microseconds (HIL time_usec)."""
+        return int(round(self.k * self.dt * 1e6))
+
+    def _disturbance_now(self) -> tuple[np.ndarray, np.ndarray]:
+        base = 2 * self.k * self.cfg.substeps
+        d_W = np.tile(self.traj.d_half[base], (self.n, 1))
+        tau_d = np.tile(self.traj.taud_half[base], (self.n, 1))
+        return d_W, tau_d
+
+    def samples(self) -> list[VehicleSample]:
+        """What every vehicle senses at the current sample ``t_k`` (noise drawn here, in order)."""
+        k = self.k
+        st = self.state
+        d_W, _tau_d = self._disturbance_now()
+        f_W = self.kern["specific_force_W"](st, d_W, self.plant)
+        world = k % self.world_every == 0
+        gps = k % self.gps_every == 0
+        p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
+        p_o = self.traj.p_o[k]
+        out = []
+        for i in range(self.n):
+            Theta = st.Theta[i].copy()
+            R_WB = rotation_matrix(Theta)
+            w_B = euler_rate_matrix(Theta) @ st.Theta_dot[i]
+            suite = self.suites[i]
+            imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
+            fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
+            leader = (p_t.copy(), v_t.copy(), a_t.copy()) if world else None
+            obstacle = None
+            if world:
+                surf = np.linalg.norm(st.p_W[i] - p_o) - self.apf.r_obs
+                if surf < self.obstacle_range:
+                    obstacle = p_o.copy()
+            a_W = f_W[i] - np.array([0.0, 0.0, self.plant.g])
+            out.append(VehicleSample(self.t_usec, imu, fix, leader, obstacle,
+                                     st.p_W[i].copy(), st.v_W[i].copy(), Theta, w_B, a_W))
+        return out
+
+    def record(self) -> None:
+        """Log the ground truth of the current sample when it falls on the telemetry grid."""
+        if self.k % self.cfg.log_every != 0 or self.n_logged >= self.n_log:
+            return
+        j = self.n_logged
+        st = self.state
+        d_W, tau_d = self._disturbance_now()
+        u_app, T_app, tauB_app = self.kern["applied_wrench"](st, self.plant)
+        lg = self.log
+        lg["t"][j] = self.t
+        lg["p_W"][j] = st.p_W
+        lg["v_W"][j] = st.v_W
+        lg["Theta"][j] = st.Theta
+        lg["omega"][j] = st.omega
+        lg["d_W"][j] = d_W
+        lg["tau_d"][j] = tau_d
+        lg["p_t"][j] = self.traj.p_t[self.k]
+        lg["v_t"][j] = self.traj.v_t[self.k]
+        lg["p_o"][j] = self.traj.p_o[self.k]
+        lg["u_applied_W"][j] = u_app
+        lg["thrust"][j] = T_app
+        lg["tau_applied_B"][j] = tauB_app
+        self.n_logged += 1
+
+    def step(self, omega_cmd: np.ndarray) -> bool:
+        """Integrate every plant from ``t_k`` to ``t_{k+1}`` with ``omega_cmd`` (N, 4) held.
+
+        Returns False (and does not advance) when the state is no longer finite.
+        """
+        if not np.all(np.isfinite(omega_cmd)):
+            return False
+        s = self.cfg.substeps
+        hp = self.dt / s
+        base = 2 * self.k * s
+        d0, dm, d1, q0, qm, q1 = self._buf
+        state = self.state
+        for sstep in range(s):
+            b = base + 2 * sstep
+            d0[:] = self.traj.d_half[b]
+            dm[:] = self.traj.d_half[b + 1]
+            d1[:] = self.traj.d_half[b + 2]
+            q0[:] = self.traj.taud_half[b]
+            qm[:] = self.traj.taud_half[b + 1]
+            q1[:] = self.traj.taud_half[b + 2]
+            state = self.kern["plant_rk4_step"](state, omega_cmd, d0, dm, d1, q0, qm, q1,
+                                                self.plant, hp)
+        if not np.all(np.isfinite(state.p_W)):
+            return False
+        self.state = state
+        self.k += 1
+        return True
+
+    def truth_log(self) -> dict[str, np.ndarray]:
+        """The recorded ground truth, trimmed to the samples logged so far."""
+        return {k: v[: self.n_logged].copy() for k, v in self.log.items()}
