@@ -33,13 +33,14 @@ from flightstack.attitude_law import (
     wrap_pi,
 )
 from flightstack.euler import body_torque_from_euler, coriolis_terms, euler_torque_from_body_trig
+from flightstack.distributed import VehicleLawConfig, vehicle_law_step
 from flightstack.observers import (
     force_observer_init,
     force_observer_step,
     torque_observer_init,
     torque_observer_step,
 )
-from flightstack.position_law import field_membership, position_law
+from flightstack.position_law import PositionOutput, field_membership, position_law
 from mixers.allocation import speeds_from_wrench, wrench_tuple_from_speeds
 from sitl.dynamics import PlantState, applied_wrench, plant_rk4_step, specific_force_W
 
@@ -60,6 +61,15 @@ class ChainConfig(NamedTuple):
     psi_d: float
     thrust_min: float      # N, per vehicle
     thrust_max: float      # N, per vehicle
+    #: -1: the swarm-wide Eq. (69) with every state of this step (position_law, literal);
+    #: 0 / 1: the distributed law (LAW_EXCHANGE / LAW_JACOBI of flightstack.distributed), each
+    #: vehicle using the others' states and terms of the previous step, as the firmware does.
+    law: int
+    kf: float
+    ktau: float
+    arm_l: float
+    omega_min: float
+    omega_max: float
 
 
 class Trajectories(NamedTuple):
@@ -161,6 +171,11 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
     thrust_cmd = np.zeros(n)
     n_log = 0
     ok = True
+    # what the bus carried at step k-1 (before the first step: the start, at rest)
+    p_prev = state.p_W.copy()
+    v_prev = np.zeros((n, 3))
+    r_prev = np.zeros((n, 3))
+    x_prev = np.zeros((n, 3))
     # disturbance work buffers of the plant substeps (filled per substep, read-only downstream)
     d0 = np.empty((n, 3))
     dm = np.empty((n, 3))
@@ -197,38 +212,79 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
         gF, gT, gO = apf_gradients(state.p_W, p_t, p_o, apf_p)
         dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, p_o, zero3, apf_p)
         d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
-        # 4. switches
-        in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
-                                          apf_p.delta_leader, apf_p.delta_obs,
-                                          in_any, in_obs, pos_p.hysteresis)
-        # 5. position law
-        pos = position_law(state.p_W, state.v_W, p_t, v_t, a_t, cfg.h, cfg.H, cfg.Hinv,
-                           cfg.mass, cfg.g, d_hat, gF, gT, gO, dgF, dgT, dgO,
-                           in_any, in_obs, pos_p)
-        for i in range(n):
-            # 6. Eq. (46) with the tilt limit, command filter, thrust (Eq. (7): u = R [0 0 T])
-            Ua = limit_tilt(pos.u_W[i] / cfg.mass[i], att_p.tilt_max, att_p.ua3_min)
-            Th_raw = desired_attitude(Ua, cfg.psi_d)
-            # unwrap the yaw command next to the filter state
-            Th_raw[2] = filt_x[i, 2] + wrap_pi(Th_raw[2] - filt_x[i, 2])
-            fx, fxd, fxdd = command_filter_step(filt_x[i], filt_xd[i], Th_raw, att_p.wn, dt)
-            T_i = cfg.mass[i] * np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
-            T_i = min(max(T_i, cfg.thrust_min), cfg.thrust_max)
-            # 7. attitude law, generalised -> body torque
-            tau_Th, _ = attitude_law(state.Theta[i], state.Theta_dot[i], filt_x[i], filt_xd[i],
-                                     fxdd, cfg.inertia[i], tau_d_hat[i], att_p)
-            tau_B = body_torque_from_euler(state.Theta[i], tau_Th)
-            # 8. mixer Eq. (6)
-            wrench = np.array([T_i, tau_B[0], tau_B[1], tau_B[2]])
-            om, sat_i, _ = speeds_from_wrench(wrench, kf, ktau, arm_l,
-                                              plant.omega_min, plant.omega_max)
-            omega_cmd[i] = om
-            sat[i] = sat_i
-            Theta_d_all[i] = filt_x[i]
-            tau_B_cmd[i] = tau_B
-            thrust_cmd[i] = T_i
-            filt_x[i] = fx
-            filt_xd[i] = fxd
+        if cfg.law >= 0:
+            # 4.-8. per vehicle, from the others' states and terms of step k-1 (the bus)
+            u_all = np.empty((n, 3))
+            sig_all = np.empty(n)
+            e_all = np.empty((n, 3))
+            r_new = np.empty((n, 3))
+            x_new = np.empty((n, 3))
+            for i in range(n):
+                p_known = p_prev.copy()
+                v_known = v_prev.copy()
+                p_known[i] = state.p_W[i]
+                v_known[i] = state.v_W[i]
+                vcfg = VehicleLawConfig(i, cfg.law, cfg.h, cfg.H, cfg.Hinv, cfg.mass[i],
+                                        cfg.inertia[i], cfg.g, cfg.psi_d, cfg.thrust_min,
+                                        cfg.thrust_max, cfg.kf, cfg.ktau, cfg.arm_l,
+                                        cfg.omega_min, cfg.omega_max)
+                out = vehicle_law_step(p_known, v_known, p_t, v_t, a_t, p_o, state.Theta[i],
+                                       state.Theta_dot[i], d_hat[i], tau_d_hat[i], filt_x[i],
+                                       filt_xd[i], in_any[i], in_obs[i], r_prev, x_prev, vcfg,
+                                       apf_p, pos_p, att_p, dt)
+                omega_cmd[i] = out.omega_cmd
+                sat[i] = out.sat
+                Theta_d_all[i] = out.Theta_d
+                tau_B_cmd[i] = out.tau_B
+                thrust_cmd[i] = out.thrust
+                filt_x[i] = out.filt_x
+                filt_xd[i] = out.filt_xd
+                in_any[i] = out.in_any
+                in_obs[i] = out.in_obs
+                u_all[i] = out.u_W
+                sig_all[i] = out.sigma
+                e_all[i] = out.e_w
+                r_new[i] = out.r
+                x_new[i] = out.x
+            d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
+            p_prev = state.p_W.copy()
+            v_prev = state.v_W.copy()
+            r_prev = r_new
+            x_prev = x_new
+            pos = PositionOutput(u_all, u_all, e_all, e_all, sig_all, in_obs, u_all)
+        else:
+            # 4. switches
+            in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
+                                              apf_p.delta_leader, apf_p.delta_obs,
+                                              in_any, in_obs, pos_p.hysteresis)
+            # 5. position law
+            pos = position_law(state.p_W, state.v_W, p_t, v_t, a_t, cfg.h, cfg.H, cfg.Hinv,
+                               cfg.mass, cfg.g, d_hat, gF, gT, gO, dgF, dgT, dgO,
+                               in_any, in_obs, pos_p)
+            for i in range(n):
+                # 6. Eq. (46) with the tilt limit, command filter, thrust (Eq. (7): u = R [0 0 T])
+                Ua = limit_tilt(pos.u_W[i] / cfg.mass[i], att_p.tilt_max, att_p.ua3_min)
+                Th_raw = desired_attitude(Ua, cfg.psi_d)
+                # unwrap the yaw command next to the filter state
+                Th_raw[2] = filt_x[i, 2] + wrap_pi(Th_raw[2] - filt_x[i, 2])
+                fx, fxd, fxdd = command_filter_step(filt_x[i], filt_xd[i], Th_raw, att_p.wn, dt)
+                T_i = cfg.mass[i] * np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
+                T_i = min(max(T_i, cfg.thrust_min), cfg.thrust_max)
+                # 7. attitude law, generalised -> body torque
+                tau_Th, _ = attitude_law(state.Theta[i], state.Theta_dot[i], filt_x[i], filt_xd[i],
+                                         fxdd, cfg.inertia[i], tau_d_hat[i], att_p)
+                tau_B = body_torque_from_euler(state.Theta[i], tau_Th)
+                # 8. mixer Eq. (6)
+                wrench = np.array([T_i, tau_B[0], tau_B[1], tau_B[2]])
+                om, sat_i, _ = speeds_from_wrench(wrench, kf, ktau, arm_l,
+                                                  plant.omega_min, plant.omega_max)
+                omega_cmd[i] = om
+                sat[i] = sat_i
+                Theta_d_all[i] = filt_x[i]
+                tau_B_cmd[i] = tau_B
+                thrust_cmd[i] = T_i
+                filt_x[i] = fx
+                filt_xd[i] = fxd
         # log (state at t_k and the commands computed from it)
         if k % cfg.log_every == 0 and n_log < tel.t.shape[0]:
             j = n_log

@@ -315,8 +315,6 @@ class FirmwareParams:
                            "HIL_STATE_QUATERNION ground truth")
     attitude: str = param(default="truth", choices=("truth", "filter"),
                           doc="attitude: HIL_STATE_QUATERNION or the gyro/accel/mag filter")
-    position_divider: int = param(default=1, ge=1, le=50,
-                                  doc="position law and bus at the loop rate / this")
     observer_lpf_wn: float = param(default=30.0, unit="rad/s", ge=0.0,
                                    doc="first-order low-pass on the disturbance estimates "
                                    "(0 = off); used only with sensor noise on")

@@ -29,6 +29,7 @@ KERNEL_MODULES = [
     "mixers.allocation",
     "sitl.dynamics",
     "flightstack.chain",
+    "flightstack.distributed",
 ]
 
 #: Step of the backward differences that give the leader's velocity and acceleration, s.
@@ -65,6 +66,7 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
     from flightstack.apf import APFParams
     from flightstack.attitude_law import AttitudeParams
     from flightstack.chain import ChainConfig, Trajectories, initial_state
+    from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI
     from flightstack.observers import ForceObserverParams, TorqueObserverParams
     from flightstack.position_law import PositionParams
     from sitl.dynamics import PlantParams
@@ -95,6 +97,8 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
         mass=mass, inertia=inertia, psi_d=float(scn.vehicles.yaw_desired_rad),
         thrust_min=4.0 * af.kf * af.omega_min**2,
         thrust_max=(en.thrust_max_frac if eng else 1.0) * thrust_max_rotors,
+        law=(LAW_JACOBI if scn.firmware.law == "jacobi" else LAW_EXCHANGE) if eng else -1,
+        kf=af.kf, ktau=af.ktau, arm_l=af.arm_l, omega_min=af.omega_min, omega_max=af.omega_max,
     )
     # World signals on the grids
     tk = np.arange(n_steps + 1) * dt
@@ -182,6 +186,7 @@ def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compi
 def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=None,
             ideal_force=False, progress=True) -> dict:
     """Fly ``scenario`` (a Scenario) and write the run folder ``out_dir``; return the metrics."""
+    from flightstack.gather import run_meta
     from flightstack.metrics import compute_metrics, write_metrics
     from flightstack.report import draw_report
     from flightstack.telemetry import save_telemetry
@@ -201,23 +206,8 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     tel, info = fly_scenario(scenario, duration_s=duration_s, dt_control_s=dt_control_s,
                              variant=variant)
     compile_and_fly = time.perf_counter() - t0
-    ap = scenario.apf
-    meta = {
-        "scenario": scenario.name, "mode": "sim", "variant": info["variant"],
-        "n_vehicles": info["n_vehicles"], "duration_s": info["duration_s"],
-        "settle_window_s": scenario.settle_window_s, "wall_s": info["wall_s"],
-        "dt_control_s": info["dt_control_s"], "dt_plant_s": info["dt_plant_s"],
-        "dt_log_s": info["dt_log_s"], "ok": info["ok"],
-        "wall_with_compile_s": compile_and_fly, "compile_s": compile_s,
-        "radii": {"danger_uav": ap.danger_uav_m, "sensing_uav": ap.sensing_uav_m,
-                  "danger_leader": ap.danger_leader_m, "sensing_leader": ap.sensing_leader_m,
-                  "danger_obstacle": ap.danger_obstacle_m,
-                  "sensing_obstacle": ap.sensing_obstacle_m},
-        "omega_min_rad_s": scenario.airframe.omega_min,
-        "omega_max_rad_s": scenario.airframe.omega_max,
-        "obstacle_radius_m": scenario.obstacle.radius_m,
-        "thrust_max_N": info["thrust_max_N"],
-    }
+    meta = run_meta(scenario, {**info, "compile_s": compile_s,
+                               "wall_with_compile_s": compile_and_fly}, "sim")
     save_telemetry(out, tel, meta)
     metrics = compute_metrics(tel, meta)
     metrics["completed"] = info["ok"]

@@ -1,0 +1,325 @@
+"""One vehicle's firmware step: estimator -> observers -> distributed law -> mixer -> actuators.
+
+No I/O and no clock (STYLE.md 1, 10): :class:`VehicleCore` takes the HIL link's bytes and the
+neighbours' bus messages and returns the bytes to send and the message to publish.
+:mod:`flightstack.vehicle` moves them over TCP and Zenoh; :mod:`flightstack.replay` in memory.
+Both run this code, so ``run`` and the replay agree sample for sample.
+
+Per HIL_SENSOR (time ``t_k`` from its ``time_usec``; ``dt`` from consecutive stamps, clamped to
+[0.2, 20] ms as PX4 does):
+
+1. attitude: HIL_STATE_QUATERNION's quaternion (``firmware.attitude = "truth"``) or the
+   gyro/accelerometer/magnetometer filter; Euler rates from the gyro, ``W(Theta)^-1 w_B``;
+2. position/velocity: filterpy KF (accelerometer predict, GPS update) or ground truth;
+3. rotor speeds: a first-order model of the commanded speeds (the vehicle file's motor time
+   constant) -- the applied force and torque the observers need (no ESC telemetry in HIL);
+4. observers Eq. (27), Eq. (36) (low-passed when the sensors are noisy);
+5. neighbour states and terms of bus step k-1 -> :func:`flightstack.distributed.vehicle_law_step`;
+6. rotor speeds -> normalised HIL_ACTUATOR_CONTROLS; this step's state and terms published.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from comms.bus import NeighbourState
+from comms.frames import LocalTangent
+from comms.hil import (
+    ActuatorEncoder,
+    GpsMsg,
+    HilDecoder,
+    ImuMsg,
+    LeaderMsg,
+    ObstacleMsg,
+    TruthMsg,
+    normalised_from_speed,
+    speed_from_normalised,
+)
+from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, VehicleLawConfig
+from flightstack.estimator import AttitudeFilter, PositionVelocityKF, euler_rates_from_gyro
+from flightstack.euler import rotation_matrix
+from flightstack.sim import build
+from sitl.dynamics import PlantParams, PlantState
+from sitl.sensors import MAG_FIELD_W, load_sensors
+
+#: dt clamp from sensor timestamps, s (PX4 clamps its controllers' dt to 0.2-20 ms).
+DT_MIN_S = 0.0002
+DT_MAX_S = 0.02
+#: Obstacle position used when none is sensed: far beyond every sensing radius.
+NO_OBSTACLE_W = np.array([1.0e6, 1.0e6, 1.0e6])
+
+#: Per-vehicle channels the firmware records at every telemetry sample.
+FIRMWARE_FIELDS = ("t", "Theta_d", "u_W", "thrust_cmd", "tau_B", "omega_cmd", "rotor_sat",
+                   "d_hat_W", "tau_d_hat", "sigma", "p_hat_W", "v_hat_W", "Theta_hat", "x_term")
+
+
+@dataclass
+class StepOut:
+    """What one firmware step produces."""
+
+    actuator_bytes: bytes
+    publish: NeighbourState
+    omega_cmd: np.ndarray
+
+
+@dataclass
+class LoopCounters:
+    """Link and bus health counters of one vehicle (reported in its log and metrics)."""
+
+    steps: int = 0
+    neighbour_missing: int = 0
+    leader_missing: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class Firmware:
+    """Controller state of vehicle ``vehicle_id`` and its step (see the module docstring)."""
+
+    def __init__(self, scn, vehicle_id: int, kern: dict, *, duration_s: float | None = None,
+                 noise: bool | None = None) -> None:
+        built = build(scn, duration_s=duration_s)
+        state0, cfg, _traj, plant, apf, fobs_p, tobs_p, pos_p, att_p, afr, n_log, _info = built
+        if built[-1]["variant"] != "engineered":
+            from flightstack.errors import ConfigError
+            raise ConfigError(scn.path, "scenario.variant", built[-1]["variant"],
+                              "the firmware flies the engineered variant only (the literal "
+                              "variant is `flightstack sim --variant literal`)")
+        i = vehicle_id
+        n = state0.p_W.shape[0]
+        if not 0 <= i < n:
+            from flightstack.errors import ConfigError
+            raise ConfigError("--id", "id", i, f"must be in 0..{n - 1} for this scenario")
+        fw = scn.firmware
+        self.i, self.n, self.kern = i, n, kern
+        self.noise = scn.sitl.noise if noise is None else bool(noise)
+        self.fw = fw
+        self.g = cfg.g
+        self.mass = float(cfg.mass[i])
+        self.dt_nominal = cfg.dt_control
+        self.log_every = cfg.log_every
+        self.n_log = n_log
+        self.tau_motor = plant.tau_motor
+        self.omega_min, self.omega_max = plant.omega_min, plant.omega_max
+        law = LAW_JACOBI if fw.law == "jacobi" else LAW_EXCHANGE
+        self.vcfg = VehicleLawConfig(i, law, cfg.h, cfg.H, cfg.Hinv, self.mass,
+                                     cfg.inertia[i].copy(), cfg.g, cfg.psi_d, cfg.thrust_min,
+                                     cfg.thrust_max, afr[0], afr[1], afr[2], plant.omega_min,
+                                     plant.omega_max)
+        self.plant1 = PlantParams(cfg.mass[i:i + 1].copy(), cfg.inertia[i:i + 1].copy(),
+                                  plant.g, plant.kf, plant.ktau, plant.arm_l, plant.tau_motor,
+                                  plant.omega_min, plant.omega_max)
+        self.apf, self.fobs_p, self.tobs_p, self.pos_p, self.att_p = (apf, fobs_p, tobs_p,
+                                                                      pos_p, att_p)
+        # What the vehicle knows before any bus message: the scenario's start (at rest).
+        self.p_known = state0.p_W.copy()
+        self.v_known = np.zeros((n, 3))
+        self.r_all = np.zeros((n, 3))
+        self.x_all = np.zeros((n, 3))
+        sens = load_sensors(scn.vehicle_file)
+        self.kf = PositionVelocityKF(state0.p_W[i], np.zeros(3),
+                                     max(sens.accel_noise_std, 1e-3),
+                                     max(sens.gps_pos_std, 1e-3), max(sens.gps_vel_std, 1e-3))
+        self.att_filter = AttitudeFilter(state0.Theta[i], mag_ref_W=MAG_FIELD_W, g=cfg.g)
+        self.filt_x = state0.Theta[i].copy()
+        self.filt_x[2] = cfg.psi_d
+        self.filt_xd = np.zeros(3)
+        self.in_any = 0.0
+        self.in_obs = 0.0
+        self.omega_est = state0.omega[i].copy()
+        self.omega_cmd = state0.omega[i].copy()
+        self.fobs = None
+        self.tobs = None
+        self.tau_p_prev = None
+        self.d_hat = np.zeros(3)
+        self.tau_d_hat = np.zeros(3)
+        self.t_prev_usec: int | None = None
+        self.k = 0
+        self.truth: TruthMsg | None = None
+        self.leader: LeaderMsg | None = None
+        self.obstacle: ObstacleMsg | None = None
+        self.obstacle_t = -1.0
+        self.gps_pending: GpsMsg | None = None
+        self.counters = LoopCounters()
+        shapes = {"t": (n_log,), "thrust_cmd": (n_log,), "sigma": (n_log,),
+                  "omega_cmd": (n_log, 4), "rotor_sat": (n_log, 4)}
+        self.log = {k: np.zeros(shapes.get(k, (n_log, 3))) for k in FIRMWARE_FIELDS}
+        self.n_logged = 0
+        lpf = fw.observer_lpf_wn if self.noise else 0.0
+        self.lpf_wn = lpf
+
+    # ---------------------------------------------------------------------------------------
+    def on_message(self, m) -> None:
+        """Take a non-IMU message of the HIL link (applied at the next IMU step)."""
+        if isinstance(m, TruthMsg):
+            self.truth = m
+        elif isinstance(m, GpsMsg):
+            self.gps_pending = m
+        elif isinstance(m, LeaderMsg):
+            self.leader = m
+        elif isinstance(m, ObstacleMsg):
+            self.obstacle = m
+            self.obstacle_t = m.t_s
+
+    def _leader_at(self, t: float):
+        ld = self.leader
+        if ld is None:
+            self.counters.leader_missing += 1
+            return self.p_known[self.i] - self.vcfg.h[self.i], np.zeros(3), np.zeros(3)
+        tau = t - ld.t_s
+        # constant-acceleration extrapolation from the last FOLLOW_TARGET
+        return (ld.p_W + ld.v_W * tau + 0.5 * ld.a_W * tau * tau, ld.v_W + ld.a_W * tau,
+                ld.a_W.copy())
+
+    def step(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]) -> tuple[np.ndarray,
+                                                                               NeighbourState]:
+        """One control step at ``imu.t_usec``; ``neighbours`` = bus messages of step k-1.
+
+        Returns ``(omega_cmd (4,), message to publish)``.
+        """
+        kern = self.kern
+        i = self.i
+        first = self.t_prev_usec is None
+        if first:
+            dt = self.dt_nominal
+        else:
+            dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
+        self.t_prev_usec = imu.t_usec
+        t = imu.t_usec * 1e-6
+        # 1. attitude and Euler rates
+        if self.fw.attitude == "truth" and self.truth is not None:
+            Theta = self.truth.Theta.copy()
+        else:
+            self.att_filter.update(imu.w_B, imu.f_B, imu.m_B, dt)
+            Theta = self.att_filter.Theta
+        Theta_dot = euler_rates_from_gyro(Theta, imu.w_B)
+        R_WB = rotation_matrix(Theta)
+        f_W = R_WB @ imu.f_B
+        # 2. position and velocity
+        if self.fw.estimator == "truth" and self.truth is not None:
+            p_W, v_W = self.truth.p_W.copy(), self.truth.v_W.copy()
+        else:
+            if not first:
+                self.kf.predict(f_W - np.array([0.0, 0.0, self.g]), dt)
+            if self.gps_pending is not None:
+                self.kf.update_gps(self.gps_pending.p_W, self.gps_pending.v_W)
+                self.gps_pending = None
+            p_W, v_W = self.kf.p_W, self.kf.v_W
+        # 3. rotor speeds: w_dot = (w_cmd - w) / tau_motor, exact over the period
+        if not first:
+            decay = math.exp(-dt / self.tau_motor)
+            self.omega_est = self.omega_cmd + (self.omega_est - self.omega_cmd) * decay
+        st1 = PlantState(p_W.reshape(1, 3), v_W.reshape(1, 3), Theta.reshape(1, 3),
+                         Theta_dot.reshape(1, 3), self.omega_est.reshape(1, 4))
+        u_app, _T, _tauB = kern["applied_wrench"](st1, self.plant1)
+        tau_p = kern["tau_p_integrand"](st1, self.plant1)
+        # 4. observers
+        if first:
+            self.fobs = kern["force_observer_init"](v_W.reshape(1, 3), np.zeros((1, 3)))
+            self.tobs = kern["torque_observer_init"](Theta.reshape(1, 3),
+                                                     Theta_dot.reshape(1, 3),
+                                                     self.plant1.inertia, np.zeros((1, 3)))
+            d_hat = np.zeros(3)
+            tau_d_hat = np.zeros(3)
+        else:
+            int_tau_p = 0.5 * dt * (self.tau_p_prev + tau_p)
+            self.fobs, d1 = kern["force_observer_step"](self.fobs, v_W.reshape(1, 3),
+                                                        f_W.reshape(1, 3), u_app,
+                                                        self.plant1.mass, self.g,
+                                                        self.fobs_p, dt)
+            self.tobs, q1 = kern["torque_observer_step"](self.tobs, Theta.reshape(1, 3),
+                                                         Theta_dot.reshape(1, 3), int_tau_p,
+                                                         self.plant1.inertia, self.tobs_p, dt)
+            d_hat, tau_d_hat = d1[0], q1[0]
+            if self.lpf_wn > 0.0:
+                a = -math.expm1(-self.lpf_wn * dt)
+                # first-order low-pass: y += (1 - e^(-wn dt)) (x - y)
+                d_hat = self.d_hat + a * (d_hat - self.d_hat)
+                tau_d_hat = self.tau_d_hat + a * (tau_d_hat - self.tau_d_hat)
+        self.tau_p_prev = tau_p
+        self.d_hat, self.tau_d_hat = d_hat, tau_d_hat
+        # 5. neighbours of step k-1, leader, obstacle -> the control step
+        for j, msg in neighbours.items():
+            self.p_known[j] = msg.p_W
+            self.v_known[j] = msg.v_W
+            self.r_all[j] = msg.r
+            self.x_all[j] = msg.a
+        missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
+        if self.k > 0 and missing > 0:
+            self.counters.neighbour_missing += missing
+        self.p_known[i] = p_W
+        self.v_known[i] = v_W
+        p_t, v_t, a_t = self._leader_at(t)
+        p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
+        out = kern["vehicle_law_step"](self.p_known, self.v_known, p_t, v_t, a_t, p_o, Theta,
+                                       Theta_dot, d_hat, tau_d_hat, self.filt_x, self.filt_xd,
+                                       self.in_any, self.in_obs, self.r_all, self.x_all,
+                                       self.vcfg, self.apf, self.pos_p, self.att_p, dt)
+        self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
+        self.in_any, self.in_obs = float(out.in_any), float(out.in_obs)
+        self.r_all[i] = out.r
+        self.x_all[i] = out.x
+        # 6. commands as the wire carries them (float32), and the rotor model's input
+        controls = np.float32(normalised_from_speed(out.omega_cmd, self.omega_min,
+                                                    self.omega_max)).astype(float)
+        self.omega_cmd = speed_from_normalised(controls, self.omega_min, self.omega_max)
+        if self.k % self.log_every == 0 and self.n_logged < self.n_log:
+            j = self.n_logged
+            lg = self.log
+            lg["t"][j] = t
+            lg["Theta_d"][j] = out.Theta_d
+            lg["u_W"][j] = out.u_W
+            lg["thrust_cmd"][j] = out.thrust
+            lg["tau_B"][j] = out.tau_B
+            lg["omega_cmd"][j] = self.omega_cmd
+            lg["rotor_sat"][j] = out.sat
+            lg["d_hat_W"][j] = d_hat
+            lg["tau_d_hat"][j] = tau_d_hat
+            lg["sigma"][j] = out.sigma
+            lg["p_hat_W"][j] = p_W
+            lg["v_hat_W"][j] = v_W
+            lg["Theta_hat"][j] = Theta
+            lg["x_term"][j] = out.x
+            self.n_logged += 1
+        msg = NeighbourState(i, self.k, t, tuple(p_W), tuple(v_W), tuple(out.r), tuple(out.x),
+                             int(out.in_any > 0.5))
+        self.k += 1
+        self.counters.steps += 1
+        return controls, msg
+
+    def firmware_log(self) -> dict[str, np.ndarray]:
+        """The recorded channels, trimmed to the samples logged so far."""
+        return {k: v[: self.n_logged].copy() for k, v in self.log.items()}
+
+
+class VehicleCore:
+    """The firmware behind its HIL codec: bytes in, bytes and bus messages out."""
+
+    def __init__(self, scn, vehicle_id: int, kern: dict, *, duration_s: float | None = None,
+                 noise: bool | None = None) -> None:
+        sp = scn.sitl
+        tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
+        self.firmware = Firmware(scn, vehicle_id, kern, duration_s=duration_s, noise=noise)
+        self.decoder = HilDecoder(tangent)
+        self.encoder = ActuatorEncoder(vehicle_id)
+        self.armed = True
+
+    def heartbeat(self) -> bytes:
+        return self.encoder.heartbeat(self.armed)
+
+    def feed(self, data: bytes) -> list[ImuMsg]:
+        """Decode HIL bytes; apply every non-IMU message; return the IMU samples (step triggers)."""
+        imus = []
+        for m in self.decoder.feed(data):
+            if isinstance(m, ImuMsg):
+                imus.append(m)
+            else:
+                self.firmware.on_message(m)
+        return imus
+
+    def step(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]) -> StepOut:
+        controls, msg = self.firmware.step(imu, neighbours)
+        data = self.encoder.actuators(imu.t_usec, controls, self.armed, lockstep=True)
+        return StepOut(data, msg, controls)

@@ -1,0 +1,86 @@
+"""In-process replay of the firmware path (``flightstack sim --firmware``): the oracle of ``run``.
+
+The SITL core and N vehicle cores exchange the very bytes ``run`` sends over TCP (MAVLink) and
+Zenoh (the bus codec), but through memory, in lockstep: step k of every vehicle uses the bus
+messages of step k-1, as ``run`` does. Same code, same bytes, same order -> same telemetry.
+"""
+
+from __future__ import annotations
+
+import time
+
+from comms.bus import decode_state, encode_state
+from flightstack.firmware import VehicleCore
+from flightstack.sim import kernel
+from sitl.core import SitlCore
+
+
+def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
+           progress=None):
+    """Fly ``scn`` through the firmware path in one process.
+
+    Returns ``(sitl_core, vehicle_cores, info)``; ``progress(t_s)`` is called now and then.
+    """
+    kern = kernel(True)
+    sitl = SitlCore(scn, duration_s=duration_s, noise=noise)
+    vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise)
+                for i in range(sitl.n)]
+    prev: dict[int, bytes] = {}
+    t0 = time.perf_counter()
+    ok = True
+    while True:
+        out_bytes = sitl.begin_step()
+        new: dict[int, bytes] = {}
+        for i, v in enumerate(vehicles):
+            imus = v.feed(out_bytes[i])
+            neigh = {j: decode_state(b) for j, b in prev.items() if j != i}
+            for imu in imus:
+                res = v.step(imu, neigh)
+                new[i] = encode_state(res.publish)
+                sitl.take_actuators(i, res.actuator_bytes)
+        prev = new
+        if progress is not None and sitl.world.k % 500 == 0:
+            progress(sitl.world.t)
+        if sitl.done:
+            break
+        if not sitl.end_step():
+            ok = False
+            break
+    info = {"wall_s": time.perf_counter() - t0, "ok": ok, "t_end_s": sitl.world.t}
+    return sitl, vehicles, info
+
+
+def collect(scn, sitl: SitlCore, vehicles, info: dict, mode: str, wall_s: float) -> tuple:
+    """Telemetry and meta of a firmware-path flight (``run`` and the replay share it)."""
+    from flightstack.gather import assemble, run_meta
+
+    world = sitl.world
+    fws = [v.firmware for v in vehicles]
+    tel = assemble(world.truth_log(), [f.firmware_log() for f in fws], world.cfg.h,
+                   world.cfg.psi_d, world.apf)
+    meta_info = dict(world.info)
+    meta_info.update(wall_s=wall_s, ok=info["ok"])
+    meta = run_meta(scn, meta_info, mode)
+    meta["law"] = scn.firmware.law
+    meta["noise"] = world.noise
+    return tel, meta
+
+
+def run_replay(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
+               progress: bool = True) -> dict:
+    """``flightstack sim --firmware``: replay the firmware path and write the run folder."""
+    import sys
+    from pathlib import Path
+
+    from flightstack.gather import write_run_folder
+
+    def show(t_s: float) -> None:
+        print(f"\r  t = {t_s:6.2f} s", end="", file=sys.stderr, flush=True)
+
+    kernel(True)  # compile (or load the cache) before timing
+    sitl, vehicles, info = replay(scn, duration_s=duration_s, noise=noise,
+                                  progress=show if progress else None)
+    if progress:
+        print(file=sys.stderr)
+    tel, meta = collect(scn, sitl, vehicles, info, "sim-firmware", info["wall_s"])
+    return write_run_folder(Path(out_dir), tel, meta)

@@ -1,0 +1,71 @@
+"""The SITL behind its HIL codec: the world's samples as bytes, actuator bytes back to the plant.
+
+No I/O: :mod:`sitl.server` moves these bytes over TCP 4560+i, :mod:`flightstack.replay` in
+memory, so both step one identical world.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from comms.frames import LocalTangent
+from comms.hil import ActuatorDecoder, HilEncoder, speed_from_normalised
+from sitl.sensors import eph_cm
+from sitl.world import World
+
+
+class SitlCore:
+    """World + one HIL encoder / actuator decoder per vehicle."""
+
+    def __init__(self, scn, *, duration_s: float | None = None, noise: bool | None = None,
+                 compiled: bool = True) -> None:
+        self.world = World(scn, duration_s=duration_s, noise=noise, compiled=compiled)
+        sp = scn.sitl
+        self.tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
+        n = self.world.n
+        self.encoders = [HilEncoder(i, self.tangent) for i in range(n)]
+        self.decoders = [ActuatorDecoder() for _ in range(n)]
+        self.eph = eph_cm(self.world.sensor_model, self.world.noise)
+        self.range_m = sp.obstacle_range_m
+        self.omega_cmd = np.zeros((n, 4))
+        self.armed = np.zeros(n, dtype=bool)
+        self.answered = np.zeros(n, dtype=bool)
+        self.stale_answers = 0
+        self.omega_min = scn.airframe.omega_min
+        self.omega_max = scn.airframe.omega_max
+
+    @property
+    def n(self) -> int:
+        return self.world.n
+
+    @property
+    def done(self) -> bool:
+        """True once the last sample (t = duration) has been sent and answered."""
+        return self.world.k >= self.world.n_steps
+
+    def begin_step(self) -> list[bytes]:
+        """Record the truth at t_k and return each vehicle's bytes of this step."""
+        self.world.record()
+        self.answered[:] = False
+        return [enc.step(s, self.eph, self.range_m)
+                for enc, s in zip(self.encoders, self.world.samples(), strict=True)]
+
+    def take_actuators(self, i: int, data: bytes) -> bool:
+        """Decode vehicle i's bytes; True once its answer to the current step has arrived."""
+        t_now = self.world.t_usec
+        for m in self.decoders[i].feed(data):
+            if m.t_usec != t_now:
+                self.stale_answers += 1
+                continue
+            self.armed[i] = m.armed
+            if m.armed:
+                self.omega_cmd[i] = speed_from_normalised(m.controls[:4], self.omega_min,
+                                                          self.omega_max)
+            else:
+                self.omega_cmd[i] = 0.0
+            self.answered[i] = True
+        return bool(self.answered[i])
+
+    def end_step(self) -> bool:
+        """Advance the plants with the answers; False when the flight cannot go on."""
+        return self.world.step(self.omega_cmd)
