@@ -18,12 +18,6 @@ from flightstack import __version__
 from flightstack.errors import ConfigError
 
 #: Subcommands that are declared but not implemented yet -> the issue that tracks them.
-NOT_IMPLEMENTED = {
-    "run": "issue 3: the multi-process SITL flight",
-    "sitl": "issue 3: SITL process serving MAVLink HIL links",
-    "vehicle": "issue 3: vehicle process (firmware loop)",
-    "router": "issue 3: Zenoh router",
-}
 
 
 def _positive_float(text: str) -> float:
@@ -57,12 +51,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     scen_help = "scenario: 'paper' (packaged) or a TOML file (default: paper)"
 
-    r = sub.add_parser("run", help="SITL + one process per vehicle + Zenoh bus (not yet)")
+    def sensors(sp: argparse.ArgumentParser) -> None:
+        g = sp.add_mutually_exclusive_group()
+        g.add_argument("--ideal", dest="noise", action="store_false", default=None,
+                       help="ideal sensors (no noise or bias)")
+        g.add_argument("--noise", dest="noise", action="store_true",
+                       help="sensor noise on (default: the scenario's sitl.noise)")
+
+    r = sub.add_parser("run", help="the main job: SITL + one process per vehicle + Zenoh bus")
     r.add_argument("--scenario", default="paper", help=scen_help)
-    r.add_argument("--out", type=Path, help="run folder")
+    r.add_argument("--out", type=Path, metavar="DIR",
+                   help="run folder (default: runs/<scenario>-<UTC timestamp>)")
     r.add_argument("--duration", type=_positive_float, metavar="S")
-    r.add_argument("--rate", type=_positive_float, metavar="HZ")
-    r.add_argument("--realtime", action="store_true")
+    r.add_argument("--realtime", action="store_true",
+                   help="pace the SITL to the wall clock (default: lockstep, as fast as it goes)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sensors(r)
 
     s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
     s.add_argument("--scenario", default="paper", help=scen_help)
@@ -77,19 +81,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ideal-force", action="store_true",
                    help="diagnostic: u applied directly as a force (not available yet; exits 2)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--firmware", action="store_true",
+                   help="replay the firmware path in one process (SITL + vehicle cores, "
+                        "MAVLink and bus codecs, in memory): the oracle of `run`")
+    sensors(s)
 
     rep = sub.add_parser("report", help="draw the plots of a run folder")
     rep.add_argument("dir", type=Path, metavar="DIR")
 
-    si = sub.add_parser("sitl", help="the SITL process (not yet)")
+    si = sub.add_parser("sitl", help="the SITL process (PX4 simulator MAVLink API, TCP 4560+i)")
     si.add_argument("--scenario", default="paper", help=scen_help)
+    si.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                    help="where sitl_truth.npz and sitl.json go (default: .)")
+    si.add_argument("--duration", type=_positive_float, metavar="S")
+    si.add_argument("--realtime", action="store_true")
+    sensors(si)
 
-    v = sub.add_parser("vehicle", help="one vehicle process (not yet)")
+    v = sub.add_parser("vehicle", help="one vehicle's firmware process")
     v.add_argument("--id", type=_nonneg_int, required=True, metavar="I")
     v.add_argument("--scenario", default="paper", help=scen_help)
+    v.add_argument("--out", type=Path, default=Path("."), metavar="DIR",
+                   help="where vehicle_<I>.npz / .json go (default: .)")
+    v.add_argument("--duration", type=_positive_float, metavar="S")
+    v.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh json5 config (default: peer on loopback, no multicast)")
+    sensors(v)
 
-    ro = sub.add_parser("router", help="a Zenoh router for swarms across machines (not yet)")
-    ro.add_argument("--listen", metavar="ENDPOINT")
+    ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
+    ro.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT")
     return p
 
 
@@ -134,9 +153,22 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         out = Path("runs") / f"{scenario.name}-{stamp}"
     from flightstack.sim import run_sim
 
-    metrics = run_sim(scenario, out, duration_s=args.duration, dt_control_s=args.dt,
-                      variant=args.variant, ideal_force=args.ideal_force,
-                      progress=not args.no_progress)
+    if args.firmware:
+        from flightstack.replay import run_replay
+
+        if args.dt is not None or args.variant not in (None, "engineered"):
+            raise ConfigError("--firmware", "firmware", True,
+                              "the firmware path flies the scenario's timing and the "
+                              "engineered variant (no --dt / --variant literal)")
+        metrics = run_replay(scenario, out, duration_s=args.duration, noise=args.noise,
+                             progress=not args.no_progress)
+    else:
+        if args.noise is not None:
+            raise ConfigError("--noise/--ideal", "noise", args.noise,
+                              "sim has ideal sensors; sensor models need --firmware or run")
+        metrics = run_sim(scenario, out, duration_s=args.duration, dt_control_s=args.dt,
+                          variant=args.variant, ideal_force=args.ideal_force,
+                          progress=not args.no_progress)
     print(f"flightstack sim: scenario {scenario.name}, run folder {out}")
     print(format_summary(metrics))
     if metrics.get("completed") is False:
@@ -144,6 +176,28 @@ def _cmd_sim(args: argparse.Namespace) -> int:
               f"{out} holds what was logged", file=sys.stderr)
         return 1
     return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from flightstack.run import run
+    from flightstack.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    out = args.out
+    if out is None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"{scenario.name}-run-{stamp}"
+    status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
+                          realtime=args.realtime, progress=not args.no_progress)
+    print(f"flightstack run: scenario {scenario.name}, run folder {out}")
+    if metrics is not None:
+        print(format_summary(metrics))
+        lp = metrics.get("loop", {})
+        print(f"  loop: {lp.get('rate_hz')} Hz, overrun ratio {_fmt(lp.get('overrun_ratio'))}, "
+              f"jitter p99 {_fmt(lp.get('jitter_p99_us'))} us")
+        if not metrics.get("completed") and status == 0:
+            status = 1
+    return status
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -160,13 +214,31 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = build_parser().parse_args(argv)
-    if args.command in NOT_IMPLEMENTED:
-        print(f"flightstack {args.command}: not implemented yet "
-              f"({NOT_IMPLEMENTED[args.command]})", file=sys.stderr)
-        return 1
     try:
         if args.command == "sim":
             return _cmd_sim(args)
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "sitl":
+            from flightstack.scenario import load_scenario
+            from sitl.server import serve
+
+            return serve(load_scenario(args.scenario), args.out, duration_s=args.duration,
+                         noise=args.noise, realtime=args.realtime)
+        if args.command == "vehicle":
+            from flightstack.scenario import load_scenario
+            from flightstack.vehicle import vehicle_main
+
+            return vehicle_main(load_scenario(args.scenario), args.id, args.out,
+                                duration_s=args.duration, noise=args.noise,
+                                zenoh_config=args.zenoh_config)
+        if args.command == "router":
+            from comms.router import run_router
+
+            print(f"flightstack router: listening on {args.listen} (Ctrl-C stops)",
+                  flush=True)
+            run_router(args.listen)
+            return 0
         return _cmd_report(args)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -1,0 +1,178 @@
+"""``flightstack run``: the SITL, N vehicle processes and their Zenoh bus, then the report.
+
+Separate OS processes (``flightstack sitl``, ``flightstack vehicle --id i``), each logging to
+``<out>/<name>.log``. The numba kernels are compiled (or loaded from the cache) here first, so the
+children only load them. Progress (simulated time, real-time factor, ETA) is read from the SITL's
+``status.json``. Ctrl-C (or SIGTERM) stops every child within 5 s (SIGINT, then SIGKILL) and the
+run folder is still written from what the processes recorded. A child that crashes is reported
+and does not take the others or the logs down: the SITL notices the closed link, ends the
+flight and writes its truth; the others exit when their link closes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ
+
+STOP_GRACE_S = 5.0
+
+
+def _child_cmd(kind: str, scenario_path: Path, out: Path, extra: list[str]) -> list[str]:
+    return [sys.executable, "-m", "flightstack", kind, "--scenario", str(scenario_path),
+            "--out", str(out), *extra]
+
+
+def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
+    """SIGINT every live child, wait up to ``grace_s`` in total, SIGKILL what is left."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for p in procs.values():
+        left = deadline - time.monotonic()
+        try:
+            p.wait(timeout=max(0.0, left))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _progress(out: Path, duration: float, t_start: float) -> str | None:
+    try:
+        st = json.loads((out / STATUS_JSON).read_text())
+    except (OSError, ValueError):
+        return None
+    t_s, wall = float(st["t_s"]), float(st["wall_s"])
+    rtf = t_s / wall if wall > 0 else 0.0
+    eta = (duration - t_s) / rtf if rtf > 0 else float("inf")
+    width = 30
+    done = int(width * min(1.0, t_s / duration))
+    return (f"\r[{'#' * done}{'.' * (width - done)}] t = {t_s:6.2f}/{duration:g} s  "
+            f"{rtf:5.2f}x real time  ETA {eta:5.0f} s  (wall {time.perf_counter() - t_start:.0f} s)")
+
+
+def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
+    """Merge the processes' records in ``out`` into the run folder; return the metrics."""
+    from flightstack.gather import assemble, run_meta, write_run_folder
+    from flightstack.sim import build
+
+    built = build(scn, duration_s=None)
+    cfg, apf, binfo = built[1], built[4], built[-1]
+    truth = dict(np.load(out / TRUTH_NPZ))
+    sitl_info = json.loads((out / SITL_JSON).read_text())
+    fw_logs, vinfo = [], []
+    for i in range(n):
+        f = out / f"vehicle_{i}.npz"
+        if not f.is_file():
+            raise RuntimeError(f"vehicle {i} left no telemetry ({f} missing); see "
+                               f"{out / f'vehicle_{i}.log'}")
+        fw_logs.append(dict(np.load(f)))
+        j = out / f"vehicle_{i}.json"
+        vinfo.append(json.loads(j.read_text()) if j.is_file() else {})
+    tel = assemble(truth, fw_logs, cfg.h, cfg.psi_d, apf)
+    info = dict(binfo)
+    # the flown duration: the last sample's time (the scenario's duration when completed)
+    info.update(duration_s=float(sitl_info.get("t_end_s", 0.0)),
+                wall_s=sitl_info.get("fly_wall_s"), ok=bool(sitl_info.get("ok")))
+    meta = run_meta(scn, info, mode)
+    meta["law"] = scn.firmware.law
+    meta["noise"] = sitl_info.get("noise")
+    loops = [v.get("loop", {}) for v in vinfo]
+    ratios = [lp["overrun_ratio"] for lp in loops if lp.get("overrun_ratio") is not None]
+    jit = [lp["jitter_p99_us"] for lp in loops if lp.get("jitter_p99_us") is not None]
+    loop = {"rate_hz": round(1.0 / cfg.dt_control, 6),
+            "overrun_ratio": max(ratios) if ratios else None,
+            "jitter_p99_us": max(jit) if jit else None,
+            "per_vehicle": loops,
+            "bus": [v.get("bus", {}) for v in vinfo],
+            "neighbour_missing": [v.get("counters", {}).get("neighbour_missing") for v in vinfo],
+            "realtime": bool(sitl_info.get("realtime"))}
+    meta["loop"] = loop
+    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")})
+
+
+def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
+        realtime: bool = False, progress: bool = True) -> tuple[int, dict | None]:
+    """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``."""
+    from flightstack.replay import replay
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / SITL_JSON,
+                  *out.glob("vehicle_*.npz"), *out.glob("vehicle_*.json")]:
+        stale.unlink(missing_ok=True)
+    n = len(scn.vehicles.mass_kg)
+    duration = float(duration_s if duration_s is not None else scn.duration_s)
+    if progress:
+        print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
+    replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
+    extra = []
+    if duration_s is not None:
+        extra += ["--duration", repr(float(duration_s))]
+    if noise is not None:
+        extra += ["--noise" if noise else "--ideal"]
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+    t_start = time.perf_counter()
+    status = 1
+    interrupted = False
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    try:
+        sitl_extra = extra + (["--realtime"] if realtime else [])
+        lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
+        logs.append(lf)
+        procs["sitl"] = subprocess.Popen(_child_cmd("sitl", scn.path, out, sitl_extra),
+                                         stdout=lf, stderr=subprocess.STDOUT, env=env)
+        for i in range(n):
+            lf = open(out / f"vehicle_{i}.log", "w")  # noqa: SIM115
+            logs.append(lf)
+            procs[f"vehicle_{i}"] = subprocess.Popen(
+                _child_cmd("vehicle", scn.path, out, ["--id", str(i), *extra]),
+                stdout=lf, stderr=subprocess.STDOUT, env=env)
+        (out / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
+        while procs["sitl"].poll() is None:
+            if progress:
+                line = _progress(out, duration, t_start)
+                if line:
+                    print(line, end="", file=sys.stderr, flush=True)
+            for name, p in procs.items():
+                if name != "sitl" and p.poll() not in (None, 0):
+                    print(f"\n{name} exited with status {p.returncode}; see "
+                          f"{out / (name + '.log')}", file=sys.stderr)
+            time.sleep(0.25)
+        if progress:
+            line = _progress(out, duration, t_start)
+            print((line or "") + "\n", end="", file=sys.stderr)
+        deadline = time.monotonic() + 15.0
+        for p in procs.values():
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        status = 0 if all(p.returncode == 0 for p in procs.values()) else 1
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: stopping every process ...", file=sys.stderr)
+    finally:
+        _stop_all(procs, STOP_GRACE_S)
+        for lf in logs:
+            lf.close()
+    failed = {k: p.returncode for k, p in procs.items() if p.returncode != 0}
+    if failed and not interrupted:
+        print(f"processes that failed: {failed} (logs in {out})", file=sys.stderr)
+    if not (out / TRUTH_NPZ).is_file():
+        print(f"error: the SITL left no record in {out}", file=sys.stderr)
+        return 1, None
+    metrics = gather(scn, out, n)
+    if interrupted:
+        return 130, metrics
+    return status, metrics

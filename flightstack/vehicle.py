@@ -1,0 +1,136 @@
+"""``flightstack vehicle --id I``: one vehicle's firmware process.
+
+Opens its Zenoh bus (peer on loopback by default, or ``--zenoh-config FILE``), waits until every
+other vehicle is reachable, connects to the SITL's TCP 4560+i, sends HEARTBEAT, then runs one
+control step per HIL_SENSOR: bus messages of step k-1 (waited for, bounded), the firmware step
+(:class:`flightstack.firmware.VehicleCore`), publish step k, answer HIL_ACTUATOR_CONTROLS.
+Loop timing is recorded per step. On exit for any reason (SITL closed the link, SIGINT/SIGTERM,
+an error) it writes ``vehicle_<i>.npz`` (its telemetry) and ``vehicle_<i>.json`` (counters).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from comms.bus import Bus, config_from_file, loopback_peer_config
+from flightstack.firmware import VehicleCore
+from flightstack.sim import kernel
+
+
+class _Stop(Exception):
+    pass
+
+
+def _on_signal(signum, _frame):
+    raise _Stop(signal.Signals(signum).name)
+
+
+def loop_stats(arrive: np.ndarray, done: np.ndarray, period_s: float) -> dict:
+    """Overrun ratio and jitter from per-step wall times (s) of sensor arrival and answer.
+
+    overrun: the answer left more than one period after its sensor sample arrived;
+    jitter: |interval between sensor arrivals - period|; compute: answer - arrival.
+    """
+    if len(arrive) < 2:
+        return {"rate_hz": 1.0 / period_s, "steps": int(len(arrive)), "overrun_ratio": None,
+                "jitter_p99_us": None}
+    busy = done - arrive
+    jitter = np.abs(np.diff(arrive) - period_s)
+    return {
+        "rate_hz": round(1.0 / period_s, 6), "steps": int(len(arrive)),
+        "overrun_ratio": float(np.mean(busy > period_s)),
+        "jitter_p99_us": float(np.percentile(jitter, 99) * 1e6),
+        "jitter_p50_us": float(np.percentile(jitter, 50) * 1e6),
+        "compute_p50_us": float(np.percentile(busy, 50) * 1e6),
+        "compute_p99_us": float(np.percentile(busy, 99) * 1e6),
+    }
+
+
+def _connect(port: int, timeout_s: float) -> socket.socket:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            s = socket.create_connection(("127.0.0.1", port), timeout=2.0)
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            s.settimeout(None)
+            return s
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = None,
+                 noise: bool | None = None, zenoh_config: str | None = None,
+                 peer_timeout_s: float = 120.0) -> int:
+    """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    i = vehicle_id
+    info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": ""}
+    core = None
+    arrive: list[float] = []
+    done: list[float] = []
+    bus_stats: dict = {}
+    t_start = time.perf_counter()
+    try:
+        kern = kernel(True)
+        core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise)
+        fw = core.firmware
+        n = fw.n
+        cfg = (config_from_file(zenoh_config) if zenoh_config
+               else loopback_peer_config(i, n, scn.firmware.bus_base_port))
+        needed = [j for j in range(n) if j != i]
+        bus_timeout = scn.firmware.bus_timeout_s
+        with Bus(i, cfg, needed) as bus:
+            if not bus.wait_peers(peer_timeout_s):
+                raise _Stop(f"peers {needed} not reachable on the bus within "
+                            f"{peer_timeout_s:g} s")
+            info["ready_s"] = time.perf_counter() - t_start
+            sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
+            try:
+                sock.sendall(core.heartbeat())
+                while True:
+                    data = sock.recv(65536)
+                    t_arr = time.perf_counter()
+                    if not data:
+                        info["reason"] = "SITL closed the link"
+                        break
+                    for imu in core.feed(data):
+                        k = fw.k
+                        neigh = bus.wait_for(k - 1, bus_timeout) if k > 0 else {}
+                        res = core.step(imu, neigh)
+                        bus.publish(res.publish)
+                        sock.sendall(res.actuator_bytes)
+                        arrive.append(t_arr)
+                        done.append(time.perf_counter())
+            finally:
+                sock.close()
+                bus_stats = bus.stats()
+        info["ok"] = True
+    except _Stop as exc:
+        info["reason"] = str(exc)
+    except (OSError, ValueError) as exc:
+        info["reason"] = f"{type(exc).__name__}: {exc}"
+    finally:
+        if core is not None:
+            fw = core.firmware
+            np.savez(out / f"vehicle_{i}.npz", **fw.firmware_log())
+            info.update(steps=fw.k, counters=vars(fw.counters), bad_packets=core.decoder.bad,
+                        loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
+                        bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})
+        info["wall_s"] = time.perf_counter() - t_start
+        (out / f"vehicle_{i}.json").write_text(json.dumps(info, indent=2, default=str) + "\n")
+        print(f"vehicle {i}: {info['reason'] or 'done'}", flush=True,
+              file=sys.stdout if info["ok"] else sys.stderr)
+    return 0 if info["ok"] else 1

@@ -1,0 +1,145 @@
+"""``flightstack sitl``: the SITL process serving PX4's simulator MAVLink API on TCP 4560+i.
+
+One process for all vehicles. Vehicle i connects to 127.0.0.1:(hil_base_port + i) and sends a
+HEARTBEAT; once every vehicle is there the SITL steps in **lockstep** (default): each step ends
+with the step's messages to every vehicle and the next begins when every vehicle has answered
+with HIL_ACTUATOR_CONTROLS for that ``time_usec``. ``--realtime`` also paces the steps to the
+wall clock. The SITL owns simulated time; a vehicle that disconnects or does not answer within
+``sitl.step_timeout_s`` ends the flight, and everything recorded so far is written
+(``sitl_truth.npz``, ``sitl.json``) whatever the reason, SIGINT/SIGTERM included.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import socket
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sitl.core import SitlCore
+
+STATUS_JSON = "status.json"
+TRUTH_NPZ = "sitl_truth.npz"
+SITL_JSON = "sitl.json"
+
+
+class _Stop(Exception):
+    """Raised by the signal handler to leave the loop cleanly."""
+
+
+def _on_signal(signum, _frame):
+    raise _Stop(signal.Signals(signum).name)
+
+
+def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> None:
+    tmp = out / (STATUS_JSON + ".tmp")
+    tmp.write_text(json.dumps({"t_s": t_s, "duration_s": duration_s, "wall_s": wall_s}))
+    os.replace(tmp, out / STATUS_JSON)
+
+
+def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
+          realtime: bool = False, connect_timeout_s: float = 180.0) -> int:
+    """Run the SITL until the flight ends; return the exit status (0 ok, 1 failure)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    core = SitlCore(scn, duration_s=duration_s, noise=noise)
+    n = core.n
+    base = scn.firmware.hil_base_port
+    timeout = scn.sitl.step_timeout_s
+    listeners: list[socket.socket] = []
+    conns: list[socket.socket] = []
+    info: dict = {"ok": False, "reason": "", "n_vehicles": n, "realtime": realtime,
+                  "noise": core.world.noise, "pid": os.getpid()}
+    t_wall0 = time.perf_counter()
+    try:
+        for i in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(("127.0.0.1", base + i))
+            s.listen(1)
+            listeners.append(s)
+        print(f"sitl: listening on TCP 127.0.0.1:{base}..{base + n - 1}", flush=True)
+        deadline = time.monotonic() + connect_timeout_s
+        for i, s in enumerate(listeners):
+            s.settimeout(max(0.1, deadline - time.monotonic()))
+            try:
+                c, _addr = s.accept()
+            except TimeoutError:
+                info["reason"] = f"vehicle {i} did not connect within {connect_timeout_s:g} s"
+                raise _Stop(info["reason"]) from None
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conns.append(c)
+        for i, c in enumerate(conns):  # HEARTBEAT first, as PX4's simulator expects
+            c.settimeout(max(0.1, deadline - time.monotonic()))
+            while core.decoders[i].heartbeats == 0:
+                data = c.recv(65536)
+                if not data:
+                    raise _Stop(f"vehicle {i} closed its link before its HEARTBEAT")
+                core.decoders[i].feed(data)
+            c.setblocking(False)
+        print(f"sitl: {n} vehicles connected, flying {core.world.info['duration_s']:g} s "
+              f"({'realtime' if realtime else 'lockstep'})", flush=True)
+        info["fly_start_wall_s"] = time.perf_counter() - t_wall0
+        t_fly0 = time.perf_counter()
+        next_status = 0.0
+        fd_to_i = {c.fileno(): i for i, c in enumerate(conns)}
+        while True:
+            outs = core.begin_step()
+            for i, c in enumerate(conns):
+                c.setblocking(True)
+                c.sendall(outs[i])
+                c.setblocking(False)
+            pending = set(range(n))
+            while pending:
+                ready, _, _ = select.select([conns[i] for i in pending], [], [], timeout)
+                if not ready:
+                    raise _Stop(f"vehicles {sorted(pending)} did not answer step "
+                                f"{core.world.k} within {timeout:g} s")
+                for c in ready:
+                    i = fd_to_i[c.fileno()]
+                    data = c.recv(65536)
+                    if not data:
+                        raise _Stop(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
+                    if core.take_actuators(i, data):
+                        pending.discard(i)
+            if core.done:
+                info["ok"] = True
+                info["reason"] = "completed"
+                break
+            if not core.end_step():
+                info["reason"] = f"non-finite state at t = {core.world.t:.3f} s"
+                break
+            now = time.perf_counter() - t_fly0
+            if realtime:
+                lag = core.world.t - now
+                if lag > 0:
+                    time.sleep(lag)
+            if now >= next_status:
+                _write_status(out, core.world.t, core.world.info["duration_s"], now)
+                next_status = now + 0.25
+    except _Stop as exc:
+        info["reason"] = info["reason"] or str(exc)
+    except OSError as exc:
+        info["reason"] = f"link error: {exc}"
+    finally:
+        wall = time.perf_counter() - t_wall0
+        info.update(t_end_s=core.world.t, steps=core.world.k, wall_s=wall,
+                    fly_wall_s=wall - info.get("fly_start_wall_s", wall),
+                    stale_answers=core.stale_answers,
+                    bad_packets=[d.bad for d in core.decoders])
+        np.savez(out / TRUTH_NPZ, **core.world.truth_log())
+        (out / SITL_JSON).write_text(json.dumps(info, indent=2) + "\n")
+        _write_status(out, core.world.t, core.world.info["duration_s"], info["fly_wall_s"])
+        for c in conns + listeners:
+            c.close()
+        print(f"sitl: {info['reason']} (t = {core.world.t:.3f} s)", flush=True,
+              file=sys.stdout if info["ok"] else sys.stderr)
+    return 0 if info["ok"] else 1
