@@ -294,9 +294,23 @@ def euler_from_R_WB(R_WB):
 def quat_NF_from_euler(Theta):
     """MAVLink attitude quaternion ``q_NF`` (FRD -> NED, [w, x, y, z], w >= 0) from paper ``Theta``.
 
-    ``q_NF = quat(P R_WB(Theta) Q)`` with ``R_WB`` of Eq. (1).
+    ``q_NF = quat(P R_WB(Theta) Q)`` with ``R_WB`` of Eq. (1); computed in closed form as the
+    ZYX product ``q_z(yaw) q_y(pitch) q_x(roll)`` of the MAVLink angles ``roll = phi``,
+    ``pitch = -theta``, ``yaw = pi/2 - psi`` (the relation the tests prove through matrices),
+    which is ~10x cheaper than building the matrices (it runs per HIL_STATE_QUATERNION).
     """
-    return quat_from_R(R_NF_from_R_WB(rotation_matrix(np.asarray(Theta, dtype=float))))
+    phi, theta, psi = float(Theta[0]), float(Theta[1]), float(Theta[2])
+    hr, hp, hy = 0.5 * phi, -0.5 * theta, 0.5 * (0.5 * math.pi - psi)
+    cr, sr = math.cos(hr), math.sin(hr)
+    cp, sp = math.cos(hp), math.sin(hp)
+    cy, sy = math.cos(hy), math.sin(hy)
+    w = cr * cp * cy + sr * sp * sy
+    x = sr * cp * cy - cr * sp * sy
+    y = cr * sp * cy + sr * cp * sy
+    z = cr * cp * sy - sr * sp * cy
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    return np.array((w, x, y, z))
 
 
 def euler_from_quat_NF(q_NF):

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mav  # noqa: E402 - after MAVLINK20
+# ardupilotmega includes common and adds OBSTACLE_DISTANCE_3D (id 11037)
+from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402 - after MAVLINK20
 
 from comms.frames import (  # noqa: E402
     LocalTangent,

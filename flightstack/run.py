@@ -69,15 +69,25 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
     cfg, apf, binfo = built[1], built[4], built[-1]
     truth = dict(np.load(out / TRUTH_NPZ))
     sitl_info = json.loads((out / SITL_JSON).read_text())
-    fw_logs, vinfo = [], []
+    fw_logs: list[dict | None] = []
+    vinfo = []
     for i in range(n):
         f = out / f"vehicle_{i}.npz"
-        if not f.is_file():
-            raise RuntimeError(f"vehicle {i} left no telemetry ({f} missing); see "
-                               f"{out / f'vehicle_{i}.log'}")
-        fw_logs.append(dict(np.load(f)))
+        if f.is_file():
+            fw_logs.append(dict(np.load(f)))
+        else:
+            print(f"vehicle {i} left no telemetry ({f} missing; see vehicle_{i}.log): its "
+                  f"channels are NaN", file=sys.stderr)
+            fw_logs.append(None)
         j = out / f"vehicle_{i}.json"
         vinfo.append(json.loads(j.read_text()) if j.is_file() else {})
+    present = [f for f in fw_logs if f is not None]
+    if not present:
+        raise RuntimeError(f"no vehicle left telemetry in {out}")
+    n_t = len(truth["t"])
+    fw_logs = [f if f is not None else
+               {k: np.full((n_t,) + v.shape[1:], np.nan) for k, v in present[0].items()}
+               for f in fw_logs]
     tel = assemble(truth, fw_logs, cfg.h, cfg.psi_d, apf)
     info = dict(binfo)
     # the flown duration: the last sample's time (the scenario's duration when completed)

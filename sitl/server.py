@@ -129,6 +129,11 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         info["reason"] = info["reason"] or str(exc)
     except OSError as exc:
         info["reason"] = f"link error: {exc}"
+    except Exception as exc:  # a bug must still leave the record (reported, with traceback)
+        import traceback
+
+        traceback.print_exc()
+        info["reason"] = f"internal error: {exc!r}"
     finally:
         wall = time.perf_counter() - t_wall0
         info.update(t_end_s=core.world.t, steps=core.world.k, wall_s=wall,

@@ -217,7 +217,9 @@ def test_euler_quat_round_trip(Theta):
     assert min(np.linalg.norm(q2 - q), np.linalg.norm(q2 + q)) < 1e-12
     # the same through the matrix helpers
     np.testing.assert_allclose(fr.R_WB_from_quat_NF(q), rotation_matrix(Theta), atol=1e-12)
-    np.testing.assert_array_equal(fr.quat_NF_from_R_WB(rotation_matrix(Theta)), q)
+    # the closed-form Euler product and the matrix route agree to rounding (two computations)
+    qm = fr.quat_NF_from_R_WB(rotation_matrix(Theta))
+    assert min(np.abs(qm - q).max(), np.abs(qm + q).max()) < 1e-14
 
 
 def test_euler_from_quat_psi_wrapped_at_pi():

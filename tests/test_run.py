@@ -1,0 +1,227 @@
+"""The multi-process flight: real processes, real TCP MAVLink, real Zenoh, against the replay.
+
+Every test flies a copy of the paper scenario whose ports are moved (HIL 14560+i, bus 17460+i)
+so that a user's flight on the defaults is never disturbed, and stops every process it started
+by PID. Flights are short (seconds); the 90 s figures are in docs/results.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack.scenario import load_scenario
+
+pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
+
+HIL_PORT = 14560
+BUS_PORT = 17460
+FLIGHT_S = 2.0
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie child of ours still answers kill(0); read its state
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def _kill_pids(pids) -> None:
+    for pid in pids:
+        if _pid_alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture(scope="module")
+def scenario_file(tmp_path_factory, repo_root) -> Path:
+    """The paper scenario with the test ports."""
+    d = tmp_path_factory.mktemp("scn")
+    src = repo_root / "scenarios"
+    shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
+    text = (src / "paper.toml").read_text()
+    text += f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
+    (d / "paper.toml").write_text(text)
+    return d / "paper.toml"
+
+
+def _run(scenario_file: Path, out: Path, *extra: str, timeout: float = 400.0):
+    cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
+           "--out", str(out), "--duration", str(FLIGHT_S), "--no-progress", *extra]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        stdout, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        pids = out / "pids.json"
+        if pids.is_file():
+            _kill_pids(json.loads(pids.read_text()).values())
+    return proc.returncode, stdout
+
+
+@pytest.fixture(scope="module")
+def idle_run(scenario_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run_idle")
+    code, stdout = _run(scenario_file, out)
+    assert code == 0, stdout
+    return out
+
+
+@pytest.fixture(scope="module")
+def replay_run(scenario_file, tmp_path_factory):
+    from flightstack.replay import run_replay
+
+    out = tmp_path_factory.mktemp("replay")
+    run_replay(load_scenario(scenario_file), out, duration_s=FLIGHT_S, progress=False)
+    return out
+
+
+def test_processes_are_real_and_separate(idle_run):
+    """GIVEN a finished `flightstack run`
+    THEN the SITL and each of the 4 vehicles ran as its own OS process (5 distinct PIDs, none the
+    test's), each recorded its own PID, and none is left running."""
+    pids = json.loads((idle_run / "pids.json").read_text())
+    assert set(pids) == {"sitl", "vehicle_0", "vehicle_1", "vehicle_2", "vehicle_3"}
+    assert len(set(pids.values())) == 5 and os.getpid() not in pids.values()
+    assert json.loads((idle_run / "sitl.json").read_text())["pid"] == pids["sitl"]
+    for i in range(4):
+        info = json.loads((idle_run / f"vehicle_{i}.json").read_text())
+        assert info["pid"] == pids[f"vehicle_{i}"]
+        assert info["ok"] and info["steps"] == int(FLIGHT_S / 0.002) + 1
+        # real Zenoh traffic: every step after the first received from the 3 others
+        assert info["bus"]["received"] >= 3 * (info["steps"] - 1)
+        assert info["counters"]["neighbour_missing"] == 0
+    assert not any(_pid_alive(p) for p in pids.values())
+
+
+def test_run_folder_and_metrics(idle_run):
+    """GIVEN the run THEN metrics.json has sim's schema plus `loop`, and the report is drawn."""
+    m = json.loads((idle_run / "metrics.json").read_text())
+    assert m["mode"] == "run" and m["completed"] is True and m["n_vehicles"] == 4
+    assert m["duration_s"] == pytest.approx(FLIGHT_S)
+    for key in ("formation_time_s", "final_formation_error_m", "min_distance_m", "collision",
+                "observer_rms", "realtime_factor"):
+        assert key in m
+    assert m["loop"]["rate_hz"] == 500.0 and 0.0 <= m["loop"]["overrun_ratio"] <= 1.0
+    assert (idle_run / "formation_errors.png").is_file()
+    assert (idle_run / "telemetry.npz").is_file()
+
+
+def test_run_equals_inprocess_replay(idle_run, replay_run):
+    """GIVEN the same scenario flown by `run` (5 processes, TCP, Zenoh) and by the in-process
+    replay of the firmware path
+    THEN every position sample agrees to 1e-6 m (they are in fact bit-identical: same bytes)."""
+    a = np.load(idle_run / "telemetry.npz")
+    b = np.load(replay_run / "telemetry.npz")
+    assert a["p_W"].shape == b["p_W"].shape
+    assert np.max(np.abs(a["p_W"] - b["p_W"])) <= 1e-6
+    np.testing.assert_array_equal(a["omega_cmd"], b["omega_cmd"])
+
+
+def test_lockstep_is_load_independent(scenario_file, idle_run, tmp_path):
+    """GIVEN both cores loaded by two busy processes
+    WHEN the same lockstep run is flown again
+    THEN its telemetry is identical to the idle run's."""
+    burn = "import time\nt = time.time() + 600\nwhile time.time() < t: pass\n"
+    burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2)]
+    try:
+        code, stdout = _run(scenario_file, tmp_path)
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+    assert code == 0, stdout
+    a = np.load(idle_run / "telemetry.npz")
+    b = np.load(tmp_path / "telemetry.npz")
+    for key in ("p_W", "v_W", "Theta", "omega_cmd", "d_hat_W", "tau_d_hat"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
+    """GIVEN a long `run` in flight
+    WHEN it gets SIGINT (Ctrl-C)
+    THEN every child is gone within 5 s and the run folder holds what was flown so far."""
+    cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
+           "--out", str(tmp_path), "--duration", "120", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    pids: dict = {}
+    try:
+        deadline = time.monotonic() + 300
+        status = tmp_path / "status.json"
+        while time.monotonic() < deadline:
+            if status.is_file():
+                try:
+                    if json.loads(status.read_text())["t_s"] > 0.5:
+                        break
+                except ValueError:
+                    pass
+            time.sleep(0.2)
+        else:
+            pytest.fail("the flight did not start")
+        pids = json.loads((tmp_path / "pids.json").read_text())
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        while any(_pid_alive(p) for p in pids.values()) and time.monotonic() - t0 < 10:
+            time.sleep(0.05)
+        stopped_in = time.monotonic() - t0
+        proc.communicate(timeout=120)
+        assert stopped_in <= 5.0
+        assert proc.returncode == 130
+        m = json.loads((tmp_path / "metrics.json").read_text())
+        assert m["completed"] is False and 0.5 < m["duration_s"] < 120
+        tel = np.load(tmp_path / "telemetry.npz")
+        assert len(tel["t"]) > 50
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        _kill_pids(pids.values())
+
+
+def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
+    """GIVEN a `run` in flight WHEN one vehicle process is killed (SIGKILL)
+    THEN `run` exits 1 naming it, the others stop, and the SITL's record is written."""
+    cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
+           "--out", str(tmp_path), "--duration", "120", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    pids: dict = {}
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            st = tmp_path / "status.json"
+            try:
+                if st.is_file() and json.loads(st.read_text())["t_s"] > 0.5:
+                    break
+            except ValueError:
+                pass
+            time.sleep(0.2)
+        pids = json.loads((tmp_path / "pids.json").read_text())
+        os.kill(pids["vehicle_2"], signal.SIGKILL)
+        stdout, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 1
+        assert "vehicle_2" in stdout
+        sitl = json.loads((tmp_path / "sitl.json").read_text())
+        assert "vehicle 2" in sitl["reason"]
+        assert (tmp_path / "sitl_truth.npz").is_file()
+        assert not any(_pid_alive(p) for p in pids.values())
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        _kill_pids(pids.values())
