@@ -69,7 +69,7 @@ def test_lockstep_hil_messages(sitl_proc):
     """GIVEN the SITL and four bare pymavlink clients
     WHEN each sends HEARTBEAT and then answers every HIL_SENSOR
     THEN step k's messages carry time_usec = k * 2000, HIL_SENSOR has the honest
-    fields_updated bits and a gravity reading of about -9.8 m/s^2 on z (FRD, at rest), HIL_GPS and
+    fields_updated bits and a specific force of about -g on z (FRD, level, hover thrust), HIL_GPS and
     HIL_STATE_QUATERNION arrive, and no vehicle gets step k+1 before all answered step k."""
     proc, out = sitl_proc
     deadline = time.monotonic() + 120
@@ -88,7 +88,9 @@ def test_lockstep_hil_messages(sitl_proc):
                 hs = msgs[-1]
                 assert hs.time_usec == k * 2000
                 assert hs.fields_updated == 0x1BFF
-                assert -10.5 < hs.zacc < -9.0
+                # FRD z points down: rotor thrust (~ m g at hover speed) plus the scenario's
+                # vertical disturbance (|d_z| < 1.5 N on 1.2 kg) and noise: -g +- 1.5 m/s^2
+                assert -11.4 < hs.zacc < -8.2
                 if i == 0:
                     # vehicle 1..3 have not answered: vehicle 0 must not see step k+1 yet
                     s.settimeout(0.3)
@@ -100,6 +102,8 @@ def test_lockstep_hil_messages(sitl_proc):
                     k * 2000, [0.55] * 4 + [0.0] * 12, mav.MAV_MODE_FLAG_SAFETY_ARMED, 1
                 ).pack(senders[i]))
         assert {"HIL_GPS", "HIL_STATE_QUATERNION", "FOLLOW_TARGET"} <= seen_types
+        # step 5 arrives only once all answers of step 4 were taken
+        assert _read_until_sensor(socks[0], parsers[0], deadline)[-1].time_usec == 5 * 2000
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=10)
