@@ -44,6 +44,7 @@ KIND_HELLO = 2
 
 #: Flag bits of `NeighbourState.flags` (u16). Bits not defined here are reserved and sent as 0.
 FLAG_VALID = 0x0001  # the sender's laws returned a valid output at this step
+FLAG_IN_FIELD = 0x0002  # the sender is inside an APF sensing field (sigma = 0)
 
 # Common header: magic (2s), version u8, kind u8, vehicle_id u16, flags u16, seq u32.
 _HEADER = struct.Struct("<2sBBHHI")
@@ -75,7 +76,7 @@ class NeighbourState(NamedTuple):
     vehicle_id: sender, 0..65535.  seq: the sender's control step k, 0..2**32-1.
     t_s: simulated time of step k [s].  p_W [m], v_W [m/s]: position and velocity in the world
     frame (ENU).  r, a: the sender's terms for the distributed law (see docs/interfaces.md).
-    flags: u16 bit field (`FLAG_VALID`; other bits reserved, 0).
+    flags: u16 bit field (`FLAG_VALID`, `FLAG_IN_FIELD`; other bits reserved, 0).
     """
 
     vehicle_id: int

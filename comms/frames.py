@@ -76,8 +76,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightstack.euler import rotation_matrix
-
 #: Sphere radius of PX4's ``map_projection`` (``CONSTANTS_RADIUS_OF_EARTH``), m.
 EARTH_RADIUS_M = 6371000.0
 #: Standard gravity for milli-g fields (CONSTANTS_ONE_G in PX4, MAVLink "mG"), m/s^2.

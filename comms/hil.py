@@ -101,7 +101,7 @@ class HilEncoder:
         return msg.pack(self.mav)
 
     def follow_target(self, t_usec: int, p_t, v_t, a_t) -> bytes:
-        """FOLLOW_TARGET: the leader's position (lat/lon degE7, alt m), NED velocity and acceleration."""
+        """FOLLOW_TARGET: the leader's position (degE7, alt m), NED velocity and acceleration."""
         lat, lon, alt = self.tangent.geodetic_from_W(p_t)
         v_N = enu_to_ned(v_t)
         a_N = enu_to_ned(a_t)
@@ -249,8 +249,8 @@ class ActuatorEncoder:
             c[j] = float(x)
         mode = mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
         flags = LOCKSTEP_FLAG if lockstep else 0
-        msg = mav.MAVLink_hil_actuator_controls_message(t_usec, c, mode | mav.MAV_MODE_FLAG_HIL_ENABLED,
-                                                        flags)
+        mode |= mav.MAV_MODE_FLAG_HIL_ENABLED
+        msg = mav.MAVLink_hil_actuator_controls_message(t_usec, c, mode, flags)
         return msg.pack(self.mav)
 
 

@@ -32,8 +32,8 @@ from flightstack.attitude_law import (
     limit_tilt,
     wrap_pi,
 )
-from flightstack.euler import body_torque_from_euler, coriolis_terms, euler_torque_from_body_trig
 from flightstack.distributed import VehicleLawConfig, vehicle_law_step
+from flightstack.euler import body_torque_from_euler, coriolis_terms, euler_torque_from_body_trig
 from flightstack.observers import (
     force_observer_init,
     force_observer_step,

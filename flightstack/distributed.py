@@ -59,7 +59,7 @@ class LocalTerms(NamedTuple):
     """What vehicle i computes of Eq. (39)-(45) from its own knowledge (all (3,) but sigma)."""
 
     r: np.ndarray       # formation part, goes through [H (x) I3]^-1
-    l: np.ndarray       # APF / obstacle part, applied locally
+    loc: np.ndarray     # APF / obstacle part l_i, applied locally
     e_w: np.ndarray     # X_i - X_t - h_i
     e_X: np.ndarray     # row i of (H (x) I3) e_w
     sigma: float
@@ -131,7 +131,9 @@ def exchange_row(i, r_i, r_all, Hinv):
 
 
 def jacobi_row(i, r_i, x_all, H):
-    """One distributed Jacobi sweep of ``H x = r``, row i: ``x_i = (r_i - sum_{j!=i} H_ij x_j) / H_ii``.
+    """One distributed Jacobi sweep of ``H x = r``, row i.
+
+    ``x_i = (r_i - sum_{j != i} H_ij x_j) / H_ii``.
 
     ``x_all`` holds the in-neighbours' latest published ``x_j`` (rows with ``H[i, j] == 0`` are
     not read).
@@ -214,7 +216,7 @@ def vehicle_law_step(p_W, v_W, p_t, v_t, a_t, p_o, Theta, Theta_dot, d_hat, tau_
     else:
         x_i = exchange_row(i, terms.r, r_all, cfg.Hinv)
     # u_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I - d_hat_i      (Eq. (69))
-    u_W = -cfg.mass * (x_i + terms.l) - d_hat
+    u_W = -cfg.mass * (x_i + terms.loc) - d_hat
     u_W[2] += cfg.mass * cfg.g
     # Eq. (46) with the tilt limit, command filter; thrust T = ||u|| (Eq. (7))
     Ua = limit_tilt(u_W / cfg.mass, att_p.tilt_max, att_p.ua3_min)

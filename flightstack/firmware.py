@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from comms.bus import NeighbourState
+from comms.bus import FLAG_IN_FIELD, FLAG_VALID, NeighbourState
 from comms.frames import LocalTangent
 from comms.hil import (
     ActuatorEncoder,
@@ -283,8 +283,10 @@ class Firmware:
             lg["Theta_hat"][j] = Theta
             lg["x_term"][j] = out.x
             self.n_logged += 1
+        valid = bool(np.all(np.isfinite(out.omega_cmd)) and np.all(np.isfinite(out.x)))
+        flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if out.in_any > 0.5 else 0)
         msg = NeighbourState(i, self.k, t, tuple(p_W), tuple(v_W), tuple(out.r), tuple(out.x),
-                             int(out.in_any > 0.5))
+                             flags)
         self.k += 1
         self.counters.steps += 1
         return controls, msg

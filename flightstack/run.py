@@ -56,8 +56,9 @@ def _progress(out: Path, duration: float, t_start: float) -> str | None:
     eta = (duration - t_s) / rtf if rtf > 0 else float("inf")
     width = 30
     done = int(width * min(1.0, t_s / duration))
+    wall_now = time.perf_counter() - t_start
     return (f"\r[{'#' * done}{'.' * (width - done)}] t = {t_s:6.2f}/{duration:g} s  "
-            f"{rtf:5.2f}x real time  ETA {eta:5.0f} s  (wall {time.perf_counter() - t_start:.0f} s)")
+            f"{rtf:5.2f}x real time  ETA {eta:5.0f} s  (wall {wall_now:.0f} s)")
 
 
 def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:

@@ -25,12 +25,12 @@ from flightstack.firmware import VehicleCore
 from flightstack.sim import kernel
 
 
-class _Stop(Exception):
+class _StopError(Exception):
     pass
 
 
 def _on_signal(signum, _frame):
-    raise _Stop(signal.Signals(signum).name)
+    raise _StopError(signal.Signals(signum).name)
 
 
 def loop_stats(arrive: np.ndarray, done: np.ndarray, period_s: float) -> dict:
@@ -94,7 +94,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         bus_timeout = scn.firmware.bus_timeout_s
         with Bus(i, cfg, needed) as bus:
             if not bus.wait_peers(peer_timeout_s):
-                raise _Stop(f"peers {needed} not reachable on the bus within "
+                raise _StopError(f"peers {needed} not reachable on the bus within "
                             f"{peer_timeout_s:g} s")
             info["ready_s"] = time.perf_counter() - t_start
             sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
@@ -118,7 +118,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                 sock.close()
                 bus_stats = bus.stats()
         info["ok"] = True
-    except _Stop as exc:
+    except _StopError as exc:
         info["reason"] = str(exc)
     except (OSError, ValueError) as exc:
         info["reason"] = f"{type(exc).__name__}: {exc}"

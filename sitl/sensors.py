@@ -47,7 +47,7 @@ class SensorModel:
 
 
 def load_sensors(vehicle_file: str | Path) -> SensorModel:
-    """The ``[sensors]`` table of ``vehicle_file`` (defaults when absent); ConfigError on mistakes."""
+    """The ``[sensors]`` table of ``vehicle_file`` (defaults when absent); ConfigError if wrong."""
     file = str(vehicle_file)
     with open(vehicle_file, "rb") as fh:
         doc = tomllib.load(fh)

@@ -29,12 +29,12 @@ TRUTH_NPZ = "sitl_truth.npz"
 SITL_JSON = "sitl.json"
 
 
-class _Stop(Exception):
+class _StopError(Exception):
     """Raised by the signal handler to leave the loop cleanly."""
 
 
 def _on_signal(signum, _frame):
-    raise _Stop(signal.Signals(signum).name)
+    raise _StopError(signal.Signals(signum).name)
 
 
 def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> None:
@@ -74,7 +74,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                 c, _addr = s.accept()
             except TimeoutError:
                 info["reason"] = f"vehicle {i} did not connect within {connect_timeout_s:g} s"
-                raise _Stop(info["reason"]) from None
+                raise _StopError(info["reason"]) from None
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conns.append(c)
         for i, c in enumerate(conns):  # HEARTBEAT first, as PX4's simulator expects
@@ -82,7 +82,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             while core.decoders[i].heartbeats == 0:
                 data = c.recv(65536)
                 if not data:
-                    raise _Stop(f"vehicle {i} closed its link before its HEARTBEAT")
+                    raise _StopError(f"vehicle {i} closed its link before its HEARTBEAT")
                 core.decoders[i].feed(data)
             c.setblocking(False)
         print(f"sitl: {n} vehicles connected, flying {core.world.info['duration_s']:g} s "
@@ -101,13 +101,13 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             while pending:
                 ready, _, _ = select.select([conns[i] for i in pending], [], [], timeout)
                 if not ready:
-                    raise _Stop(f"vehicles {sorted(pending)} did not answer step "
+                    raise _StopError(f"vehicles {sorted(pending)} did not answer step "
                                 f"{core.world.k} within {timeout:g} s")
                 for c in ready:
                     i = fd_to_i[c.fileno()]
                     data = c.recv(65536)
                     if not data:
-                        raise _Stop(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
+                        raise _StopError(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
                     if core.take_actuators(i, data):
                         pending.discard(i)
             if core.done:
@@ -125,7 +125,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             if now >= next_status:
                 _write_status(out, core.world.t, core.world.info["duration_s"], now)
                 next_status = now + 0.25
-    except _Stop as exc:
+    except _StopError as exc:
         info["reason"] = info["reason"] or str(exc)
     except OSError as exc:
         info["reason"] = f"link error: {exc}"

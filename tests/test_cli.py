@@ -75,12 +75,17 @@ def test_bad_command_line_values_exit_2(args, capsys):
     assert "error:" in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("args", [["run"], ["sitl"], ["vehicle", "--id", "0"], ["router"]])
-def test_unimplemented_commands_exit_1(args, capsys):
-    """GIVEN a declared but unimplemented command WHEN run THEN exit 1, 'not implemented yet'."""
-    assert cli.main(args) == 1
+@pytest.mark.parametrize("args, key", [
+    (["vehicle", "--id", "9"], "--id"),
+    (["sim", "--firmware", "--variant", "literal", "--duration", "0.1"], "--firmware"),
+    (["sim", "--noise", "--duration", "0.1"], "--noise"),
+])
+def test_bad_firmware_options_exit_2(args, key, capsys, tmp_path):
+    """GIVEN a vehicle id outside the scenario, the literal variant on the firmware path, or
+    sensor noise for the ideal-sensor sim WHEN run THEN exit 2 naming the option, no traceback."""
+    assert cli.main([*args, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
-    assert "not implemented yet" in err and args[0] in err
+    assert "error:" in err and key in err and "Traceback" not in err
 
 
 def test_version(capsys):

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients
 from flightstack.distributed import exchange_row, jacobi_row, local_formation_terms
-from flightstack.position_law import PositionParams, field_membership, position_law
+from flightstack.position_law import field_membership, position_law
 from flightstack.scenario import load_scenario
 from flightstack.sim import build
 
@@ -56,7 +56,7 @@ def test_rows_reproduce_swarm_law(paper_built, seed, spread):
     r_all = np.array([t.r for t in terms])
     for i in range(4):
         x_i = exchange_row(i, terms[i].r, r_all, cfg.Hinv)
-        u_i = -cfg.mass[i] * (x_i + terms[i].l) - d_hat[i]
+        u_i = -cfg.mass[i] * (x_i + terms[i].loc) - d_hat[i]
         u_i[2] += cfg.mass[i] * cfg.g
         np.testing.assert_allclose(u_i, ref.u_W[i], rtol=0, atol=1e-9)
         np.testing.assert_allclose(terms[i].e_X, ref.e_X[i], atol=1e-12)

@@ -69,8 +69,9 @@ def test_lockstep_hil_messages(sitl_proc):
     """GIVEN the SITL and four bare pymavlink clients
     WHEN each sends HEARTBEAT and then answers every HIL_SENSOR
     THEN step k's messages carry time_usec = k * 2000, HIL_SENSOR has the honest
-    fields_updated bits and a specific force of about -g on z (FRD, level, hover thrust), HIL_GPS and
-    HIL_STATE_QUATERNION arrive, and no vehicle gets step k+1 before all answered step k."""
+    fields_updated bits and a specific force of about -g on z (FRD, level, hover thrust),
+    HIL_GPS and HIL_STATE_QUATERNION arrive, and no vehicle gets step k+1 before all
+    answered step k."""
     proc, out = sitl_proc
     deadline = time.monotonic() + 120
     socks = [_connect(BASE + i, deadline) for i in range(4)]
