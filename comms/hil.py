@@ -37,6 +37,7 @@ from comms.frames import (  # noqa: E402
     mm_to_m,
     ned_to_enu,
     quat_NF_from_euler,
+    velocity_ned_cm_s,
 )
 
 #: HIL_SENSOR fields_updated bits: accel x/y/z (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
@@ -78,8 +79,8 @@ class HilEncoder:
         """HIL_GPS: 3-D fix, lat/lon degE7, alt mm AMSL, NED velocity cm/s."""
         lat, lon, alt = self.tangent.geodetic_from_W(fix.p_W)
         v_N = enu_to_ned(fix.v_W)
-        vn, ve, vd = (int(round(100.0 * c)) for c in v_N)
-        speed = int(round(100.0 * math.hypot(v_N[0], v_N[1])))
+        vn, ve, vd = velocity_ned_cm_s(fix.v_W)   # int16, saturating
+        speed = min(65535, int(round(100.0 * math.hypot(v_N[0], v_N[1]))))
         cog = int(round(math.degrees(math.atan2(v_N[1], v_N[0])) % 360.0 * 100.0)) % 36000
         msg = mav.MAVLink_hil_gps_message(
             t_usec, 3, deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt), eph_cm, eph_cm,
@@ -91,9 +92,8 @@ class HilEncoder:
         q = quat_NF_from_euler(s.truth_Theta)
         w_F = flu_to_frd(s.truth_w_B)
         lat, lon, alt = self.tangent.geodetic_from_W(s.truth_p_W)
-        v_N = enu_to_ned(s.truth_v_W)
         a_N = enu_to_ned(s.truth_a_W)
-        vx, vy, vz = (max(-32768, min(32767, int(round(100.0 * c)))) for c in v_N)
+        vx, vy, vz = velocity_ned_cm_s(s.truth_v_W)   # int16, saturating
         ax, ay, az = (max(-32768, min(32767, int(round(c / 9.80665 * 1000.0)))) for c in a_N)
         msg = mav.MAVLink_hil_state_quaternion_message(
             t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2], deg_to_e7(lat),

@@ -32,7 +32,11 @@ from flightstack.attitude_law import (
     limit_tilt,
     wrap_pi,
 )
-from flightstack.distributed import VehicleLawConfig, vehicle_law_step
+from flightstack.distributed import (
+    VehicleLawConfig,
+    vehicle_attitude_step,
+    vehicle_position_step,
+)
 from flightstack.euler import body_torque_from_euler, coriolis_terms, euler_torque_from_body_trig
 from flightstack.observers import (
     force_observer_init,
@@ -65,6 +69,8 @@ class ChainConfig(NamedTuple):
     #: 0 / 1: the distributed law (LAW_EXCHANGE / LAW_JACOBI of flightstack.distributed), each
     #: vehicle using the others' states and terms of the previous step, as the firmware does.
     law: int
+    #: the position law (and the bus) run every ``pos_div`` control steps (distributed law only)
+    pos_div: int
     kf: float
     ktau: float
     arm_l: float
@@ -176,6 +182,13 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
     v_prev = np.zeros((n, 3))
     r_prev = np.zeros((n, 3))
     x_prev = np.zeros((n, 3))
+    # position-step outputs, held between position steps
+    u_ff = np.zeros((n, 3))
+    u_all = np.zeros((n, 3))
+    sig_all = np.ones(n)
+    e_all = np.zeros((n, 3))
+    r_new = np.zeros((n, 3))
+    x_new = np.zeros((n, 3))
     # disturbance work buffers of the plant substeps (filled per substep, read-only downstream)
     d0 = np.empty((n, 3))
     dm = np.empty((n, 3))
@@ -213,44 +226,44 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
         dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, p_o, zero3, apf_p)
         d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
         if cfg.law >= 0:
-            # 4.-8. per vehicle, from the others' states and terms of step k-1 (the bus)
-            u_all = np.empty((n, 3))
-            sig_all = np.empty(n)
-            e_all = np.empty((n, 3))
-            r_new = np.empty((n, 3))
-            x_new = np.empty((n, 3))
+            # 4.-8. per vehicle, from the others' states and terms of the previous bus step
+            new_pos = k % cfg.pos_div == 0
             for i in range(n):
-                p_known = p_prev.copy()
-                v_known = v_prev.copy()
-                p_known[i] = state.p_W[i]
-                v_known[i] = state.v_W[i]
                 vcfg = VehicleLawConfig(i, cfg.law, cfg.h, cfg.H, cfg.Hinv, cfg.mass[i],
                                         cfg.inertia[i], cfg.g, cfg.psi_d, cfg.thrust_min,
                                         cfg.thrust_max, cfg.kf, cfg.ktau, cfg.arm_l,
                                         cfg.omega_min, cfg.omega_max)
-                out = vehicle_law_step(p_known, v_known, p_t, v_t, a_t, p_o, state.Theta[i],
-                                       state.Theta_dot[i], d_hat[i], tau_d_hat[i], filt_x[i],
-                                       filt_xd[i], in_any[i], in_obs[i], r_prev, x_prev, vcfg,
-                                       apf_p, pos_p, att_p, dt)
-                omega_cmd[i] = out.omega_cmd
-                sat[i] = out.sat
-                Theta_d_all[i] = out.Theta_d
-                tau_B_cmd[i] = out.tau_B
-                thrust_cmd[i] = out.thrust
-                filt_x[i] = out.filt_x
-                filt_xd[i] = out.filt_xd
-                in_any[i] = out.in_any
-                in_obs[i] = out.in_obs
-                u_all[i] = out.u_W
-                sig_all[i] = out.sigma
-                e_all[i] = out.e_w
-                r_new[i] = out.r
-                x_new[i] = out.x
+                if new_pos:
+                    p_known = p_prev.copy()
+                    v_known = v_prev.copy()
+                    p_known[i] = state.p_W[i]
+                    v_known[i] = state.v_W[i]
+                    po = vehicle_position_step(p_known, v_known, p_t, v_t, a_t, p_o, in_any[i],
+                                               in_obs[i], r_prev, x_prev, vcfg, apf_p, pos_p)
+                    u_ff[i] = po.u_ff_W
+                    in_any[i] = po.in_any
+                    in_obs[i] = po.in_obs
+                    sig_all[i] = po.sigma
+                    e_all[i] = po.e_w
+                    r_new[i] = po.r
+                    x_new[i] = po.x
+                at = vehicle_attitude_step(u_ff[i], d_hat[i], state.Theta[i],
+                                           state.Theta_dot[i], tau_d_hat[i], filt_x[i],
+                                           filt_xd[i], vcfg, att_p, dt)
+                omega_cmd[i] = at.omega_cmd
+                sat[i] = at.sat
+                Theta_d_all[i] = at.Theta_d
+                tau_B_cmd[i] = at.tau_B
+                thrust_cmd[i] = at.thrust
+                filt_x[i] = at.filt_x
+                filt_xd[i] = at.filt_xd
+                u_all[i] = at.u_W
             d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
-            p_prev = state.p_W.copy()
-            v_prev = state.v_W.copy()
-            r_prev = r_new
-            x_prev = x_new
+            if new_pos:
+                p_prev = state.p_W.copy()
+                v_prev = state.v_W.copy()
+                r_prev = r_new.copy()
+                x_prev = x_new.copy()
             pos = PositionOutput(u_all, u_all, e_all, e_all, sig_all, in_obs, u_all)
         else:
             # 4. switches

@@ -168,17 +168,10 @@ class VehicleLawConfig(NamedTuple):
     omega_max: float
 
 
-class VehicleLawOutput(NamedTuple):
-    """One control step of vehicle i: commands, new controller state, what to publish."""
+class PositionStepOutput(NamedTuple):
+    """The position part of vehicle i's step (run at the position rate, held in between)."""
 
-    omega_cmd: np.ndarray   # (4,) rotor speed commands, rad/s
-    sat: np.ndarray         # (4,) bool, rotors at a limit
-    u_W: np.ndarray         # (3,) Eq. (69) force
-    thrust: float
-    tau_B: np.ndarray       # (3,) commanded body torque
-    Theta_d: np.ndarray     # (3,) filtered attitude command used this step
-    filt_x: np.ndarray      # command filter state for the next step
-    filt_xd: np.ndarray
+    u_ff_W: np.ndarray      # (3,) Eq. (69) without the -d_hat term: -m (x + l) + m g z_I
     in_any: float
     in_obs: float
     r: np.ndarray           # this step's formation term (published)
@@ -188,13 +181,27 @@ class VehicleLawOutput(NamedTuple):
     U: float                # potential of the swarm as vehicle i knows it
 
 
-def vehicle_law_step(p_W, v_W, p_t, v_t, a_t, p_o, Theta, Theta_dot, d_hat, tau_d_hat,
-                     filt_x, filt_xd, in_any_prev, in_obs_prev, r_all, x_all, cfg, apf_p,
-                     pos_p, att_p, dt):
-    """Vehicle ``cfg.i``'s control step: APF (Eq. (16)), switches (Eq. (42)), the distributed
-    Eq. (69), tilt limit and Eq. (46), command filter, Eq. (50), ``tau_B = W^-T tau_Theta`` and
-    the Eq. (6) mixer. ``p_W``/``v_W`` (N, 3) as in :func:`local_formation_terms`; ``r_all``,
-    ``x_all`` (N, 3) the others' published terms of the previous bus step.
+class AttitudeStepOutput(NamedTuple):
+    """The attitude part of vehicle i's step (run at the loop rate)."""
+
+    omega_cmd: np.ndarray   # (4,) rotor speed commands, rad/s
+    sat: np.ndarray         # (4,) bool, rotors at a limit
+    u_W: np.ndarray         # (3,) the force demanded this step, u_ff - d_hat
+    thrust: float
+    tau_B: np.ndarray       # (3,) commanded body torque
+    Theta_d: np.ndarray     # (3,) filtered attitude command used this step
+    filt_x: np.ndarray      # command filter state for the next step
+    filt_xd: np.ndarray
+
+
+def vehicle_position_step(p_W, v_W, p_t, v_t, a_t, p_o, in_any_prev, in_obs_prev, r_all,
+                          x_all, cfg, apf_p, pos_p):
+    """Vehicle ``cfg.i``'s position step: APF (Eq. (16)), switches (Eq. (42)) and the
+    distributed Eq. (69) without its ``-d_hat`` term, which the attitude step subtracts at the
+    loop rate (so the observer's estimate is applied as fresh as it is).
+
+    ``p_W``/``v_W`` (N, 3) as in :func:`local_formation_terms`; ``r_all``, ``x_all`` (N, 3) the
+    others' published terms of the previous bus step.
     """
     i = cfg.i
     n = p_W.shape[0]
@@ -215,9 +222,20 @@ def vehicle_law_step(p_W, v_W, p_t, v_t, a_t, p_o, Theta, Theta_dot, d_hat, tau_
         x_i = jacobi_row(i, terms.r, x_all, cfg.H)
     else:
         x_i = exchange_row(i, terms.r, r_all, cfg.Hinv)
-    # u_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I - d_hat_i      (Eq. (69))
-    u_W = -cfg.mass * (x_i + terms.loc) - d_hat
-    u_W[2] += cfg.mass * cfg.g
+    # u_i + d_hat_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I      (Eq. (69))
+    u_ff = -cfg.mass * (x_i + terms.loc)
+    u_ff[2] += cfg.mass * cfg.g
+    U = apf_potential(p_W, p_t, p_o, apf_p)
+    return PositionStepOutput(u_ff, in_any[i], in_obs[i], terms.r, x_i, terms.e_w,
+                              terms.sigma, U)
+
+
+def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg,
+                          att_p, dt):
+    """Vehicle ``cfg.i``'s attitude step: ``u = u_ff - d_hat`` (Eq. (69)), tilt limit and
+    Eq. (46), command filter, Eq. (50), ``tau_B = W^-T tau_Theta`` and the Eq. (6) mixer."""
+    # u_i = (u_i + d_hat_i) - d_hat_i      (Eq. (69)'s last term, at the loop rate)
+    u_W = u_ff_W - d_hat
     # Eq. (46) with the tilt limit, command filter; thrust T = ||u|| (Eq. (7))
     Ua = limit_tilt(u_W / cfg.mass, att_p.tilt_max, att_p.ua3_min)
     Th_raw = desired_attitude(Ua, cfg.psi_d)
@@ -233,6 +251,4 @@ def vehicle_law_step(p_W, v_W, p_t, v_t, a_t, p_o, Theta, Theta_dot, d_hat, tau_
     wrench = np.array([T_i, tau_B[0], tau_B[1], tau_B[2]])
     om, sat, _ = speeds_from_wrench(wrench, cfg.kf, cfg.ktau, cfg.arm_l, cfg.omega_min,
                                     cfg.omega_max)
-    U = apf_potential(p_W, p_t, p_o, apf_p)
-    return VehicleLawOutput(om, sat, u_W, T_i, tau_B, filt_x.copy(), fx, fxd, in_any[i],
-                            in_obs[i], terms.r, x_i, terms.e_w, terms.sigma, U)
+    return AttitudeStepOutput(om, sat, u_W, T_i, tau_B, filt_x.copy(), fx, fxd)

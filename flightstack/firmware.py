@@ -14,7 +14,9 @@ Per HIL_SENSOR (time ``t_k`` from its ``time_usec``; ``dt`` from consecutive sta
 3. rotor speeds: a first-order model of the commanded speeds (the vehicle file's motor time
    constant) -- the applied force and torque the observers need (no ESC telemetry in HIL);
 4. observers Eq. (27), Eq. (36) (low-passed when the sensors are noisy);
-5. neighbour states and terms of bus step k-1 -> :func:`flightstack.distributed.vehicle_law_step`;
+5. every ``firmware.position_divider`` steps: neighbour states and terms of the previous bus
+   step -> :func:`flightstack.distributed.vehicle_position_step`; every step
+   :func:`flightstack.distributed.vehicle_attitude_step` (Eq. (46), (50), mixer);
 6. rotor speeds -> normalised HIL_ACTUATOR_CONTROLS; this step's state and terms published.
 """
 
@@ -61,7 +63,7 @@ class StepOut:
     """What one firmware step produces."""
 
     actuator_bytes: bytes
-    publish: NeighbourState
+    publish: NeighbourState | None
     omega_cmd: np.ndarray
 
 
@@ -149,6 +151,9 @@ class Firmware:
         self.n_logged = 0
         lpf = fw.observer_lpf_wn if self.noise else 0.0
         self.lpf_wn = lpf
+        self.pos_div = fw.position_divider
+        self.u_ff = np.zeros(3)
+        self.sigma = 1.0
 
     # ---------------------------------------------------------------------------------------
     def on_message(self, m) -> None:
@@ -173,11 +178,21 @@ class Firmware:
         return (ld.p_W + ld.v_W * tau + 0.5 * ld.a_W * tau * tau, ld.v_W + ld.a_W * tau,
                 ld.a_W.copy())
 
-    def step(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]) -> tuple[np.ndarray,
-                                                                               NeighbourState]:
+    @property
+    def is_position_step(self) -> bool:
+        """True when the coming step runs the position law (and uses / feeds the bus)."""
+        return self.k % self.pos_div == 0
+
+    @property
+    def bus_seq(self) -> int:
+        """Bus sequence number of the coming position step (its neighbours send seq - 1)."""
+        return self.k // self.pos_div
+
+    def step(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]):
         """One control step at ``imu.t_usec``; ``neighbours`` = bus messages of step k-1.
 
-        Returns ``(omega_cmd (4,), message to publish)``.
+        Returns ``(normalised commands (4,), message to publish or None)``; a message is
+        published at position steps only (every ``firmware.position_divider`` steps).
         """
         kern = self.kern
         i = self.i
@@ -240,27 +255,38 @@ class Firmware:
                 tau_d_hat = self.tau_d_hat + a * (tau_d_hat - self.tau_d_hat)
         self.tau_p_prev = tau_p
         self.d_hat, self.tau_d_hat = d_hat, tau_d_hat
-        # 5. neighbours of step k-1, leader, obstacle -> the control step
-        for j, msg in neighbours.items():
-            self.p_known[j] = msg.p_W
-            self.v_known[j] = msg.v_W
-            self.r_all[j] = msg.r
-            self.x_all[j] = msg.a
-        missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
-        if self.k > 0 and missing > 0:
-            self.counters.neighbour_missing += missing
-        self.p_known[i] = p_W
-        self.v_known[i] = v_W
-        p_t, v_t, a_t = self._leader_at(t)
-        p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
-        out = kern["vehicle_law_step"](self.p_known, self.v_known, p_t, v_t, a_t, p_o, Theta,
-                                       Theta_dot, d_hat, tau_d_hat, self.filt_x, self.filt_xd,
-                                       self.in_any, self.in_obs, self.r_all, self.x_all,
-                                       self.vcfg, self.apf, self.pos_p, self.att_p, dt)
+        # 5. at position steps: neighbours of the previous bus step, leader, obstacle ->
+        #    Eq. (69) without -d_hat (held until the next position step)
+        msg = None
+        if self.is_position_step:
+            for j, nb in neighbours.items():
+                self.p_known[j] = nb.p_W
+                self.v_known[j] = nb.v_W
+                self.r_all[j] = nb.r
+                self.x_all[j] = nb.a
+            missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
+            if self.k > 0 and missing > 0:
+                self.counters.neighbour_missing += missing
+            self.p_known[i] = p_W
+            self.v_known[i] = v_W
+            p_t, v_t, a_t = self._leader_at(t)
+            p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
+            po = kern["vehicle_position_step"](self.p_known, self.v_known, p_t, v_t, a_t, p_o,
+                                               self.in_any, self.in_obs, self.r_all,
+                                               self.x_all, self.vcfg, self.apf, self.pos_p)
+            self.u_ff = po.u_ff_W
+            self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
+            self.sigma = float(po.sigma)
+            self.r_all[i] = po.r
+            self.x_all[i] = po.x
+            valid = bool(np.all(np.isfinite(po.u_ff_W)) and np.all(np.isfinite(po.x)))
+            flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if po.in_any > 0.5 else 0)
+            msg = NeighbourState(i, self.bus_seq, t, tuple(p_W), tuple(v_W), tuple(po.r),
+                                 tuple(po.x), flags)
+        out = kern["vehicle_attitude_step"](self.u_ff, d_hat, Theta, Theta_dot, tau_d_hat,
+                                            self.filt_x, self.filt_xd, self.vcfg, self.att_p,
+                                            dt)
         self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
-        self.in_any, self.in_obs = float(out.in_any), float(out.in_obs)
-        self.r_all[i] = out.r
-        self.x_all[i] = out.x
         # 6. commands as the wire carries them (float32), and the rotor model's input
         controls = np.float32(normalised_from_speed(out.omega_cmd, self.omega_min,
                                                     self.omega_max)).astype(float)
@@ -277,16 +303,12 @@ class Firmware:
             lg["rotor_sat"][j] = out.sat
             lg["d_hat_W"][j] = d_hat
             lg["tau_d_hat"][j] = tau_d_hat
-            lg["sigma"][j] = out.sigma
+            lg["sigma"][j] = self.sigma
             lg["p_hat_W"][j] = p_W
             lg["v_hat_W"][j] = v_W
             lg["Theta_hat"][j] = Theta
-            lg["x_term"][j] = out.x
+            lg["x_term"][j] = self.x_all[i]
             self.n_logged += 1
-        valid = bool(np.all(np.isfinite(out.omega_cmd)) and np.all(np.isfinite(out.x)))
-        flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if out.in_any > 0.5 else 0)
-        msg = NeighbourState(i, self.k, t, tuple(p_W), tuple(v_W), tuple(out.r), tuple(out.x),
-                             flags)
         self.k += 1
         self.counters.steps += 1
         return controls, msg

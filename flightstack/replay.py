@@ -33,12 +33,16 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
         new: dict[int, bytes] = {}
         for i, v in enumerate(vehicles):
             imus = v.feed(out_bytes[i])
-            neigh = {j: decode_state(b) for j, b in prev.items() if j != i}
             for imu in imus:
+                pos_step = v.firmware.is_position_step
+                neigh = ({j: decode_state(b) for j, b in prev.items() if j != i}
+                         if pos_step else {})
                 res = v.step(imu, neigh)
-                new[i] = encode_state(res.publish)
+                if res.publish is not None:
+                    new[i] = encode_state(res.publish)
                 sitl.take_actuators(i, res.actuator_bytes)
-        prev = new
+        if new:
+            prev = new
         if progress is not None and sitl.world.k % 500 == 0:
             progress(sitl.world.t)
         if sitl.done:

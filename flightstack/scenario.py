@@ -310,6 +310,9 @@ class FirmwareParams:
     law: str = param(default="exchange", choices=("exchange", "jacobi"),
                      doc="distributed law: the paper's H^-1 with exchanged terms, or a "
                      "neighbour-only Jacobi solve of H a = r (docs/distributed.md)")
+    position_divider: int = param(default=1, ge=1, le=50,
+                                  doc="the position law and the bus run every this many "
+                                  "loop steps (the attitude loop every step)")
     estimator: str = param(default="kf", choices=("kf", "truth"),
                            doc="position/velocity: filterpy KF (accelerometer + GPS) or "
                            "HIL_STATE_QUATERNION ground truth")

@@ -98,6 +98,7 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
         thrust_min=4.0 * af.kf * af.omega_min**2,
         thrust_max=(en.thrust_max_frac if eng else 1.0) * thrust_max_rotors,
         law=(LAW_JACOBI if scn.firmware.law == "jacobi" else LAW_EXCHANGE) if eng else -1,
+        pos_div=scn.firmware.position_divider,
         kf=af.kf, ktau=af.ktau, arm_l=af.arm_l, omega_min=af.omega_min, omega_max=af.omega_max,
     )
     # World signals on the grids

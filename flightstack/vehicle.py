@@ -107,10 +107,12 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         info["reason"] = "SITL closed the link"
                         break
                     for imu in core.feed(data):
-                        k = fw.k
-                        neigh = bus.wait_for(k - 1, bus_timeout) if k > 0 else {}
+                        neigh = {}
+                        if fw.is_position_step and fw.bus_seq > 0:
+                            neigh = bus.wait_for(fw.bus_seq - 1, bus_timeout)
                         res = core.step(imu, neigh)
-                        bus.publish(res.publish)
+                        if res.publish is not None:
+                            bus.publish(res.publish)
                         sock.sendall(res.actuator_bytes)
                         arrive.append(t_arr)
                         done.append(time.perf_counter())
