@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--realtime", action="store_true",
                    help="pace the SITL to the wall clock (default: lockstep, as fast as it goes)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--wait-gcs", action="store_true",
+                   help="vehicles start disarmed on the ground (SITL ground plane on) and wait "
+                        "for a ground station to arm them")
     sensors(r)
 
     s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
@@ -95,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="where sitl_truth.npz and sitl.json go (default: .)")
     si.add_argument("--duration", type=_positive_float, metavar="S")
     si.add_argument("--realtime", action="store_true")
+    si.add_argument("--ground", action="store_true", help="a ground plane at z = 0")
     sensors(si)
 
     v = sub.add_parser("vehicle", help="one vehicle's firmware process")
@@ -105,6 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--duration", type=_positive_float, metavar="S")
     v.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh json5 config (default: peer on loopback, no multicast)")
+    v.add_argument("--wait-gcs", action="store_true",
+                   help="start disarmed and wait for a ground station to arm")
+    v.add_argument("--params", metavar="FILE",
+                   help="parameter file (NAME VALUE lines, MAVProxy's `param save` format)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
@@ -188,7 +196,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         out = Path("runs") / f"{scenario.name}-run-{stamp}"
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
-                          realtime=args.realtime, progress=not args.no_progress)
+                          realtime=args.realtime, progress=not args.no_progress,
+                          wait_gcs=args.wait_gcs)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -224,14 +233,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             from sitl.server import serve
 
             return serve(load_scenario(args.scenario), args.out, duration_s=args.duration,
-                         noise=args.noise, realtime=args.realtime)
+                         noise=args.noise, realtime=args.realtime,
+                         ground=True if args.ground else None)
         if args.command == "vehicle":
             from flightstack.scenario import load_scenario
             from flightstack.vehicle import vehicle_main
 
             return vehicle_main(load_scenario(args.scenario), args.id, args.out,
                                 duration_s=args.duration, noise=args.noise,
-                                zenoh_config=args.zenoh_config)
+                                zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
+                                params_file=args.params)
         if args.command == "router":
             from comms.router import run_router
 

@@ -40,10 +40,13 @@ from comms.hil import (
     normalised_from_speed,
     speed_from_normalised,
 )
+from flightstack.autopilot import Autopilot, Mode, Snapshot
 from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, VehicleLawConfig
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF, euler_rates_from_gyro
 from flightstack.euler import rotation_matrix
+from flightstack.params import ParamTable, param_specs
 from flightstack.sim import build
+from mixers.output import OutputParams, initial_output_state, output_step, reorder
 from sitl.dynamics import PlantParams, PlantState
 from sitl.sensors import MAG_FIELD_W, load_sensors
 
@@ -55,7 +58,14 @@ NO_OBSTACLE_W = np.array([1.0e6, 1.0e6, 1.0e6])
 
 #: Per-vehicle channels the firmware records at every telemetry sample.
 FIRMWARE_FIELDS = ("t", "Theta_d", "u_W", "thrust_cmd", "tau_B", "omega_cmd", "rotor_sat",
-                   "d_hat_W", "tau_d_hat", "sigma", "p_hat_W", "v_hat_W", "Theta_hat", "x_term")
+                   "d_hat_W", "tau_d_hat", "sigma", "p_hat_W", "v_hat_W", "Theta_hat", "x_term",
+                   "pwm_us", "out_norm", "armed", "mode")
+#: Mode speeds: LAND descent and TAKEOFF climb of the virtual leader, m/s.
+LAND_SPEED = 0.5
+TAKEOFF_SPEED = 1.0
+#: LAND ends (disarm) below this height above z = 0, m.
+LANDED_Z = 0.15
+MOTOR_FRAMES = ("paper", "px4_plus", "ardupilot_plus")
 
 
 @dataclass
@@ -146,7 +156,8 @@ class Firmware:
         self.gps_pending: GpsMsg | None = None
         self.counters = LoopCounters()
         shapes = {"t": (n_log,), "thrust_cmd": (n_log,), "sigma": (n_log,),
-                  "omega_cmd": (n_log, 4), "rotor_sat": (n_log, 4)}
+                  "omega_cmd": (n_log, 4), "rotor_sat": (n_log, 4), "pwm_us": (n_log, 4),
+                  "out_norm": (n_log, 4), "armed": (n_log,), "mode": (n_log,)}
         self.log = {k: np.zeros(shapes.get(k, (n_log, 3))) for k in FIRMWARE_FIELDS}
         self.n_logged = 0
         lpf = fw.observer_lpf_wn if self.noise else 0.0
@@ -154,8 +165,81 @@ class Firmware:
         self.pos_div = fw.position_divider
         self.u_ff = np.zeros(3)
         self.sigma = 1.0
+        # parameters (one table: MAVLink, docs, and what the laws use)
+        self.params = ParamTable(param_specs(scn))
+        self._params_version = -1
+        self.thrust_max_rotors = 4.0 * plant.kf * plant.omega_max ** 2
+        self.pwm_min = float(scn.airframe.pwm_min_us)
+        self.out_state = initial_output_state()
+        self.out_p: OutputParams | None = None
+        self.motor_frame = "paper"
+        self._apply_params()
+        # arming and modes (the autopilot sets them; see flightstack.autopilot)
+        self.armed = bool(fw.arm_at_start)
+        self.mode = Mode.FORMATION
+        self.ref_p: np.ndarray | None = None
+        self.ref_t = 0.0
+        self.takeoff_alt = 2.0
+        self.landed = False
+        self.out_norm = np.zeros(4)
+        self.pwm_us = np.full(4, self.pwm_min)
+        self.last_gps_s = -1e9
+        self.last_p = state0.p_W[i].copy()
+        self.last_v = np.zeros(3)
+        self.last_Theta = state0.Theta[i].copy()
+        self.last_w = np.zeros(3)
+        self.last_valid = True
+        self.last_sat = False
+        self.last_e = float("inf")
 
     # ---------------------------------------------------------------------------------------
+    def _apply_params(self) -> None:
+        """Rebuild what the laws use from the parameter table (at the start of a step)."""
+        t = self.params
+        if t.version == self._params_version:
+            return
+        self.pos_p, self.att_p, self.apf, self.fobs_p, self.tobs_p = t.apply(
+            self.pos_p, self.att_p, self.apf, self.fobs_p, self.tobs_p)
+        if self.noise:
+            self.lpf_wn = t.value_of("fw.observer_lpf_wn")
+        self.vcfg = self.vcfg._replace(
+            thrust_max=t.value_of("mot.thrust_max_frac") * self.thrust_max_rotors)
+        self.out_p = OutputParams(self.omega_min, self.omega_max, t.value_of("mot.pwm_min_us"),
+                                  t.value_of("mot.pwm_max_us"), t.value_of("mot.spin_min"),
+                                  t.value_of("mot.thrust_expo"), t.value_of("mot.slew_rate"))
+        self.motor_frame = MOTOR_FRAMES[int(t.value_of("mot.order"))]
+        self.bus_timeout_s = t.value_of("fw.bus_timeout_s")
+        self._params_version = t.version
+
+    def set_mode(self, mode: Mode, t: float) -> None:
+        """Enter ``mode`` at time ``t``: HOLD, LAND and TAKEOFF start from the current slot."""
+        if mode == self.mode:
+            return
+        self.mode = mode
+        self.ref_p = self.last_p.copy()
+        self.ref_t = t
+        self.landed = False
+
+    def _virtual_leader(self, t: float):
+        """Leader position, velocity, acceleration that put this vehicle's slot where the mode
+        wants it (HOLD: still; TAKEOFF: climbing to the altitude; LAND: descending)."""
+        h = self.vcfg.h[self.i]
+        ref = self.ref_p
+        tau = t - self.ref_t
+        v = np.zeros(3)
+        p = ref.copy()
+        if self.mode == Mode.TAKEOFF:
+            z = min(self.takeoff_alt, ref[2] + TAKEOFF_SPEED * tau)
+            if ref[2] + TAKEOFF_SPEED * tau < self.takeoff_alt:
+                v[2] = TAKEOFF_SPEED
+            p[2] = z
+        elif self.mode == Mode.LAND:
+            z = max(0.0, ref[2] - LAND_SPEED * tau)
+            if z > 0.0:
+                v[2] = -LAND_SPEED
+            p[2] = z
+        return p - h, v, np.zeros(3)
+
     def on_message(self, m) -> None:
         """Take a non-IMU message of the HIL link (applied at the next IMU step)."""
         if isinstance(m, TruthMsg):
@@ -196,6 +280,7 @@ class Firmware:
         """
         kern = self.kern
         i = self.i
+        self._apply_params()   # a PARAM_SET of the last step takes effect now
         first = self.t_prev_usec is None
         if first:
             dt = self.dt_nominal
@@ -220,6 +305,7 @@ class Firmware:
                 self.kf.predict(f_W - np.array([0.0, 0.0, self.g]), dt)
             if self.gps_pending is not None:
                 self.kf.update_gps(self.gps_pending.p_W, self.gps_pending.v_W)
+                self.last_gps_s = self.gps_pending.t_usec * 1e-6
                 self.gps_pending = None
             p_W, v_W = self.kf.p_W, self.kf.v_W
         # 3. rotor speeds: w_dot = (w_cmd - w) / tau_motor, exact over the period
@@ -269,7 +355,10 @@ class Firmware:
                 self.counters.neighbour_missing += missing
             self.p_known[i] = p_W
             self.v_known[i] = v_W
-            p_t, v_t, a_t = self._leader_at(t)
+            if self.mode == Mode.FORMATION or self.ref_p is None:
+                p_t, v_t, a_t = self._leader_at(t)
+            else:
+                p_t, v_t, a_t = self._virtual_leader(t)
             p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
             po = kern["vehicle_position_step"](self.p_known, self.v_known, p_t, v_t, a_t, p_o,
                                                self.in_any, self.in_obs, self.r_all,
@@ -287,10 +376,26 @@ class Firmware:
                                             self.filt_x, self.filt_xd, self.vcfg, self.att_p,
                                             dt)
         self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
-        # 6. commands as the wire carries them (float32), and the rotor model's input
-        controls = np.float32(normalised_from_speed(out.omega_cmd, self.omega_min,
-                                                    self.omega_max)).astype(float)
-        self.omega_cmd = speed_from_normalised(controls, self.omega_min, self.omega_max)
+        # 6. commands as the wire carries them (float32), and the rotor model's input;
+        #    disarmed: zero (the ESCs stop the rotors)
+        valid = bool(np.all(np.isfinite(out.omega_cmd)))
+        if self.armed and valid:
+            controls = np.float32(normalised_from_speed(out.omega_cmd, self.omega_min,
+                                                        self.omega_max)).astype(float)
+            self.omega_cmd = speed_from_normalised(controls, self.omega_min, self.omega_max)
+        else:
+            controls = np.zeros(4)
+            self.omega_cmd = np.zeros(4)
+        # the hardware outputs (output stage): normalised and PWM, in the chosen motor order
+        self.out_state, out_norm, pwm = output_step(self.out_state, self.omega_cmd,
+                                                    self.armed and valid, self.out_p, dt)
+        self.out_norm = reorder(out_norm, self.motor_frame)
+        self.pwm_us = reorder(pwm, self.motor_frame)
+        if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < 0.3:
+            self.landed = True
+        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, Theta, imu.w_B
+        self.last_valid, self.last_sat = valid, bool(np.any(out.sat))
+        self.last_e = float(np.linalg.norm(p_W - self._leader_at(t)[0] - self.vcfg.h[i]))
         if self.k % self.log_every == 0 and self.n_logged < self.n_log:
             j = self.n_logged
             lg = self.log
@@ -308,6 +413,10 @@ class Firmware:
             lg["v_hat_W"][j] = v_W
             lg["Theta_hat"][j] = Theta
             lg["x_term"][j] = self.x_all[i]
+            lg["pwm_us"][j] = self.pwm_us
+            lg["out_norm"][j] = self.out_norm
+            lg["armed"][j] = float(self.armed)
+            lg["mode"][j] = float(self.mode)
             self.n_logged += 1
         self.k += 1
         self.counters.steps += 1
@@ -319,16 +428,24 @@ class Firmware:
 
 
 class VehicleCore:
-    """The firmware behind its HIL codec: bytes in, bytes and bus messages out."""
+    """The firmware behind its HIL codec and its autopilot: bytes in, bytes and bus messages out."""
 
     def __init__(self, scn, vehicle_id: int, kern: dict, *, duration_s: float | None = None,
-                 noise: bool | None = None) -> None:
+                 noise: bool | None = None, wait_gcs: bool = False) -> None:
         sp = scn.sitl
         tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
         self.firmware = Firmware(scn, vehicle_id, kern, duration_s=duration_s, noise=noise)
         self.decoder = HilDecoder(tangent)
         self.encoder = ActuatorEncoder(vehicle_id)
-        self.armed = True
+        armed = bool(scn.firmware.arm_at_start) and not wait_gcs
+        self.autopilot = Autopilot(vehicle_id, self.firmware.params, tangent)
+        if armed:
+            self.autopilot.set_armed(0.0, True, "scenario")
+        self.firmware.armed = self.autopilot.armed
+
+    @property
+    def armed(self) -> bool:
+        return self.autopilot.armed
 
     def heartbeat(self) -> bytes:
         return self.encoder.heartbeat(self.armed)
@@ -344,6 +461,21 @@ class VehicleCore:
         return imus
 
     def step(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]) -> StepOut:
-        controls, msg = self.firmware.step(imu, neighbours)
-        data = self.encoder.actuators(imu.t_usec, controls, self.armed, lockstep=True)
+        ap, fw = self.autopilot, self.firmware
+        t = imu.t_usec * 1e-6
+        if ap.mode != fw.mode:
+            fw.takeoff_alt = getattr(ap, "takeoff_alt_m", fw.takeoff_alt)
+            fw.set_mode(ap.mode, t)
+        fw.armed = ap.armed
+        controls, msg = fw.step(imu, neighbours)
+        if fw.landed and ap.armed:
+            ap.set_armed(t, False, "landed")
+        data = self.encoder.actuators(imu.t_usec, controls, fw.armed, lockstep=True)
         return StepOut(data, msg, controls)
+
+    def snapshot(self, t_usec: int, load: float) -> Snapshot:
+        """What the autopilot reports after the last step."""
+        fw = self.firmware
+        return Snapshot(t_usec, fw.last_Theta, fw.last_w, fw.last_p, fw.last_v, fw.out_norm,
+                        fw.pwm_us, (fw.t_prev_usec or 0) * 1e-6, fw.last_gps_s, load,
+                        fw.in_any > 0.5, fw.last_sat, fw.last_e, fw.last_valid)

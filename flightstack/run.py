@@ -112,7 +112,8 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
 
 
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
-        realtime: bool = False, progress: bool = True) -> tuple[int, dict | None]:
+        realtime: bool = False, progress: bool = True,
+        wait_gcs: bool = False) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``."""
     from flightstack.replay import replay
 
@@ -138,7 +139,9 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     interrupted = False
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     try:
-        sitl_extra = extra + (["--realtime"] if realtime else [])
+        sitl_extra = extra + (["--realtime"] if realtime else []) + (
+            ["--ground"] if wait_gcs else [])
+        veh_extra = extra + (["--wait-gcs"] if wait_gcs else [])
         lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
         logs.append(lf)
         procs["sitl"] = subprocess.Popen(_child_cmd("sitl", scn.path, out, sitl_extra),
@@ -147,7 +150,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             lf = open(out / f"vehicle_{i}.log", "w")  # noqa: SIM115
             logs.append(lf)
             procs[f"vehicle_{i}"] = subprocess.Popen(
-                _child_cmd("vehicle", scn.path, out, ["--id", str(i), *extra]),
+                _child_cmd("vehicle", scn.path, out, ["--id", str(i), *veh_extra]),
                 stdout=lf, stderr=subprocess.STDOUT, env=env)
         (out / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         while procs["sitl"].poll() is None:

@@ -301,6 +301,9 @@ class SitlParams:
                                     doc="obstacle sensor range, to the obstacle's surface")
     step_timeout_s: float = param(default=10.0, unit="s", gt=0.0,
                                   doc="lockstep: longest wait for a vehicle's actuator answer")
+    ground: bool = param(default=False,
+                         doc="a ground plane at z = 0 (the paper's start dips below it, so off "
+                         "by default; `run --wait-gcs` turns it on)")
 
 
 @dataclass(frozen=True)
@@ -327,6 +330,15 @@ class FirmwareParams:
                                doc="vehicle i listens on tcp/127.0.0.1:(bus_base_port + i)")
     hil_base_port: int = param(default=4560, ge=1024, le=65000,
                                doc="SITL serves vehicle i on TCP 127.0.0.1:(hil_base_port + i)")
+    gcs_base_port: int = param(default=18570, ge=1024, le=65000,
+                               doc="vehicle i's ground-station link binds UDP "
+                               "127.0.0.1:(gcs_base_port + i)")
+    gcs_stream_port: int = param(default=14550, ge=0, le=65000,
+                                 doc="where the GCS link streams until a ground station talks "
+                                 "to it (QGroundControl's port; 0 = nowhere)")
+    arm_at_start: bool = param(default=True,
+                               doc="vehicles arm at t = 0 in FORMATION mode; false (or `run "
+                               "--wait-gcs`): they wait disarmed for the ground station")
 
 
 @dataclass(frozen=True)

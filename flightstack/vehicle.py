@@ -4,7 +4,9 @@ Opens its Zenoh bus (peer on loopback by default, or ``--zenoh-config FILE``), w
 other vehicle is reachable, connects to the SITL's TCP 4560+i, sends HEARTBEAT, then runs one
 control step per HIL_SENSOR: bus messages of step k-1 (waited for, bounded), the firmware step
 (:class:`flightstack.firmware.VehicleCore`), publish step k, answer HIL_ACTUATOR_CONTROLS.
-Loop timing is recorded per step. On exit for any reason (SITL closed the link, SIGINT/SIGTERM,
+Loop timing is recorded per step. Its ground-station link (:class:`comms.gcs.GcsLink`, UDP
+18570+i, sysid i+1) is served between steps by :class:`flightstack.autopilot.Autopilot` and
+logged to ``gcs_<i>.tlog``. On exit for any reason (SITL closed the link, SIGINT/SIGTERM,
 an error) it writes ``vehicle_<i>.npz`` (its telemetry) and ``vehicle_<i>.json`` (counters).
 """
 
@@ -21,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from comms.bus import Bus, config_from_file, loopback_peer_config
+from comms.gcs import GcsLink
 from flightstack.firmware import VehicleCore
+from flightstack.params import load_params
 from flightstack.sim import kernel
 
 
@@ -70,7 +74,8 @@ def _connect(port: int, timeout_s: float) -> socket.socket:
 
 def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = None,
                  noise: bool | None = None, zenoh_config: str | None = None,
-                 peer_timeout_s: float = 120.0) -> int:
+                 peer_timeout_s: float = 120.0, wait_gcs: bool = False,
+                 params_file: str | None = None) -> int:
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -85,14 +90,19 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     t_start = time.perf_counter()
     try:
         kern = kernel(True)
-        core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise)
+        core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise, wait_gcs=wait_gcs)
         fw = core.firmware
+        ap = core.autopilot
+        if params_file:
+            refused = load_params(fw.params, params_file)
+            info["params_file"] = {"path": str(params_file), "refused": refused}
         n = fw.n
         cfg = (config_from_file(zenoh_config) if zenoh_config
                else loopback_peer_config(i, n, scn.firmware.bus_base_port))
         needed = [j for j in range(n) if j != i]
-        bus_timeout = scn.firmware.bus_timeout_s
-        with Bus(i, cfg, needed) as bus:
+        gcs = GcsLink(i, out / f"gcs_{i}.tlog", base_port=scn.firmware.gcs_base_port,
+                      qgc_port=scn.firmware.gcs_stream_port or None)
+        with Bus(i, cfg, needed) as bus, gcs:
             if not bus.wait_peers(peer_timeout_s):
                 raise _StopError(f"peers {needed} not reachable on the bus within "
                             f"{peer_timeout_s:g} s")
@@ -107,15 +117,24 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         info["reason"] = "SITL closed the link"
                         break
                     for imu in core.feed(data):
+                        t_s = imu.t_usec * 1e-6
+                        for m in gcs.poll():
+                            for b in ap.pack(ap.handle(m, t_s)):
+                                gcs.send(b)
                         neigh = {}
                         if fw.is_position_step and fw.bus_seq > 0:
-                            neigh = bus.wait_for(fw.bus_seq - 1, bus_timeout)
+                            neigh = bus.wait_for(fw.bus_seq - 1, fw.bus_timeout_s)
                         res = core.step(imu, neigh)
                         if res.publish is not None:
                             bus.publish(res.publish)
                         sock.sendall(res.actuator_bytes)
+                        t_done = time.perf_counter()
                         arrive.append(t_arr)
-                        done.append(time.perf_counter())
+                        done.append(t_done)
+                        snap = core.snapshot(imu.t_usec, (t_done - t_arr) / fw.dt_nominal)
+                        ap.watch(snap)
+                        for b in ap.pack(ap.telemetry(snap)):
+                            gcs.send(b)
             finally:
                 sock.close()
                 bus_stats = bus.stats()
@@ -128,6 +147,13 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         if core is not None:
             fw = core.firmware
             np.savez(out / f"vehicle_{i}.npz", **fw.firmware_log())
+            ap = core.autopilot
+            info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
+                        params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
+                                          "apf": fw.apf._asdict(), "fobs": fw.fobs_p._asdict(),
+                                          "tobs": fw.tobs_p._asdict()},
+                        params_changed={n: fw.params.get(n) for n in fw.params.names
+                                        if fw.params.get(n) != fw.params.spec(n).default})
             info.update(steps=fw.k, counters=vars(fw.counters), bad_packets=core.decoder.bad,
                         loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
                         bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})

@@ -18,8 +18,9 @@ class SitlCore:
     """World + one HIL encoder / actuator decoder per vehicle."""
 
     def __init__(self, scn, *, duration_s: float | None = None, noise: bool | None = None,
-                 compiled: bool = True) -> None:
-        self.world = World(scn, duration_s=duration_s, noise=noise, compiled=compiled)
+                 compiled: bool = True, ground: bool | None = None) -> None:
+        self.world = World(scn, duration_s=duration_s, noise=noise, compiled=compiled,
+                           ground=ground)
         sp = scn.sitl
         self.tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
         n = self.world.n

@@ -9,7 +9,9 @@ doi:10.1016/j.jfranklin.2020.01.014:
   ``tau_Theta = W(Theta)^T tau_B`` (``flightstack.euler``), ``J`` Eq. (4), ``C`` Eq. (5);
 - Eq. (6): ``T`` and ``tau_B`` from the *actual* rotor speeds (``mixers.allocation``);
 - rotors (not in the paper): first-order lag
-  ``omega_dot = (clip(omega_cmd, omega_min, omega_max) - omega) / tau_motor``.
+  ``omega_dot = (target - omega) / tau_motor`` with ``target = min(omega_cmd, omega_max)``, and
+  ``target = 0`` for a command below ``omega_min`` (the ESC's stop: a disarmed vehicle's rotors
+  spin down; the mixer never commands less than ``omega_min`` in flight).
 
 The disturbance force ``d_W`` is in the world frame (N) and ``tau_d`` in the Euler-angle
 coordinates of Eq. (3) (N m), as the paper's Section 5 states them. Arrays are over N vehicles:
@@ -128,8 +130,8 @@ def specific_force_W(state, d_W, params):  # noqa: N802 N803 - frame suffix
 def plant_derivative(state, omega_cmd, d_W, tau_d, params):  # noqa: N803
     """Time derivative of :class:`PlantState` under Eqs. (2)-(7) and the rotor lag.
 
-    ``omega_cmd`` (N, 4) rad/s is clipped to the rotor limits; ``d_W`` (N, 3) N world frame;
-    ``tau_d`` (N, 3) N m in Euler-angle coordinates (Eq. (3)).
+    ``omega_cmd`` (N, 4) rad/s is clipped to ``omega_max`` (below ``omega_min``: stop);
+    ``d_W`` (N, 3) N world frame; ``tau_d`` (N, 3) N m in Euler-angle coordinates (Eq. (3)).
 
     Written with scalars per vehicle (no small-array temporaries: they dominate the compiled
     cost); the operations and their order are those of :func:`applied_wrench`,
@@ -191,8 +193,10 @@ def plant_derivative(state, omega_cmd, d_W, tau_d, params):  # noqa: N803
         Theta_ddot[i, 1] = acc1
         Theta_ddot[i, 2] = acc2
         for j in range(4):
-            cmd = min(max(omega_cmd[i, j], params.omega_min), params.omega_max)
-            # omega_dot = (clip(omega_cmd, omega_min, omega_max) - omega) / tau_motor
+            cmd = min(omega_cmd[i, j], params.omega_max)
+            if cmd < params.omega_min:
+                cmd = 0.0   # below idle: the ESC stops the motor
+            # omega_dot = (target - omega) / tau_motor
             omega_dot[i, j] = (cmd - state.omega[i, j]) / params.tau_motor
     return PlantState(p_dot, v_dot, Theta_dot, Theta_ddot, omega_dot)
 

@@ -44,13 +44,14 @@ def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> No
 
 
 def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
-          realtime: bool = False, connect_timeout_s: float = 180.0) -> int:
+          realtime: bool = False, connect_timeout_s: float = 180.0,
+          ground: bool | None = None) -> int:
     """Run the SITL until the flight ends; return the exit status (0 ok, 1 failure)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    core = SitlCore(scn, duration_s=duration_s, noise=noise)
+    core = SitlCore(scn, duration_s=duration_s, noise=noise, ground=ground)
     n = core.n
     base = scn.firmware.hil_base_port
     timeout = scn.sitl.step_timeout_s

@@ -48,7 +48,7 @@ class World:
     """The scenario's plants and world signals, stepped in lockstep."""
 
     def __init__(self, scn, *, duration_s: float | None = None, noise: bool | None = None,
-                 compiled: bool = True) -> None:
+                 compiled: bool = True, ground: bool | None = None) -> None:
         built = build(scn, duration_s=duration_s)
         (self.state, self.cfg, self.traj, self.plant, self.apf, _fo, _to, _pos, _att,
          _afr, self.n_log, self.info) = built
@@ -59,6 +59,7 @@ class World:
         self.kern = kernel(compiled)
         sp = scn.sitl
         self.noise = sp.noise if noise is None else bool(noise)
+        self.ground = sp.ground if ground is None else bool(ground)
         model = load_sensors(scn.vehicle_file)
         self.sensor_model = model
         self.suites = [SensorSuite(model, sp.seed, i, self.noise, sp.home_alt_m)
@@ -173,9 +174,25 @@ class World:
                                                 self.plant, hp)
         if not np.all(np.isfinite(state.p_W)):
             return False
+        if self.ground:
+            state = self._ground_contact(state)
         self.state = state
         self.k += 1
         return True
+
+    @staticmethod
+    def _ground_contact(state):
+        """A vehicle below z = 0 rests on the ground: z = 0, at rest, level (keeps its yaw)."""
+        below = state.p_W[:, 2] < 0.0
+        if not np.any(below):
+            return state
+        p, v = state.p_W.copy(), state.v_W.copy()
+        Th, Thd = state.Theta.copy(), state.Theta_dot.copy()
+        p[below, 2] = 0.0
+        v[below] = 0.0
+        Th[below, 0:2] = 0.0
+        Thd[below] = 0.0
+        return state._replace(p_W=p, v_W=v, Theta=Th, Theta_dot=Thd)
 
     def truth_log(self) -> dict[str, np.ndarray]:
         """The recorded ground truth, trimmed to the samples logged so far."""

@@ -231,14 +231,16 @@ def test_torque_free_energy_and_angular_momentum_conserved():
 
 
 def test_rotor_lag_step_response():
-    """GIVEN a rotor at 200 rad/s and a step command to 600 rad/s (and one to 2000 rad/s,
-    beyond omega_max) WHEN integrated for tau_motor THEN the rotor covered 1 - 1/e = 63.2 % of
-    the step (to the clipped target); 1e-9 relative: RK4 with h = tau/100 on an exponential."""
+    """GIVEN a rotor at 200 rad/s and a step command to 600 rad/s (one to 2000 rad/s, beyond
+    omega_max, and one to 0, below omega_min: the ESC's stop) WHEN integrated for tau_motor
+    THEN the rotor covered 1 - 1/e = 63.2 % of the step (to the clipped target); 1e-9
+    relative: RK4 with h = tau/100 on an exponential."""
     prm = params()
     w0 = np.full((1, 4), 200.0)
     cmd = np.array([[600.0, 600.0, 2000.0, 0.0]])
     s1 = run(state(omega=w0), cmd, prm, AF.tau_motor / 100, AF.tau_motor)
-    target = np.array([600.0, 600.0, AF.omega_max, AF.omega_min])
+    # above omega_max: clipped; below omega_min: the ESC stops the rotor (target 0)
+    target = np.array([600.0, 600.0, AF.omega_max, 0.0])
     frac = (s1.omega[0] - 200.0) / (target - 200.0)
     assert np.allclose(frac, 1 - np.exp(-1.0), rtol=1e-9)
 

@@ -25,6 +25,7 @@ pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
 
 HIL_PORT = 14560
 BUS_PORT = 17460
+GCS_PORT = 18670
 FLIGHT_S = 2.0
 
 
@@ -54,7 +55,8 @@ def scenario_file(tmp_path_factory, repo_root) -> Path:
     src = repo_root / "scenarios"
     shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
     text = (src / "paper.toml").read_text()
-    text += f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
+    text += (f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
+             f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\n")
     (d / "paper.toml").write_text(text)
     return d / "paper.toml"
 
@@ -225,3 +227,37 @@ def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
             proc.kill()
             proc.wait()
         _kill_pids(pids.values())
+
+
+def test_gcs_outputs_equal_the_output_stage(idle_run, scenario_file):
+    """GIVEN the run's ground-station logs (gcs_<i>.tlog, every packet the link sent)
+    THEN every SERVO_OUTPUT_RAW lies within [MOT_PWM_MIN, MOT_PWM_MAX] and every
+    ACTUATOR_OUTPUT_STATUS equals (as float32) the output stage's normalised commands recorded
+    at that instant, for every vehicle."""
+    from pymavlink import mavutil
+
+    scn = load_scenario(scenario_file)
+    lo, hi = scn.airframe.pwm_min_us, scn.airframe.pwm_max_us
+    tel = np.load(idle_run / "telemetry.npz")
+    t_log = tel["t"]
+    for i in range(4):
+        mlog = mavutil.mavlink_connection(str(idle_run / f"gcs_{i}.tlog"), dialect="ardupilotmega")
+        n_servo = n_act = 0
+        while True:
+            m = mlog.recv_match(type=["SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS"])
+            if m is None:
+                break
+            assert m.get_srcSystem() == i + 1
+            if m.get_type() == "SERVO_OUTPUT_RAW":
+                pwm = [m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw]
+                assert all(lo <= x <= hi for x in pwm)
+                n_servo += 1
+            else:
+                j = int(np.argmin(np.abs(t_log - m.time_usec * 1e-6)))
+                assert abs(t_log[j] - m.time_usec * 1e-6) < 1e-9
+                np.testing.assert_array_equal(np.float32(m.actuator[:4]),
+                                              np.float32(tel["out_norm"][j, i]))
+                assert m.active == 0b1111
+                n_act += 1
+        # 10 Hz streams over the flight (t = 0, 0.1, ..., 2.0 s)
+        assert n_servo == n_act == int(FLIGHT_S * 10) + 1
