@@ -184,7 +184,7 @@ def normalised_from_speed(omega, armed, p: OutputParams) -> np.ndarray:
     c = thrust_curve_inverse(thrust_fraction(w, p), p.thrust_expo)
     # out = s_min + (1 - s_min) c
     out = p.spin_min + (1.0 - p.spin_min) * c
-    return out
+    return np.clip(out, p.spin_min, 1.0)
 
 
 def speed_from_normalised(out, p: OutputParams) -> np.ndarray:

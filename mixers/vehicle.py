@@ -29,7 +29,7 @@ AIRFRAME_KEYS: dict[str, tuple[str, str]] = {
     "omega_min": ("rad/s", "lowest rotor speed in flight (armed idle)"),
     "omega_max": ("rad/s", "highest rotor speed"),
     "tau_motor": ("s", "first-order motor time constant"),
-    "pwm_min_us": ("us", "ESC pulse width at omega_min"),
+    "pwm_min_us": ("us", "ESC pulse width of a stopped (disarmed) motor"),
     "pwm_max_us": ("us", "ESC pulse width at omega_max"),
 }
 

@@ -96,7 +96,11 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             outs = core.begin_step()
             for i, c in enumerate(conns):
                 c.setblocking(True)
-                c.sendall(outs[i])
+                try:
+                    c.sendall(outs[i])
+                except OSError as exc:
+                    raise _StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
+                                     f"{exc}") from None
                 c.setblocking(False)
             pending = set(range(n))
             while pending:
@@ -106,7 +110,11 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                                 f"{core.world.k} within {timeout:g} s")
                 for c in ready:
                     i = fd_to_i[c.fileno()]
-                    data = c.recv(65536)
+                    try:
+                        data = c.recv(65536)
+                    except OSError as exc:
+                        raise _StopError(f"vehicle {i} link error at t = {core.world.t:.3f} "
+                                         f"s: {exc}") from None
                     if not data:
                         raise _StopError(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
                     if core.take_actuators(i, data):

@@ -1,0 +1,218 @@
+"""The autopilot's ground-station protocol, in process (flightstack.autopilot), and its effect on
+the firmware (flightstack.firmware).
+
+Messages are built with pymavlink as a ground station would send them, packed to bytes and
+parsed back, so the tests see exactly what goes over the wire.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
+
+from comms.frames import LocalTangent  # noqa: E402
+from flightstack.autopilot import DEFAULT_INTERVALS_US, Autopilot, Mode, Snapshot  # noqa: E402
+from flightstack.params import ParamTable, param_specs  # noqa: E402
+
+GCS = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+
+
+def wire(msg):
+    """Pack as the GCS would and parse back (what the vehicle receives)."""
+    rx = mav.MAVLink(None)
+    return rx.parse_buffer(msg.pack(GCS))[0]
+
+
+def back(ap, msgs):
+    """The vehicle's replies, through the wire too."""
+    rx = mav.MAVLink(None)
+    out = []
+    for b in ap.pack(msgs):
+        out += rx.parse_buffer(b) or []
+    return out
+
+
+@pytest.fixture()
+def ap(paper_scenario):
+    return Autopilot(0, ParamTable(param_specs(paper_scenario)),
+                     LocalTangent(47.397742, 8.545594, 488.0))
+
+
+def snap(t_usec=0, **kw):
+    base = dict(t_usec=t_usec, Theta=np.array([0.1, -0.2, 0.3]), w_B=np.zeros(3),
+                p_W=np.array([1.0, 2.0, 3.0]), v_W=np.zeros(3), out_norm=np.full(4, 0.4),
+                pwm_us=np.full(4, 1400.0), last_imu_s=t_usec * 1e-6,
+                last_gps_s=t_usec * 1e-6, load=0.2, in_field=False, saturated=False,
+                formation_error_m=1.0)
+    base.update(kw)
+    return Snapshot(**base)
+
+
+def test_param_list_count_and_indices(ap):
+    """GIVEN PARAM_REQUEST_LIST WHEN the streams run THEN every parameter arrives once, with
+    param_count = the table's count and param_index = its position."""
+    ap.handle(wire(mav.MAVLink_param_request_list_message(1, 1)), 0.0)
+    got = []
+    for k in range(100):
+        got += [m for m in back(ap, ap.telemetry(snap(k * 2000)))
+                if m.get_type() == "PARAM_VALUE"]
+    assert len(got) == ap.params.count
+    assert [m.param_index for m in got] == list(range(ap.params.count))
+    assert all(m.param_count == ap.params.count for m in got)
+    assert [m.param_id for m in got] == ap.params.names
+
+
+def test_param_read_by_index_and_by_id(ap):
+    """GIVEN PARAM_REQUEST_READ by index and by name THEN the same PARAM_VALUE comes back."""
+    i = ap.params.index("POS_ETA1")
+    by_idx = back(ap, ap.handle(wire(mav.MAVLink_param_request_read_message(1, 1, b"", i)),
+                                0.0))
+    by_id = back(ap, ap.handle(wire(mav.MAVLink_param_request_read_message(
+        1, 1, b"POS_ETA1", -1)), 0.0))
+    assert by_idx[0].param_id == by_id[0].param_id == "POS_ETA1"
+    assert by_idx[0].param_index == by_id[0].param_index == i
+    assert by_idx[0].param_value == pytest.approx(ap.params.get("POS_ETA1"))
+
+
+def test_param_set_validated(ap):
+    """GIVEN a valid and an out-of-range PARAM_SET
+    THEN the valid one is echoed with the new value; the bad one echoes the old value and a
+    STATUSTEXT says why."""
+    ok = back(ap, ap.handle(wire(mav.MAVLink_param_set_message(
+        1, 1, b"POS_ETA1", 2.5, mav.MAV_PARAM_TYPE_REAL32)), 1.0))
+    assert ok[0].param_value == pytest.approx(2.5)
+    bad = back(ap, ap.handle(wire(mav.MAVLink_param_set_message(
+        1, 1, b"POS_ETA1", 1e9, mav.MAV_PARAM_TYPE_REAL32)), 2.0))
+    assert bad[0].param_value == pytest.approx(2.5)
+    texts = [m.text for m in back(ap, ap.telemetry(snap(2_000_000)))
+             if m.get_type() == "STATUSTEXT"]
+    assert any("POS_ETA1 refused" in t and "outside" in t for t in texts)
+
+
+@pytest.mark.parametrize("target_component", [1, 0])
+def test_arm_disarm_ack_and_heartbeat(ap, target_component):
+    """GIVEN COMMAND_LONG arm (to component 1, or 0 = all) THEN COMMAND_ACK ACCEPTED and the
+    next HEARTBEAT carries the armed bit; disarm clears it."""
+    ack = back(ap, ap.handle(wire(mav.MAVLink_command_long_message(
+        1, target_component, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)), 0.0))
+    assert ack[0].get_type() == "COMMAND_ACK" and ack[0].result == mav.MAV_RESULT_ACCEPTED
+    hb = [m for m in back(ap, ap.telemetry(snap(0))) if m.get_type() == "HEARTBEAT"][0]
+    assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.type == mav.MAV_TYPE_QUADROTOR and hb.system_status == mav.MAV_STATE_ACTIVE
+    back(ap, ap.handle(wire(mav.MAVLink_command_long_message(
+        1, target_component, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)), 1.0))
+    hb = [m for m in back(ap, ap.telemetry(snap(1_000_000))) if m.get_type() == "HEARTBEAT"][0]
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_modes_takeoff_land_and_unknown_command(ap):
+    """GIVEN set-mode to HOLD, FORMATION, LAND, takeoff and an unknown command
+    THEN the modes are taken (HEARTBEAT custom_mode), takeoff needs arming, and the unknown
+    command is answered MAV_RESULT_UNSUPPORTED."""
+    def cmd(c, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return back(ap, ap.handle(wire(mav.MAVLink_command_long_message(1, 1, c, 0, *p)),
+                                  0.0))[0].result
+    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, Mode.HOLD) == mav.MAV_RESULT_ACCEPTED
+    assert ap.mode == Mode.HOLD
+    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 99) == mav.MAV_RESULT_DENIED
+    assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_DENIED
+    cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
+    assert ap.mode == Mode.TAKEOFF and ap.takeoff_alt_m == 3.0
+    assert cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED and ap.mode == Mode.LAND
+    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, Mode.FORMATION) == mav.MAV_RESULT_ACCEPTED
+    hb = [m for m in back(ap, ap.telemetry(snap(0))) if m.get_type() == "HEARTBEAT"][0]
+    assert hb.custom_mode == Mode.FORMATION
+    assert cmd(mav.MAV_CMD_DO_FLIP_HEADING if hasattr(mav, "MAV_CMD_DO_FLIP_HEADING")
+               else 31000) == mav.MAV_RESULT_UNSUPPORTED
+
+
+def test_message_interval_and_streams(ap):
+    """GIVEN the default streams WHEN ATTITUDE's interval is set to 0.5 s THEN over 2 s of
+    simulated time ATTITUDE arrives 4 times instead of 20, HEARTBEAT twice."""
+    def count(kind, seconds=2.0, dt_us=2000):
+        n = 0
+        t0 = ap._t0 if hasattr(ap, "_t0") else 0
+        for k in range(int(seconds * 1e6 / dt_us)):
+            n += sum(m.get_type() == kind for m in back(ap, ap.telemetry(snap(t0 + k * dt_us))))
+        ap._t0 = t0 + int(seconds * 1e6)
+        return n
+    assert count("ATTITUDE") == 20
+    res = back(ap, ap.handle(wire(mav.MAVLink_command_long_message(
+        1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mav.MAVLINK_MSG_ID_ATTITUDE, 500_000,
+        0, 0, 0, 0, 0)), 2.0))
+    assert res[0].result == mav.MAV_RESULT_ACCEPTED
+    assert count("ATTITUDE") == 4
+    assert count("HEARTBEAT") == 2
+    assert set(DEFAULT_INTERVALS_US) >= {mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
+                                         mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS}
+
+
+def test_ftp_is_nakked(ap):
+    """GIVEN a MAVFTP request (open a file) THEN one FILE_TRANSFER_PROTOCOL NAK comes back at once,
+    echoing the request's opcode with seq + 1, so the GCS falls back to the parameter protocol."""
+    payload = [0] * 251
+    payload[0] = 7      # seq
+    payload[3] = 4      # OpenFileRO
+    rep = back(ap, ap.handle(wire(mav.MAVLink_file_transfer_protocol_message(0, 1, 1, payload)),
+                             0.0))
+    p = rep[0].payload
+    assert rep[0].get_type() == "FILE_TRANSFER_PROTOCOL"
+    assert p[0] == 8 and p[3] == 129 and p[5] == 4
+
+
+def test_sys_status_health_is_honest(ap):
+    """GIVEN a stale GPS (3 s old) THEN SYS_STATUS keeps GPS present but not healthy, IMU
+    healthy; load is reported in per mille."""
+    ss = [m for m in back(ap, ap.telemetry(snap(5_000_000, last_gps_s=2.0)))
+          if m.get_type() == "SYS_STATUS"][0]
+    gps = mav.MAV_SYS_STATUS_SENSOR_GPS
+    assert ss.onboard_control_sensors_present & gps
+    assert not ss.onboard_control_sensors_health & gps
+    assert ss.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    assert ss.load == 200
+
+
+def test_param_set_changes_the_law_from_the_next_step(paper_scenario):
+    """GIVEN two identical firmware replays WHEN one gets POS_ETA1 = 4 through the autopilot at
+    step 100 THEN both agree up to that step and differ from the step after (the law uses it)."""
+    from comms.bus import decode_state, encode_state
+    from flightstack.firmware import VehicleCore
+    from flightstack.sim import kernel
+    from sitl.core import SitlCore
+
+    kern = kernel(True)
+
+    def fly(set_at):
+        sitl = SitlCore(paper_scenario, duration_s=0.4, noise=False)
+        cores = [VehicleCore(paper_scenario, i, kern, duration_s=0.4, noise=False)
+                 for i in range(4)]
+        prev, u = {}, []
+        while True:
+            outs = sitl.begin_step()
+            new = {}
+            for i, v in enumerate(cores):
+                for imu in v.feed(outs[i]):
+                    if i == 0 and v.firmware.k == set_at:
+                        v.autopilot.handle(wire(mav.MAVLink_param_set_message(
+                            1, 1, b"POS_ETA1", 4.0, mav.MAV_PARAM_TYPE_REAL32)), 0.0)
+                    res = v.step(imu, {j: decode_state(b) for j, b in prev.items() if j != i})
+                    new[i] = encode_state(res.publish)
+                    sitl.take_actuators(i, res.actuator_bytes)
+                    if i == 0:
+                        u.append(v.firmware.u_ff.copy())
+            prev = new
+            if sitl.done or not sitl.end_step():
+                return np.array(u), cores[0].firmware
+
+    u_ref, _ = fly(-1)
+    u_set, fw = fly(100)
+    np.testing.assert_array_equal(u_ref[:100], u_set[:100])
+    assert np.abs(u_ref[100] - u_set[100]).max() > 1e-6
+    assert fw.pos_p.eta1 == 4.0
