@@ -37,6 +37,8 @@ def run_meta(scenario, info: Mapping[str, object], mode: str) -> dict:
         "omega_max_rad_s": scenario.airframe.omega_max,
         "obstacle_radius_m": scenario.obstacle.radius_m,
         "thrust_max_N": info.get("thrust_max_N"),
+        "pwm_min_us": scenario.airframe.pwm_min_us,
+        "pwm_max_us": scenario.airframe.pwm_max_us,
     }
     for k in ("compile_s", "wall_with_compile_s"):
         if k in info:

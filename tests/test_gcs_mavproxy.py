@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from flightstack.params import ParamTable, param_specs
+from flightstack.params import ParamTable, load_params, param_specs
 from flightstack.scenario import load_scenario
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
@@ -140,6 +140,9 @@ def test_mavproxy_drives_a_vehicle(swarm):
         con.expect(r"AP: POS_ETA1 refused: .*outside")
         con.send("param show POS_ETA1")
         con.expect(r"POS_ETA1\s+2\.5")
+        saved = mp_dir / "saved.parm"
+        con.send(f"param save {saved}")
+        con.expect(r"Saved \d+ parameters to")
         con.send("arm throttle")
         con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
         con.expect(r"\bARMED\b")                 # MAVProxy reports the HEARTBEAT armed flag
@@ -157,6 +160,11 @@ def test_mavproxy_drives_a_vehicle(swarm):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    # MAVProxy's `param save` file loads into the vehicle's table with nothing refused, and
+    # holds the value set above
+    table = ParamTable(param_specs(scn))
+    assert load_params(table, saved) == []
+    assert table.get("POS_ETA1") == pytest.approx(2.5)
     dump = subprocess.run([sys.executable, MAVLOGDUMP, "--types", "HEARTBEAT,PARAM_VALUE",
                            str(tlog)], capture_output=True, text=True, timeout=60)
     assert dump.returncode == 0, dump.stderr
