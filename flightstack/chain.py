@@ -238,8 +238,9 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
                     v_known = v_prev.copy()
                     p_known[i] = state.p_W[i]
                     v_known[i] = state.v_W[i]
-                    po = vehicle_position_step(p_known, v_known, p_t, v_t, a_t, p_o, in_any[i],
-                                               in_obs[i], r_prev, x_prev, vcfg, apf_p, pos_p)
+                    po = vehicle_position_step(p_known, v_known, p_known, v_known, p_t, v_t,
+                                               a_t, p_o, in_any[i], in_obs[i], r_prev, x_prev,
+                                               vcfg, apf_p, pos_p)
                     u_ff[i] = po.u_ff_W
                     in_any[i] = po.in_any
                     in_obs[i] = po.in_obs

@@ -53,6 +53,9 @@ from mixers.allocation import speeds_from_wrench
 #: Codes of the two distributed laws (kernel functions take ints, not strings).
 LAW_EXCHANGE = 0
 LAW_JACOBI = 1
+#: A vehicle flying alone behind a virtual leader (HOLD / TAKEOFF / LAND): its row of H only,
+#: ``x_i = r_i / H_ii`` with the others' formation errors taken as zero.
+LAW_SOLO = 2
 
 
 class LocalTerms(NamedTuple):
@@ -194,14 +197,16 @@ class AttitudeStepOutput(NamedTuple):
     filt_xd: np.ndarray
 
 
-def vehicle_position_step(p_W, v_W, p_t, v_t, a_t, p_o, in_any_prev, in_obs_prev, r_all,
-                          x_all, cfg, apf_p, pos_p):
+def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, p_o, in_any_prev,
+                          in_obs_prev, r_all, x_all, cfg, apf_p, pos_p):
     """Vehicle ``cfg.i``'s position step: APF (Eq. (16)), switches (Eq. (42)) and the
     distributed Eq. (69) without its ``-d_hat`` term, which the attitude step subtracts at the
     loop rate (so the observer's estimate is applied as fresh as it is).
 
-    ``p_W``/``v_W`` (N, 3) as in :func:`local_formation_terms`; ``r_all``, ``x_all`` (N, 3) the
-    others' published terms of the previous bus step.
+    ``p_W``/``v_W`` (N, 3): the states vehicle i knows, for the APF (every vehicle it may sense);
+    ``p_form``/``v_form`` (N, 3): the states its formation terms use (the same arrays in
+    formation flight; under ``LAW_SOLO`` the others sit on their slots, so their errors are 0);
+    ``r_all``, ``x_all`` (N, 3) the others' published terms of the previous bus step.
     """
     i = cfg.i
     n = p_W.shape[0]
@@ -216,10 +221,13 @@ def vehicle_position_step(p_W, v_W, p_t, v_t, a_t, p_o, in_any_prev, in_obs_prev
     in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
                                       apf_p.delta_leader, apf_p.delta_obs, prev_any, prev_obs,
                                       pos_p.hysteresis)
-    terms = local_formation_terms(i, p_W, v_W, p_t, v_t, a_t, cfg.h, cfg.H, gF[i], gT[i],
+    terms = local_formation_terms(i, p_form, v_form, p_t, v_t, a_t, cfg.h, cfg.H, gF[i], gT[i],
                                   gO[i], dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i], pos_p)
     if cfg.law == LAW_JACOBI:
         x_i = jacobi_row(i, terms.r, x_all, cfg.H)
+    elif cfg.law == LAW_SOLO:
+        # H_ii x_i = r_i: the vehicle's own row, neighbours' terms taken as zero
+        x_i = terms.r / cfg.H[i, i]
     else:
         x_i = exchange_row(i, terms.r, r_all, cfg.Hinv)
     # u_i + d_hat_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I      (Eq. (69))

@@ -41,7 +41,7 @@ from comms.hil import (
     speed_from_normalised,
 )
 from flightstack.autopilot import Autopilot, Mode, Snapshot
-from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, VehicleLawConfig
+from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF, euler_rates_from_gyro
 from flightstack.euler import rotation_matrix
 from flightstack.params import ParamTable, param_specs
@@ -355,14 +355,22 @@ class Firmware:
                 self.counters.neighbour_missing += missing
             self.p_known[i] = p_W
             self.v_known[i] = v_W
+            p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
             if self.mode == Mode.FORMATION or self.ref_p is None:
                 p_t, v_t, a_t = self._leader_at(t)
+                p_form, v_form, vcfg = self.p_known, self.v_known, self.vcfg
             else:
+                # alone behind a virtual leader: the others on their slots (zero errors)
                 p_t, v_t, a_t = self._virtual_leader(t)
-            p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
-            po = kern["vehicle_position_step"](self.p_known, self.v_known, p_t, v_t, a_t, p_o,
-                                               self.in_any, self.in_obs, self.r_all,
-                                               self.x_all, self.vcfg, self.apf, self.pos_p)
+                p_form = p_t[None, :] + self.vcfg.h
+                p_form[i] = p_W
+                v_form = np.tile(v_t, (self.n, 1))
+                v_form[i] = v_W
+                vcfg = self.vcfg._replace(law=LAW_SOLO)
+            po = kern["vehicle_position_step"](self.p_known, self.v_known, p_form, v_form, p_t,
+                                               v_t, a_t, p_o, self.in_any, self.in_obs,
+                                               self.r_all, self.x_all, vcfg, self.apf,
+                                               self.pos_p)
             self.u_ff = po.u_ff_W
             self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
             self.sigma = float(po.sigma)

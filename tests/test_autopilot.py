@@ -216,3 +216,50 @@ def test_param_set_changes_the_law_from_the_next_step(paper_scenario):
     np.testing.assert_array_equal(u_ref[:100], u_set[:100])
     assert np.abs(u_ref[100] - u_set[100]).max() > 1e-6
     assert fw.pos_p.eta1 == 4.0
+
+
+def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
+    """GIVEN the swarm disarmed on the ground (wait for the GCS, ground plane on)
+    WHEN vehicle 1 is armed and commanded to take off to 3 m, then to land
+    THEN it climbs to 3 m (within 0.3 m after 9 s) while the others stay on the ground with
+    their rotors stopped, and after landing it is back on the ground and has disarmed itself."""
+    from comms.bus import decode_state, encode_state
+    from flightstack.firmware import VehicleCore
+    from flightstack.sim import kernel
+    from sitl.core import SitlCore
+
+    kern = kernel(True)
+    sitl = SitlCore(paper_scenario, duration_s=30.0, noise=False, ground=True)
+    cores = [VehicleCore(paper_scenario, i, kern, duration_s=30.0, noise=False, wait_gcs=True)
+             for i in range(4)]
+    ap = cores[0].autopilot
+
+    def cmd(c, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return back(ap, ap.handle(wire(mav.MAVLink_command_long_message(1, 1, c, 0, *p)),
+                                  sitl.world.t))[0].result
+
+    prev, z_at = {}, {}
+    while not sitl.done:
+        t = sitl.world.t
+        if abs(t - 1.0) < 1e-9:
+            assert cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+            assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
+        if abs(t - 12.0) < 1e-9:
+            assert cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+        for mark in (10.0, 11.9, 29.9):
+            if abs(t - mark) < 1e-9:
+                z_at[mark] = sitl.world.state.p_W[:, 2].copy()
+        outs = sitl.begin_step()
+        new = {}
+        for i, v in enumerate(cores):
+            for imu in v.feed(outs[i]):
+                res = v.step(imu, {j: decode_state(b) for j, b in prev.items() if j != i})
+                new[i] = encode_state(res.publish)
+                sitl.take_actuators(i, res.actuator_bytes)
+        prev = new
+        assert sitl.end_step()
+    assert abs(z_at[10.0][0] - 3.0) < 0.3 and abs(z_at[11.9][0] - 3.0) < 0.3
+    assert np.all(z_at[10.0][1:] == 0.0) and np.all(sitl.world.state.omega[1:] < 1.0)
+    assert z_at[29.9][0] == 0.0
+    assert not ap.armed and any("disarmed (landed)" in e[1] for e in ap.events)
