@@ -42,8 +42,7 @@ from comms.hil import (
 )
 from flightstack.autopilot import Autopilot, Mode, Snapshot
 from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
-from flightstack.estimator import AttitudeFilter, PositionVelocityKF, euler_rates_from_gyro
-from flightstack.euler import rotation_matrix
+from flightstack.estimator import AttitudeFilter, PositionVelocityKF
 from flightstack.params import ParamTable, param_specs
 from flightstack.sim import build
 from mixers.output import OutputParams, initial_output_state, output_step, reorder
@@ -294,8 +293,9 @@ class Firmware:
         else:
             self.att_filter.update(imu.w_B, imu.f_B, imu.m_B, dt)
             Theta = self.att_filter.Theta
-        Theta_dot = euler_rates_from_gyro(Theta, imu.w_B)
-        R_WB = rotation_matrix(Theta)
+        # Theta_dot = W(Theta)^-1 w_B  (compiled twins of flightstack.estimator's helper)
+        Theta_dot = kern["solve3"](kern["euler_rate_matrix"](Theta), imu.w_B)
+        R_WB = kern["rotation_matrix"](Theta)
         f_W = R_WB @ imu.f_B
         # 2. position and velocity
         if self.fw.estimator == "truth" and self.truth is not None:
@@ -358,6 +358,8 @@ class Firmware:
             p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
             if self.mode == Mode.FORMATION or self.ref_p is None:
                 p_t, v_t, a_t = self._leader_at(t)
+                e = p_W - p_t - self.vcfg.h[i]
+                self.last_e = math.sqrt(float(e @ e))
                 p_form, v_form, vcfg = self.p_known, self.v_known, self.vcfg
             else:
                 # alone behind a virtual leader: the others on their slots (zero errors)
@@ -376,7 +378,8 @@ class Firmware:
             self.sigma = float(po.sigma)
             self.r_all[i] = po.r
             self.x_all[i] = po.x
-            valid = bool(np.all(np.isfinite(po.u_ff_W)) and np.all(np.isfinite(po.x)))
+            # NaN / inf anywhere make the sum non-finite
+            valid = math.isfinite(float(po.u_ff_W.sum() + po.x.sum()))
             flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if po.in_any > 0.5 else 0)
             msg = NeighbourState(i, self.bus_seq, t, tuple(p_W), tuple(v_W), tuple(po.r),
                                  tuple(po.x), flags)
@@ -386,7 +389,7 @@ class Firmware:
         self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
         # 6. commands as the wire carries them (float32), and the rotor model's input;
         #    disarmed: zero (the ESCs stop the rotors)
-        valid = bool(np.all(np.isfinite(out.omega_cmd)))
+        valid = math.isfinite(float(out.omega_cmd.sum()))
         if self.armed and valid:
             controls = np.float32(normalised_from_speed(out.omega_cmd, self.omega_min,
                                                         self.omega_max)).astype(float)
@@ -397,13 +400,15 @@ class Firmware:
         # the hardware outputs (output stage): normalised and PWM, in the chosen motor order
         self.out_state, out_norm, pwm = output_step(self.out_state, self.omega_cmd,
                                                     self.armed and valid, self.out_p, dt)
-        self.out_norm = reorder(out_norm, self.motor_frame)
-        self.pwm_us = reorder(pwm, self.motor_frame)
+        if self.motor_frame == "paper":
+            self.out_norm, self.pwm_us = out_norm, pwm
+        else:
+            self.out_norm = reorder(out_norm, self.motor_frame)
+            self.pwm_us = reorder(pwm, self.motor_frame)
         if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < 0.3:
             self.landed = True
         self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, Theta, imu.w_B
-        self.last_valid, self.last_sat = valid, bool(np.any(out.sat))
-        self.last_e = float(np.linalg.norm(p_W - self._leader_at(t)[0] - self.vcfg.h[i]))
+        self.last_valid, self.last_sat = valid, bool(out.sat.any())
         if self.k % self.log_every == 0 and self.n_logged < self.n_log:
             j = self.n_logged
             lg = self.log

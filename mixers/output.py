@@ -62,6 +62,12 @@ class OutputState(NamedTuple):
     out: np.ndarray
 
 
+def _clip(x, lo, hi):
+    """``np.clip`` for the 4-element arrays here (same result, NaN kept; np.clip is ~5x slower
+    on small arrays and this runs per loop step)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 def _finite(name: str, value: float) -> float:
     x = float(value)
     if not np.isfinite(x):
@@ -77,7 +83,24 @@ def _check_expo(k: float) -> float:
 
 
 def validate_output_params(p: OutputParams) -> OutputParams:
-    """Return ``p`` unchanged if it is consistent; raise ValueError naming the field otherwise."""
+    """Return ``p`` unchanged if it is consistent; raise ValueError naming the field otherwise.
+
+    Every function here validates its parameters; a parameter set already found valid is
+    remembered (it runs per loop step), so the check costs a lookup after the first call.
+    """
+    if p in _VALIDATED:
+        return p
+    _validate(p)
+    if len(_VALIDATED) > 64:
+        _VALIDATED.clear()
+    _VALIDATED.add(p)
+    return p
+
+
+_VALIDATED: set = set()
+
+
+def _validate(p: OutputParams) -> None:
     w_min = _finite("omega_min", p.omega_min)
     w_max = _finite("omega_max", p.omega_max)
     pwm_min = _finite("pwm_min_us", p.pwm_min_us)
@@ -95,7 +118,6 @@ def validate_output_params(p: OutputParams) -> OutputParams:
     _check_expo(p.thrust_expo)
     if slew < 0.0:
         raise ValueError(f"slew_rate = {slew!r} 1/s: must be >= 0 (0 = off)")
-    return p
 
 
 def output_params_from_airframe(af, spin_min=0.1, thrust_expo=0.0, slew_rate=0.0) -> OutputParams:
@@ -126,12 +148,12 @@ def thrust_fraction(omega, p: OutputParams) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):  # inf / NaN speeds are handled below
         # t = (w^2 - w_min^2) / (w_max^2 - w_min^2)
         t = (w * w - s_min) / (s_max - s_min)
-    return np.where(np.isfinite(t), np.clip(t, 0.0, 1.0), 0.0)
+    return np.where(np.isfinite(t), _clip(t, 0.0, 1.0), 0.0)
 
 
 def speed_from_thrust_fraction(t, p: OutputParams) -> np.ndarray:
     """O1 inverted: ``omega = sqrt(w_min^2 + t (w_max^2 - w_min^2))``, ``t`` clipped to [0, 1]."""
-    tc = np.clip(np.asarray(t, dtype=float), 0.0, 1.0)
+    tc = _clip(np.asarray(t, dtype=float), 0.0, 1.0)
     s_min = p.omega_min * p.omega_min
     s_max = p.omega_max * p.omega_max
     # w = sqrt(w_min^2 + t (w_max^2 - w_min^2))
@@ -146,7 +168,7 @@ def thrust_curve(c, k) -> np.ndarray:
     ``c`` is clipped to [0, 1]; ``k`` in [0, 1] (0 linear, 1 quadratic).
     """
     k = _check_expo(k)
-    cc = np.clip(np.asarray(c, dtype=float), 0.0, 1.0)
+    cc = _clip(np.asarray(c, dtype=float), 0.0, 1.0)
     # t = (1 - k) c + k c^2
     return (1.0 - k) * cc + k * cc * cc
 
@@ -161,12 +183,12 @@ def thrust_curve_inverse(t, k) -> np.ndarray:
     only at ``k = 1, t = 0``, where ``c = 0``. ``t`` is clipped to [0, 1].
     """
     k = _check_expo(k)
-    tc = np.clip(np.asarray(t, dtype=float), 0.0, 1.0)
+    tc = _clip(np.asarray(t, dtype=float), 0.0, 1.0)
     b = 1.0 - k
     # c = (-(1-k) + sqrt((1-k)^2 + 4 k t)) / (2 k)  ==  2 t / ((1-k) + sqrt((1-k)^2 + 4 k t))
     den = b + np.sqrt(b * b + 4.0 * k * tc)
     c = np.divide(2.0 * tc, den, out=np.zeros_like(tc), where=den > 0.0)
-    return np.clip(c, 0.0, 1.0)
+    return _clip(c, 0.0, 1.0)
 
 
 # --- O3: idle spin, armed / disarmed ------------------------------------------------------
@@ -184,7 +206,7 @@ def normalised_from_speed(omega, armed, p: OutputParams) -> np.ndarray:
     c = thrust_curve_inverse(thrust_fraction(w, p), p.thrust_expo)
     # out = s_min + (1 - s_min) c
     out = p.spin_min + (1.0 - p.spin_min) * c
-    return np.clip(out, p.spin_min, 1.0)
+    return _clip(out, p.spin_min, 1.0)
 
 
 def speed_from_normalised(out, p: OutputParams) -> np.ndarray:
@@ -210,7 +232,7 @@ def pwm_from_normalised(out, p: OutputParams) -> np.ndarray:
     ``out = 0`` gives ``pwm_min`` exactly.
     """
     validate_output_params(p)
-    o = np.clip(np.asarray(out, dtype=float), 0.0, 1.0)
+    o = _clip(np.asarray(out, dtype=float), 0.0, 1.0)
     # pwm = pwm_min + out (pwm_max - pwm_min)
     return p.pwm_min_us + o * (p.pwm_max_us - p.pwm_min_us)
 
@@ -220,13 +242,13 @@ def normalised_from_pwm(pwm_us, p: OutputParams) -> np.ndarray:
     validate_output_params(p)
     x = np.asarray(pwm_us, dtype=float)
     # out = (pwm - pwm_min) / (pwm_max - pwm_min)
-    return np.clip((x - p.pwm_min_us) / (p.pwm_max_us - p.pwm_min_us), 0.0, 1.0)
+    return _clip((x - p.pwm_min_us) / (p.pwm_max_us - p.pwm_min_us), 0.0, 1.0)
 
 
 def servo_raw_from_pwm(pwm_us) -> np.ndarray:
     """SERVO_OUTPUT_RAW's ``servoN_raw``: ``pwm_us`` rounded half up to whole us (uint16)."""
     x = np.asarray(pwm_us, dtype=float)
-    return np.clip(np.floor(x + 0.5), 0.0, 65535.0).astype(np.uint16)
+    return _clip(np.floor(x + 0.5), 0.0, 65535.0).astype(np.uint16)
 
 
 # --- O1-O5 with O4: one output step -------------------------------------------------------
@@ -253,10 +275,10 @@ def output_step(state: OutputState, omega_cmd, armed, p: OutputParams, dt):
         return OutputState(out=out.copy()), out, np.full(4, float(p.pwm_min_us))
     target = normalised_from_speed(omega_cmd, True, p)
     if p.slew_rate > 0.0:
-        prev = np.clip(np.asarray(state.out, dtype=float), p.spin_min, 1.0)
+        prev = _clip(np.asarray(state.out, dtype=float), p.spin_min, 1.0)
         step = p.slew_rate * dt
         # |out_k - out_{k-1}| <= r dt
-        out = np.clip(target, prev - step, prev + step)
+        out = _clip(target, prev - step, prev + step)
     else:
         out = target
     out = np.array(out, dtype=float)

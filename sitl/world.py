@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.euler import euler_rate_matrix, rotation_matrix
 from flightstack.sim import build, kernel
 from sitl.sensors import GpsSample, ImuSample, SensorSuite, load_sensors
 
@@ -110,8 +109,8 @@ class World:
         out = []
         for i in range(self.n):
             Theta = st.Theta[i].copy()
-            R_WB = rotation_matrix(Theta)
-            w_B = euler_rate_matrix(Theta) @ st.Theta_dot[i]
+            R_WB = self.kern["rotation_matrix"](Theta)
+            w_B = self.kern["euler_rate_matrix"](Theta) @ st.Theta_dot[i]
             suite = self.suites[i]
             imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
             fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
