@@ -151,14 +151,19 @@ def format_summary(metrics: dict) -> str:
                      if k in metrics)
 
 
+def _default_out(args: argparse.Namespace, name: str) -> Path:
+    """``--out``, or ``runs/<name>-<UTC timestamp>`` under the current directory."""
+    if args.out is not None:
+        return args.out
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return Path("runs") / f"{name}-{stamp}"
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     from flightstack.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    out = args.out
-    if out is None:
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        out = Path("runs") / f"{scenario.name}-{stamp}"
+    out = _default_out(args, scenario.name)
     from flightstack.sim import run_sim
 
     if args.firmware:
@@ -191,10 +196,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from flightstack.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
-    out = args.out
-    if out is None:
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        out = Path("runs") / f"{scenario.name}-run-{stamp}"
+    out = _default_out(args, f"{scenario.name}-run")
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
                           wait_gcs=args.wait_gcs)

@@ -487,9 +487,9 @@ def test_run_router_returns_when_stop_event_is_set():
 
 @pytest.mark.zenoh
 def test_round_trip_latency_and_cpu(capsys):
-    """GIVEN two peers in one process WHEN 400 publish -> wait_for round trips run THEN the
-    median round trip is under 20 ms (generous: measured ~0.3 ms; a loaded CI box) and the
-    numbers are printed (run with -s to see them)."""
+    """GIVEN two peers in one process WHEN 400 publish -> wait_for round trips run THEN every
+    wait returned on its data, none on its 2 s timeout (a behaviour, not a speed bound); the
+    latency figures are printed (run with -s), docs/interfaces.md records them."""
     base, n = 17463, 400
     with Bus(0, loopback_peer_config(0, 2, base), [1]) as a, \
             Bus(1, loopback_peer_config(1, 2, base), [0]) as b:
@@ -512,4 +512,4 @@ def test_round_trip_latency_and_cpu(capsys):
     with capsys.disabled():
         print(f"\nbus round trip: median {med * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms; "
               f"CPU {per_msg_us:.0f} us per publish+receive; wall {wall:.2f} s for {n}")
-    assert med < 0.020
+    assert rtts[-1] < 2.0

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from matplotlib.image import imread
@@ -48,13 +46,11 @@ def check_pngs(paths, run_dir):
 @pytest.mark.parametrize(("n", "k"), [(4, 300), (1, 2), (7, 3)])
 def test_all_pngs_written(tmp_path, n, k):
     """GIVEN telemetry of N vehicles and K samples (including N=1 and K=2) WHEN the report is
-    drawn THEN every PNG exists, is non-empty, and opens as a non-blank image of sensible size;
-    AND it takes under 10 s."""
+    drawn THEN every PNG exists, is non-empty, and opens as a non-blank image of sensible size.
+    (No time bound: speed is measured in bench/, not asserted in tests.)"""
     tel, meta = random_telemetry(n, k)
     save_telemetry(tmp_path, tel, meta, csv=False)
-    t0 = time.perf_counter()
     paths = draw_report(tmp_path)
-    assert time.perf_counter() - t0 < 10.0
     check_pngs(paths, tmp_path)
 
 

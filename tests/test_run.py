@@ -94,6 +94,27 @@ def replay_run(scenario_file, tmp_path_factory):
     return out
 
 
+def _start_long_run(scenario_file: Path, out: Path) -> subprocess.Popen:
+    """A 120 s `run` (stopped by the test long before it ends)."""
+    cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
+           "--out", str(out), "--duration", "120", "--no-progress"]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_in_flight(out: Path, timeout_s: float = 300.0) -> dict:
+    """Wait until the SITL reports t > 0.5 s; return the processes' PIDs."""
+    deadline = time.monotonic() + timeout_s
+    status = out / "status.json"
+    while time.monotonic() < deadline:
+        try:
+            if status.is_file() and json.loads(status.read_text())["t_s"] > 0.5:
+                return json.loads((out / "pids.json").read_text())
+        except ValueError:   # caught mid-write
+            pass
+        time.sleep(0.2)
+    pytest.fail("the flight did not start")
+
+
 def test_processes_are_real_and_separate(idle_run):
     """GIVEN a finished `flightstack run`
     THEN the SITL and each of the 4 vehicles ran as its own OS process (5 distinct PIDs, none the
@@ -159,24 +180,10 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
     """GIVEN a long `run` in flight
     WHEN it gets SIGINT (Ctrl-C)
     THEN every child is gone within 5 s and the run folder holds what was flown so far."""
-    cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
-           "--out", str(tmp_path), "--duration", "120", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = _start_long_run(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        deadline = time.monotonic() + 300
-        status = tmp_path / "status.json"
-        while time.monotonic() < deadline:
-            if status.is_file():
-                try:
-                    if json.loads(status.read_text())["t_s"] > 0.5:
-                        break
-                except ValueError:
-                    pass
-            time.sleep(0.2)
-        else:
-            pytest.fail("the flight did not start")
-        pids = json.loads((tmp_path / "pids.json").read_text())
+        pids = _wait_in_flight(tmp_path)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
         while any(_pid_alive(p) for p in pids.values()) and time.monotonic() - t0 < 10:
@@ -199,21 +206,10 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
 def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
     """GIVEN a `run` in flight WHEN one vehicle process is killed (SIGKILL)
     THEN `run` exits 1 naming it, the others stop, and the SITL's record is written."""
-    cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
-           "--out", str(tmp_path), "--duration", "120", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = _start_long_run(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline:
-            st = tmp_path / "status.json"
-            try:
-                if st.is_file() and json.loads(st.read_text())["t_s"] > 0.5:
-                    break
-            except ValueError:
-                pass
-            time.sleep(0.2)
-        pids = json.loads((tmp_path / "pids.json").read_text())
+        pids = _wait_in_flight(tmp_path)
         os.kill(pids["vehicle_2"], signal.SIGKILL)
         stdout, _ = proc.communicate(timeout=120)
         assert proc.returncode == 1
