@@ -23,7 +23,7 @@ Per HIL_SENSOR (time ``t_k`` from its ``time_usec``; ``dt`` from consecutive sta
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -73,7 +73,7 @@ class StepOut:
 
     actuator_bytes: bytes
     publish: NeighbourState | None
-    omega_cmd: np.ndarray
+    controls: np.ndarray    # HIL_ACTUATOR_CONTROLS motors 0..3 (speed-linear, [0, 1])
 
 
 @dataclass
@@ -83,7 +83,6 @@ class LoopCounters:
     steps: int = 0
     neighbour_missing: int = 0
     leader_missing: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class Firmware:
