@@ -4,7 +4,8 @@
 
 Prints, for the paper scenario over the same simulated span:
 - real-time factors of `sim` (one process, compiled chain), the in-process firmware replay, and
-  `run` in lockstep (SITL + 4 vehicle processes + Zenoh), and their ratios;
+  `run` in lockstep (SITL + 4 vehicle processes + Zenoh: peer mesh, and clients of a router
+  process), and their ratios;
 - `run --realtime`: per-vehicle overrun ratio and p99 loop jitter;
 - where the time of one firmware step goes (cProfile of the replay, by part).
 """
@@ -35,10 +36,11 @@ PARTS = {
 }
 
 
-def _rtf_run(duration: float, realtime: bool) -> dict:
+def _rtf_run(duration: float, realtime: bool, bus: str = "peer") -> dict:
     with tempfile.TemporaryDirectory() as d:
         cmd = [sys.executable, "-m", "flightstack", "run", "--out", d, "--duration",
-               str(duration), "--no-progress"] + (["--realtime"] if realtime else [])
+               str(duration), "--no-progress", "--bus", bus] + (["--realtime"] if realtime
+                                                                  else [])
         subprocess.run(cmd, check=True, capture_output=True, text=True)
         return json.loads((Path(d) / "metrics.json").read_text())
 
@@ -61,13 +63,17 @@ def main() -> int:
     replay(scn, duration_s=dur)
     rtf_replay = dur / (time.perf_counter() - t0)
     m_lock = _rtf_run(dur, realtime=False)
+    m_router = _rtf_run(dur, realtime=False, bus="router")
     m_real = _rtf_run(dur, realtime=True)
     rtf_run = m_lock["realtime_factor"]
     print(f"simulated span: {dur:g} s, paper scenario, 4 vehicles")
     print(f"  sim (1 process, compiled chain)        {rtf_sim:8.2f} x real time")
     print(f"  replay (1 process, firmware path)      {rtf_replay:8.2f} x real time")
     print(f"  run lockstep (5 processes, TCP, Zenoh) {rtf_run:8.2f} x real time")
-    print(f"  ratios: sim/run {rtf_sim / rtf_run:.1f}, replay/run {rtf_replay / rtf_run:.2f}")
+    print(f"  run lockstep, Zenoh clients of a router    {m_router['realtime_factor']:8.2f} x "
+          f"real time")
+    print(f"  ratios: sim/run {rtf_sim / rtf_run:.1f}, replay/run {rtf_replay / rtf_run:.2f}, "
+          f"router/peer {m_router['realtime_factor'] / rtf_run:.2f}")
     lp = m_real["loop"]
     print(f"  run --realtime: RTF {m_real['realtime_factor']:.3f}, worst vehicle overrun ratio "
           f"{lp['overrun_ratio']:.4%}, worst p99 jitter {lp['jitter_p99_us']:.0f} us")

@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--realtime", action="store_true",
                    help="pace the SITL to the wall clock (default: lockstep, as fast as it goes)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--bus", choices=("peer", "router"),
+                   help="Zenoh topology: peer mesh on loopback, or clients of a router process "
+                        "(default: the scenario's firmware.bus_mode, peer)")
     r.add_argument("--wait-gcs", action="store_true",
                    help="vehicles start disarmed on the ground (SITL ground plane on) and wait "
                         "for a ground station to arm them")
@@ -111,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh json5 config (default: peer on loopback, no multicast)")
     v.add_argument("--wait-gcs", action="store_true",
                    help="start disarmed and wait for a ground station to arm")
+    v.add_argument("--bus", choices=("peer", "router"),
+                   help="peer on loopback, or a client of the router on firmware.router_port")
     v.add_argument("--params", metavar="FILE",
                    help="parameter file (NAME VALUE lines, MAVProxy's `param save` format)")
     sensors(v)
@@ -199,7 +204,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = _default_out(args, f"{scenario.name}-run")
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
-                          wait_gcs=args.wait_gcs)
+                          wait_gcs=args.wait_gcs, bus_mode=args.bus)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -244,7 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return vehicle_main(load_scenario(args.scenario), args.id, args.out,
                                 duration_s=args.duration, noise=args.noise,
                                 zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
-                                params_file=args.params)
+                                params_file=args.params, bus_mode=args.bus)
         if args.command == "router":
             from comms.router import run_router
 

@@ -50,6 +50,9 @@ def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.
              h: np.ndarray, psi_d: float, apf: APFParams) -> dict[str, np.ndarray]:
     """Telemetry of the whole swarm from the SITL's truth and the vehicles' logs."""
     n_samples = min([len(truth["t"])] + [len(f["t"]) for f in fw_logs])
+    if n_samples == 0:
+        raise RuntimeError("no telemetry sample was recorded (the flight never made its "
+                           "first step; see the processes' logs)")
     tel = {k: np.asarray(v)[:n_samples] for k, v in truth.items()}
     for key in fw_logs[0]:
         if key == "t":
@@ -62,7 +65,7 @@ def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.
     e_w = p - tel["p_t"][:, None, :] - h[None, :, :]
     tel["e_form_W"] = e_w
     tel["e_form"] = np.linalg.norm(e_w, axis=2)
-    tel["e_psi"] = np.vectorize(wrap_pi)(tel["Theta"][:, :, 2] - psi_d)
+    tel["e_psi"] = wrap_pi(tel["Theta"][:, :, 2] - psi_d)
     npairs = n * (n - 1) // 2
     dist_uav = np.zeros((n_samples, npairs))
     dist_leader = np.zeros((n_samples, n))

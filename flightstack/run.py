@@ -27,8 +27,21 @@ STOP_GRACE_S = 5.0
 
 
 def _child_cmd(kind: str, scenario_path: Path, out: Path, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "flightstack", kind, "--scenario", str(scenario_path),
+    # -P: the working directory is not put on sys.path, so a child imports the very package
+    # this process runs (a source tree in the cwd would otherwise shadow the installed one,
+    # with its own numba cache to compile from scratch); _child_env points PYTHONPATH at it.
+    return [sys.executable, "-P", "-m", "flightstack", kind, "--scenario", str(scenario_path),
             "--out", str(out), *extra]
+
+
+def _child_env() -> dict[str, str]:
+    """The environment of the children: unbuffered output, this package first on the path."""
+    import flightstack
+
+    root = str(Path(flightstack.__file__).resolve().parent.parent)
+    path = os.environ.get("PYTHONPATH", "")
+    return dict(os.environ, PYTHONUNBUFFERED="1",
+                PYTHONPATH=root + (os.pathsep + path if path else ""))
 
 
 def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
@@ -112,12 +125,12 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
 
 
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
-        realtime: bool = False, progress: bool = True,
-        wait_gcs: bool = False) -> tuple[int, dict | None]:
+        realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
+        bus_mode: str | None = None) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``."""
     from flightstack.replay import replay
 
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / SITL_JSON,
                   *out.glob("vehicle_*.npz"), *out.glob("vehicle_*.json")]:
@@ -137,15 +150,23 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     t_start = time.perf_counter()
     status = 1
     interrupted = False
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = _child_env()
     try:
         sitl_extra = extra + (["--realtime"] if realtime else []) + (
             ["--ground"] if wait_gcs else [])
-        veh_extra = extra + (["--wait-gcs"] if wait_gcs else [])
+        bus_mode = bus_mode or scn.firmware.bus_mode
+        veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode]
         lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
         logs.append(lf)
         procs["sitl"] = subprocess.Popen(_child_cmd("sitl", scn.path, out, sitl_extra),
                                          stdout=lf, stderr=subprocess.STDOUT, env=env)
+        if bus_mode == "router":
+            lf = open(out / "router.log", "w")  # noqa: SIM115
+            logs.append(lf)
+            procs["router"] = subprocess.Popen(
+                [sys.executable, "-P", "-m", "flightstack", "router", "--listen",
+                 f"tcp/127.0.0.1:{scn.firmware.router_port}"],
+                stdout=lf, stderr=subprocess.STDOUT, env=env)
         for i in range(n):
             lf = open(out / f"vehicle_{i}.log", "w")  # noqa: SIM115
             logs.append(lf)
@@ -159,7 +180,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                 if line:
                     print(line, end="", file=sys.stderr, flush=True)
             for name, p in procs.items():
-                if name != "sitl" and p.poll() not in (None, 0):
+                if name not in ("sitl", "router") and p.poll() not in (None, 0):
                     print(f"\n{name} exited with status {p.returncode}; see "
                           f"{out / (name + '.log')}", file=sys.stderr)
             time.sleep(0.25)
@@ -167,11 +188,14 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             line = _progress(out, duration, t_start)
             print((line or "") + "\n", end="", file=sys.stderr)
         deadline = time.monotonic() + 15.0
-        for p in procs.values():
+        for name, p in procs.items():
+            if name == "router":   # serves until told to stop (below)
+                continue
             try:
                 p.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
+        _stop_all({k: p for k, p in procs.items() if k == "router"}, STOP_GRACE_S)
         status = 0 if all(p.returncode == 0 for p in procs.values()) else 1
     except KeyboardInterrupt:
         interrupted = True
@@ -186,7 +210,11 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     if not (out / TRUTH_NPZ).is_file():
         print(f"error: the SITL left no record in {out}", file=sys.stderr)
         return 1, None
-    metrics = gather(scn, out, n)
+    try:
+        metrics = gather(scn, out, n)
+    except RuntimeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1, None
     if interrupted:
         return 130, metrics
     return status, metrics

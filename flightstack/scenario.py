@@ -328,6 +328,11 @@ class FirmwareParams:
                                  doc="lockstep: longest wait for a neighbour's step k-1")
     bus_base_port: int = param(default=7450, ge=1024, le=65000,
                                doc="vehicle i listens on tcp/127.0.0.1:(bus_base_port + i)")
+    bus_mode: str = param(default="peer", choices=("peer", "router"),
+                          doc="Zenoh topology of `run`: a peer mesh on loopback, or clients of "
+                          "one `flightstack router` process")
+    router_port: int = param(default=7447, ge=1024, le=65000,
+                             doc="bus_mode router: the router listens on tcp/127.0.0.1:router_port")
     hil_base_port: int = param(default=4560, ge=1024, le=65000,
                                doc="SITL serves vehicle i on TCP 127.0.0.1:(hil_base_port + i)")
     gcs_base_port: int = param(default=18570, ge=1024, le=65000,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from comms.bus import Bus, config_from_file, loopback_peer_config
+from comms.bus import Bus, client_config, config_from_file, loopback_peer_config
 from comms.gcs import GcsLink
 from flightstack.firmware import VehicleCore
 from flightstack.params import load_params
@@ -75,7 +75,7 @@ def _connect(port: int, timeout_s: float) -> socket.socket:
 def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = None,
                  noise: bool | None = None, zenoh_config: str | None = None,
                  peer_timeout_s: float = 120.0, wait_gcs: bool = False,
-                 params_file: str | None = None) -> int:
+                 params_file: str | None = None, bus_mode: str | None = None) -> int:
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -97,8 +97,13 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
             refused = load_params(fw.params, params_file)
             info["params_file"] = {"path": str(params_file), "refused": refused}
         n = fw.n
-        cfg = (config_from_file(zenoh_config) if zenoh_config
-               else loopback_peer_config(i, n, scn.firmware.bus_base_port))
+        if zenoh_config:
+            cfg = config_from_file(zenoh_config)
+        elif (bus_mode or scn.firmware.bus_mode) == "router":
+            cfg = client_config(f"tcp/127.0.0.1:{scn.firmware.router_port}")
+        else:
+            cfg = loopback_peer_config(i, n, scn.firmware.bus_base_port)
+        info["bus_mode"] = "file" if zenoh_config else (bus_mode or scn.firmware.bus_mode)
         needed = [j for j in range(n) if j != i]
         gcs = GcsLink(i, out / f"gcs_{i}.tlog", base_port=scn.firmware.gcs_base_port,
                       qgc_port=scn.firmware.gcs_stream_port or None)

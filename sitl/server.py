@@ -103,11 +103,13 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                                      f"{exc}") from None
                 c.setblocking(False)
             pending = set(range(n))
+            # the first answer may wait for the vehicles to load their compiled kernels
+            wait = connect_timeout_s if core.world.k == 0 else timeout
             while pending:
-                ready, _, _ = select.select([conns[i] for i in pending], [], [], timeout)
+                ready, _, _ = select.select([conns[i] for i in pending], [], [], wait)
                 if not ready:
                     raise _StopError(f"vehicles {sorted(pending)} did not answer step "
-                                f"{core.world.k} within {timeout:g} s")
+                                     f"{core.world.k} within {wait:g} s")
                 for c in ready:
                     i = fd_to_i[c.fileno()]
                     try:
