@@ -26,6 +26,7 @@ pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
 HIL_PORT = 14560
 BUS_PORT = 17460
 GCS_PORT = 18670
+ROUTER_PORT = 17447
 FLIGHT_S = 2.0
 
 
@@ -56,7 +57,7 @@ def scenario_file(tmp_path_factory, repo_root) -> Path:
     shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
     text = (src / "paper.toml").read_text()
     text += (f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
-             f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\n")
+             f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\nrouter_port = {ROUTER_PORT}\n")
     (d / "paper.toml").write_text(text)
     return d / "paper.toml"
 
@@ -173,6 +174,22 @@ def test_lockstep_is_load_independent(scenario_file, idle_run, tmp_path):
     a = np.load(idle_run / "telemetry.npz")
     b = np.load(tmp_path / "telemetry.npz")
     for key in ("p_W", "v_W", "Theta", "omega_cmd", "d_hat_W", "tau_d_hat"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_router_bus_gives_the_same_flight(scenario_file, idle_run, tmp_path):
+    """GIVEN the same lockstep flight with the vehicles as Zenoh clients of a router process
+    (`--bus router`) instead of a peer mesh
+    THEN a router process ran beside the others and the telemetry is bit-identical."""
+    code, stdout = _run(scenario_file, tmp_path, "--bus", "router")
+    assert code == 0, stdout
+    pids = json.loads((tmp_path / "pids.json").read_text())
+    assert "router" in pids and len(set(pids.values())) == 6
+    for i in range(4):
+        assert json.loads((tmp_path / f"vehicle_{i}.json").read_text())["bus_mode"] == "router"
+    a = np.load(idle_run / "telemetry.npz")
+    b = np.load(tmp_path / "telemetry.npz")
+    for key in ("p_W", "omega_cmd", "d_hat_W"):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
