@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--realtime", action="store_true",
                    help="pace the SITL to the wall clock (default: lockstep, as fast as it goes)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--params", metavar="FILE",
+                   help="parameter file for every vehicle (NAME VALUE, MAVProxy's `param save`)")
     r.add_argument("--bus", choices=("peer", "router"),
                    help="Zenoh topology: peer mesh on loopback, or clients of a router process "
                         "(default: the scenario's firmware.bus_mode, peer)")
@@ -204,7 +206,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = _default_out(args, f"{scenario.name}-run")
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
-                          wait_gcs=args.wait_gcs, bus_mode=args.bus)
+                          wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))

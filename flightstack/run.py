@@ -113,7 +113,12 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
     loops = [v.get("loop", {}) for v in vinfo]
     ratios = [lp["overrun_ratio"] for lp in loops if lp.get("overrun_ratio") is not None]
     jit = [lp["jitter_p99_us"] for lp in loops if lp.get("jitter_p99_us") is not None]
+    rtf = (float(sitl_info.get("t_end_s", 0.0)) / sitl_info["fly_wall_s"]
+           if sitl_info.get("fly_wall_s") else None)
     loop = {"rate_hz": round(1.0 / cfg.dt_control, 6),
+            # realtime mode: did the swarm keep pace with the wall clock (within 2 %)?
+            "kept_pace": (rtf is not None and rtf >= 0.98) if sitl_info.get("realtime")
+            else None,
             "overrun_ratio": max(ratios) if ratios else None,
             "jitter_p99_us": max(jit) if jit else None,
             "per_vehicle": loops,
@@ -126,7 +131,7 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
 
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
-        bus_mode: str | None = None) -> tuple[int, dict | None]:
+        bus_mode: str | None = None, params_file: str | None = None) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``."""
     from flightstack.replay import replay
 
@@ -137,6 +142,20 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         stale.unlink(missing_ok=True)
     n = len(scn.vehicles.mass_kg)
     duration = float(duration_s if duration_s is not None else scn.duration_s)
+    if params_file:   # refuse a bad file here, before any process starts
+        from flightstack.errors import ConfigError
+        from flightstack.params import ParamTable, load_params, param_specs
+
+        if not Path(params_file).is_file():
+            raise ConfigError(str(params_file), "<file>", str(params_file), "no such file")
+        refused = load_params(ParamTable(param_specs(scn)), params_file)
+        if refused:
+            name, why = refused[0]
+            value = next((ln.split()[1] for ln in Path(params_file).read_text().splitlines()
+                          if ln.split()[:1] == [name] and len(ln.split()) > 1), "")
+            why = why[len(name) + 2:] if why.startswith(name + ": ") else why
+            raise ConfigError(str(params_file), name, value,
+                              f"{why} ({len(refused)} line(s) refused)")
     if progress:
         print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
     replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
@@ -156,6 +175,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             ["--ground"] if wait_gcs else [])
         bus_mode = bus_mode or scn.firmware.bus_mode
         veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode]
+        if params_file:
+            veh_extra += ["--params", str(Path(params_file).resolve())]
         lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
         logs.append(lf)
         procs["sitl"] = subprocess.Popen(_child_cmd("sitl", scn.path, out, sitl_extra),

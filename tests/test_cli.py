@@ -191,3 +191,14 @@ def test_sim_that_did_not_complete_exits_1(monkeypatch, capsys):
     assert cli.main(["sim", "--no-progress"]) == 1
     cap = capsys.readouterr()
     assert "completed: no" in cap.out and "did not complete" in cap.err
+
+
+def test_run_refuses_a_bad_parameter_file(tmp_path, capsys):
+    """GIVEN a parameter file with an out-of-range value WHEN `run --params` is given it
+    THEN exit 2 before any process starts, naming the file, the parameter and why."""
+    bad = tmp_path / "bad.parm"
+    bad.write_text("POS_ETA1 1e9\n")
+    assert cli.main(["run", "--params", str(bad), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "POS_ETA1" in err and "outside" in err
+    assert not (tmp_path / "run" / "pids.json").exists()
