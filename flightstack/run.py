@@ -23,7 +23,9 @@ import numpy as np
 
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ
 
-STOP_GRACE_S = 5.0
+#: Ctrl-C must leave no child after 5 s: SIGINT, this long to finish and write the records,
+#: then SIGKILL (the remaining second covers the kill and the reaping).
+STOP_GRACE_S = 4.0
 
 
 def _child_cmd(kind: str, scenario_path: Path, out: Path, extra: list[str]) -> list[str]:
@@ -50,13 +52,15 @@ def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
     deadline = time.monotonic() + grace_s
-    for p in procs.values():
+    for name, p in procs.items():
         left = deadline - time.monotonic()
         try:
             p.wait(timeout=max(0.0, left))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+            print(f"{name} did not stop within {grace_s:g} s of SIGINT: killed (its record "
+                  f"may be missing)", file=sys.stderr)
 
 
 def _progress(out: Path, duration: float, t_start: float) -> str | None:
