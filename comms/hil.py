@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402 - after MA
 
 from comms.frames import (  # noqa: E402
     LocalTangent,
+    accel_mg_from_a_B,
     deg_to_e7,
     e7_to_deg,
     enu_to_ned,
@@ -39,6 +40,7 @@ from comms.frames import (  # noqa: E402
     quat_NF_from_euler,
     velocity_ned_cm_s,
 )
+from flightstack.euler import rotation_matrix  # noqa: E402
 
 #: HIL_SENSOR fields_updated bits: accel x/y/z (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
 #: pressure_alt (11), temperature (12). No airspeed sensor, so diff_pressure (10) is never set.
@@ -51,10 +53,6 @@ FOLLOW_CAPS = 1 | 2 | 4
 SITL_COMPONENT = 51
 AUTOPILOT_COMPONENT = mav.MAV_COMP_ID_AUTOPILOT1
 TEMPERATURE_C = 20.0
-
-
-def _f32(x: float) -> float:
-    return float(np.float32(x))
 
 
 class HilEncoder:
@@ -92,9 +90,9 @@ class HilEncoder:
         q = quat_NF_from_euler(s.truth_Theta)
         w_F = flu_to_frd(s.truth_w_B)
         lat, lon, alt = self.tangent.geodetic_from_W(s.truth_p_W)
-        a_N = enu_to_ned(s.truth_a_W)
         vx, vy, vz = velocity_ned_cm_s(s.truth_v_W)   # int16, saturating
-        ax, ay, az = (max(-32768, min(32767, int(round(c / 9.80665 * 1000.0)))) for c in a_N)
+        # kinematic acceleration in the body (FRD mG on the wire, as PX4's simulator sends it)
+        ax, ay, az = accel_mg_from_a_B(rotation_matrix(s.truth_Theta).T @ s.truth_a_W)
         msg = mav.MAVLink_hil_state_quaternion_message(
             t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2], deg_to_e7(lat),
             deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0, ax, ay, az)
@@ -289,11 +287,15 @@ class ActuatorDecoder:
         return out
 
 
-def normalised_from_speed(omega, omega_min: float, omega_max: float) -> np.ndarray:
-    """HIL motor command in [0, 1] from rotor speed: ``c = (w - w_min) / (w_max - w_min)``."""
+def hil_command_from_speed(omega, omega_min: float, omega_max: float) -> np.ndarray:
+    """HIL motor command in [0, 1] from rotor speed: ``c = (w - w_min) / (w_max - w_min)``.
+
+    The simulator's ESC model (linear in speed), not the output stage of
+    :mod:`mixers.output` (thrust curve, idle spin) that the ground station sees.
+    """
     return (np.asarray(omega, dtype=float) - omega_min) / (omega_max - omega_min)
 
 
-def speed_from_normalised(c, omega_min: float, omega_max: float) -> np.ndarray:
-    """Inverse of :func:`normalised_from_speed` (clipped to [0, 1])."""
+def speed_from_hil_command(c, omega_min: float, omega_max: float) -> np.ndarray:
+    """Inverse of :func:`hil_command_from_speed` (clipped to [0, 1])."""
     return omega_min + np.clip(np.asarray(c, dtype=float), 0.0, 1.0) * (omega_max - omega_min)

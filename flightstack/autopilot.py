@@ -109,18 +109,17 @@ class Autopilot:
     next_due_us: dict = field(default_factory=dict)
     texts: list = field(default_factory=list)
     events: list = field(default_factory=list)   # (t_s, text) for the vehicle's log
-    mode_changed_s: float = 0.0
     _param_stream: list = field(default_factory=list)
     _in_field: bool = False
     _formed: bool = False
     _formed_since: float | None = None
     _sat_text_s: float = -1e9
     _field_since: float | None = None
+    _requested: list = field(default_factory=list)   # REQUEST_MESSAGE ids, sent next step
 
     def __post_init__(self) -> None:
         self.mav = mav.MAVLink(None, srcSystem=self.vehicle_id + 1,
                                srcComponent=mav.MAV_COMP_ID_AUTOPILOT1)
-        self.boot_us = 0
 
     # ---------------------------------------------------------------------------------------
     def say(self, t_s: float, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
@@ -137,7 +136,6 @@ class Autopilot:
     def set_mode(self, t_s: float, mode: Mode) -> None:
         if mode != self.mode:
             self.mode = mode
-            self.mode_changed_s = t_s
             self.say(t_s, f"mode {mode.name}", mav.MAV_SEVERITY_NOTICE)
 
     # ---------------------------------------------------------------------------------------
@@ -243,8 +241,6 @@ class Autopilot:
             self._requested.append(A.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             return A.MAV_RESULT_ACCEPTED
         return A.MAV_RESULT_UNSUPPORTED
-
-    _requested: list = field(default_factory=list)
 
     def _param_value(self, idx: int):
         name, value = self.params.by_index(idx)

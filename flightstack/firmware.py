@@ -37,11 +37,12 @@ from comms.hil import (
     LeaderMsg,
     ObstacleMsg,
     TruthMsg,
-    normalised_from_speed,
-    speed_from_normalised,
+    hil_command_from_speed,
+    speed_from_hil_command,
 )
 from flightstack.autopilot import Autopilot, Mode, Snapshot
 from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
+from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
 from flightstack.params import ParamTable, param_specs
 from flightstack.sim import build
@@ -93,20 +94,19 @@ class Firmware:
         built = build(scn, duration_s=duration_s)
         state0, cfg, _traj, plant, apf, fobs_p, tobs_p, pos_p, att_p, afr, n_log, _info = built
         if built[-1]["variant"] != "engineered":
-            from flightstack.errors import ConfigError
             raise ConfigError(scn.path, "scenario.variant", built[-1]["variant"],
                               "the firmware flies the engineered variant only (the literal "
                               "variant is `flightstack sim --variant literal`)")
         i = vehicle_id
         n = state0.p_W.shape[0]
         if not 0 <= i < n:
-            from flightstack.errors import ConfigError
             raise ConfigError("--id", "id", i, f"must be in 0..{n - 1} for this scenario")
         fw = scn.firmware
         self.i, self.n, self.kern = i, n, kern
         self.noise = scn.sitl.noise if noise is None else bool(noise)
         self.fw = fw
         self.g = cfg.g
+        self.g_W = np.array([0.0, 0.0, cfg.g])   # gravity, world (z up)
         self.mass = float(cfg.mass[i])
         self.dt_nominal = cfg.dt_control
         self.log_every = cfg.log_every
@@ -301,7 +301,7 @@ class Firmware:
             p_W, v_W = self.truth.p_W.copy(), self.truth.v_W.copy()
         else:
             if not first:
-                self.kf.predict(f_W - np.array([0.0, 0.0, self.g]), dt)
+                self.kf.predict(f_W - self.g_W, dt)
             if self.gps_pending is not None:
                 self.kf.update_gps(self.gps_pending.p_W, self.gps_pending.v_W)
                 self.last_gps_s = self.gps_pending.t_usec * 1e-6
@@ -390,9 +390,9 @@ class Firmware:
         #    disarmed: zero (the ESCs stop the rotors)
         valid = math.isfinite(float(out.omega_cmd.sum()))
         if self.armed and valid:
-            controls = np.float32(normalised_from_speed(out.omega_cmd, self.omega_min,
+            controls = np.float32(hil_command_from_speed(out.omega_cmd, self.omega_min,
                                                         self.omega_max)).astype(float)
-            self.omega_cmd = speed_from_normalised(controls, self.omega_min, self.omega_max)
+            self.omega_cmd = speed_from_hil_command(controls, self.omega_min, self.omega_max)
         else:
             controls = np.zeros(4)
             self.omega_cmd = np.zeros(4)

@@ -16,9 +16,6 @@ import numpy as np
 from flightstack.apf import APFParams, apf_distances, apf_potential
 from flightstack.attitude_law import wrap_pi
 
-#: Firmware channels -> telemetry keys (the rest keep their names).
-_FW_RENAME = {"thrust_cmd": "thrust_cmd", "x_term": "x_term"}
-
 
 def run_meta(scenario, info: Mapping[str, object], mode: str) -> dict:
     """``meta.json`` of a run folder (shared by ``sim`` and the firmware path)."""
@@ -57,7 +54,7 @@ def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.
     for key in fw_logs[0]:
         if key == "t":
             continue
-        tel[_FW_RENAME.get(key, key)] = np.stack([np.asarray(f[key])[:n_samples]
+        tel[key] = np.stack([np.asarray(f[key])[:n_samples]
                                                   for f in fw_logs], axis=1)
     tel["rotor_sat"] = tel["rotor_sat"].astype(bool)
     p = tel["p_W"]

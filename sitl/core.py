@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from comms.frames import LocalTangent
-from comms.hil import ActuatorDecoder, HilEncoder, speed_from_normalised
+from comms.hil import ActuatorDecoder, HilEncoder, speed_from_hil_command
 from sitl.sensors import eph_cm
 from sitl.world import World
 
@@ -60,7 +60,7 @@ class SitlCore:
                 continue
             self.armed[i] = m.armed
             if m.armed:
-                self.omega_cmd[i] = speed_from_normalised(m.controls[:4], self.omega_min,
+                self.omega_cmd[i] = speed_from_hil_command(m.controls[:4], self.omega_min,
                                                           self.omega_max)
             else:
                 self.omega_cmd[i] = 0.0

@@ -106,6 +106,9 @@ class World:
         gps = k % self.gps_every == 0
         p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
         p_o = self.traj.p_o[k]
+        if world:   # distances to the obstacle's surface, as the APF measures them
+            _d_uav, _d_lead, d_obs = self.kern["apf_distances"](st.p_W, p_t, p_o, self.apf.r_obs)
+        g_W = np.array([0.0, 0.0, self.plant.g])
         out = []
         for i in range(self.n):
             Theta = st.Theta[i].copy()
@@ -115,12 +118,8 @@ class World:
             imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
             fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
             leader = (p_t.copy(), v_t.copy(), a_t.copy()) if world else None
-            obstacle = None
-            if world:
-                surf = np.linalg.norm(st.p_W[i] - p_o) - self.apf.r_obs
-                if surf < self.obstacle_range:
-                    obstacle = p_o.copy()
-            a_W = f_W[i] - np.array([0.0, 0.0, self.plant.g])
+            obstacle = p_o.copy() if world and d_obs[i] < self.obstacle_range else None
+            a_W = f_W[i] - g_W
             out.append(VehicleSample(self.t_usec, imu, fix, leader, obstacle,
                                      st.p_W[i].copy(), st.v_W[i].copy(), Theta, w_B, a_W))
         return out
