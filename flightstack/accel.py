@@ -8,12 +8,22 @@ numba resolves a callee by reading the caller's globals at compile time, so a pl
 callee would fail to type. :func:`compile_modules` therefore rebuilds every function of the
 given modules over a copy of its module globals in which every function of those modules is
 replaced by its compiled twin. Compilation is lazy and cached on disk (``cache=True``).
+
+The disk cache is keyed on the sources. numba's own cache key is the caller's file stamp, so an
+edit to a callee in another file would leave the caller's cached machine code stale. Every
+compile therefore caches under ``<base>/<digest>/``, the digest a SHA-256 over numba's version
+and the bytes of every module compiled together; an edit to any of them starts a fresh cache.
+``<base>`` is ``$FLIGHTSTACK_CACHE_DIR``, else ``$NUMBA_CACHE_DIR``, else
+``$XDG_CACHE_HOME/flightstack/numba`` (``~/.cache/flightstack/numba``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import os
 import types
+from pathlib import Path
 
 try:  # numba is a hard dependency, but keep the reference path usable without it
     import numba
@@ -24,6 +34,24 @@ except ImportError:  # pragma: no cover - exercised only on broken installs
 def available() -> bool:
     """True when numba can be imported."""
     return numba is not None
+
+
+def cache_base() -> Path:
+    """The folder under which every source digest gets its numba cache."""
+    for var in ("FLIGHTSTACK_CACHE_DIR", "NUMBA_CACHE_DIR"):
+        if os.environ.get(var):
+            return Path(os.environ[var])
+    xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(xdg) / "flightstack" / "numba"
+
+
+def source_digest(mods: list[types.ModuleType]) -> str:
+    """SHA-256 (hex, 16 digits) over numba's version and the source bytes of ``mods``."""
+    h = hashlib.sha256(f"numba {getattr(numba, '__version__', '-')}\n".encode())
+    for m in sorted(mods, key=lambda m: m.__name__):
+        h.update(m.__name__.encode() + b"\n")
+        h.update(Path(m.__file__).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def compile_modules(names: list[str]) -> dict[str, object]:
@@ -42,9 +70,17 @@ def compile_modules(names: list[str]) -> dict[str, object]:
         return {k: f for (_, k), f in funcs.items()}
     new_globals = {m.__name__: dict(vars(m)) for m in mods}
     twin: dict[types.FunctionType, object] = {}
-    for (mn, k), f in funcs.items():
-        g = types.FunctionType(f.__code__, new_globals[mn], k, f.__defaults__, f.__closure__)
-        twin[f] = numba.njit(cache=True)(g)
+    # The cache locator is chosen when a function is decorated: point it at this digest's
+    # folder for the decorations only.
+    saved = numba.config.CACHE_DIR
+    numba.config.CACHE_DIR = str(cache_base() / source_digest(mods))
+    try:
+        for (mn, k), f in funcs.items():
+            g = types.FunctionType(f.__code__, new_globals[mn], k, f.__defaults__,
+                                   f.__closure__)
+            twin[f] = numba.njit(cache=True)(g)
+    finally:
+        numba.config.CACHE_DIR = saved
     for g in new_globals.values():
         for k, v in list(g.items()):
             if isinstance(v, types.FunctionType) and v in twin:
