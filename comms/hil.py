@@ -109,12 +109,12 @@ class HilEncoder:
             [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0)
         return msg.pack(self.mav)
 
-    def obstacle(self, t_usec: int, p_o_W, range_m: float) -> bytes:
-        """OBSTACLE_DISTANCE_3D: the obstacle's centre in MAV_FRAME_LOCAL_NED (m)."""
+    def obstacle(self, t_usec: int, obstacle_id: int, p_o_W, range_m: float) -> bytes:
+        """OBSTACLE_DISTANCE_3D: obstacle ``obstacle_id``'s centre in MAV_FRAME_LOCAL_NED (m)."""
         p_N = enu_to_ned(p_o_W)
         msg = mav.MAVLink_obstacle_distance_3d_message(
-            t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN, mav.MAV_FRAME_LOCAL_NED, 0,
-            p_N[0], p_N[1], p_N[2], 0.0, range_m)
+            t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN, mav.MAV_FRAME_LOCAL_NED,
+            obstacle_id, p_N[0], p_N[1], p_N[2], 0.0, range_m)
         return msg.pack(self.mav)
 
     def step(self, s, eph_cm: int, range_m: float) -> bytes:
@@ -122,8 +122,8 @@ class HilEncoder:
         parts = []
         if s.leader is not None:
             parts.append(self.follow_target(s.t_usec, *s.leader))
-            if s.obstacle is not None:
-                parts.append(self.obstacle(s.t_usec, s.obstacle, range_m))
+            for m, p_o_W in s.obstacles:
+                parts.append(self.obstacle(s.t_usec, m, p_o_W, range_m))
         if s.gps is not None:
             parts.append(self.gps(s.t_usec, s.gps, eph_cm))
         parts.append(self.state(s.t_usec, s))
@@ -172,6 +172,7 @@ class LeaderMsg:
 class ObstacleMsg:
     t_s: float
     p_W: np.ndarray
+    obstacle_id: int = 0
 
 
 class HilDecoder:
@@ -216,7 +217,7 @@ class HilDecoder:
                                      ned_to_enu(np.array(m.acc))))
             elif t == "OBSTACLE_DISTANCE_3D":
                 out.append(ObstacleMsg(m.time_boot_ms / 1000.0,
-                                       ned_to_enu(np.array([m.x, m.y, m.z]))))
+                                       ned_to_enu(np.array([m.x, m.y, m.z])), m.obstacle_id))
             else:
                 self.ignored += 1
         return out

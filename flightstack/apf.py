@@ -8,12 +8,12 @@ compiled by ``flightstack.accel.compile_modules(["flightstack.mathutil", "flight
 Symbol table (paper -> code)
 
 =====================  =================================================================
-X_i, X_t, X_o          ``p_W[i]`` (N, 3), ``p_t`` (3,), ``p_o`` (3,)  world frame W (ENU), m
+X_i, X_t, X_o          ``p_W[i]`` (N, 3), ``p_t`` (3,), ``obs[m, :3]`` (M, 4)  world W (ENU), m
 X_i-dot, X_t-dot, ...  ``v_W[i]``, ``v_t``, ``v_o``                    m/s
 d_ij, d_it, d_io       ``params.d_uav``, ``params.d_leader``, ``params.d_obs``  danger radius, m
 delta_ij, _it, _io     ``params.delta_uav``, ``.delta_leader``, ``.delta_obs``  sensing radius, m
 kappa_ij, _it, _io     ``params.kappa_uav``, ``.kappa_leader``, ``.kappa_obs``  weights
-(not in the paper)     ``params.r_obs``  radius of the spherical obstacle, m
+(not in the paper)     ``obs[m, 3]``  radius of spherical obstacle m, m
 K_F, K_T, K_O          the switching weights of Eq. (12): kappa inside the sensing radius, else 0
 U_ij, U_it, U_io       :func:`apf_pair_potential`
 g_in                   :func:`apf_g` (Eq. (15)); its derivative d g / d r: :func:`apf_g_prime`
@@ -22,12 +22,15 @@ grad_{X_t} U           :func:`apf_gradient_leader` (Eq. (17))
 grad_{X_o} U           :func:`apf_gradient_obstacle` (Eq. (18))
 =====================  =================================================================
 
-Obstacle distance. The obstacle is a sphere of radius ``r_obs``; its potential U_io uses the
-distance to the sphere's *surface*, ``s = ||X_i - X_o|| - r_obs`` (``/work/shared/PAPER-NOTES.md``:
-measured to the centre, no UAV of Section 5 ever enters the field). By the chain rule its gradient
-is ``grad_{X_i} U_io = K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||``; Eq. (14) is the case r_obs = 0.
-K_O of Eq. (12) switches on ``s < delta_io``. U_io still depends on X_i - X_o only, so Eq. (13),
-``grad_{X_o} U_io = -grad_{X_i} U_io``, and hence Eqs. (18), (21) hold unchanged.
+Obstacles. The paper has one moving sphere; here a scenario has any number M >= 0 of spheres,
+passed as ``obs`` (M, 4): rows ``[x, y, z, radius]`` (world frame, m). Every field of Eq. (10)
+sums over them: U_io is the sum of one term per obstacle, each using the distance to that
+sphere's *surface*, ``s = ||X_i - X_o|| - r_o`` (measured to the centre, no UAV of the paper's
+Section 5 ever enters the field: docs/equations.md). By the chain rule its gradient is
+``grad_{X_i} U_io = K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||``; Eq. (14) is the case r_o = 0.
+K_O of Eq. (12) switches on ``s < delta_io``. Each U_io depends on X_i - X_o only, so Eq. (13),
+``grad_{X_o} U_io = -grad_{X_i} U_io``, and hence Eqs. (18), (21) hold per obstacle. With
+M = 1 every sum is the paper's single term (the same floating-point operations).
 
 Pole at the danger radius. U = kappa (r^2 - delta^2)^2 / (r^2 - d^2)^2 has a pole at r = d. Every
 formula here evaluates it at the clamped distance ``max(r, d + EPS_R_APF)``, ``EPS_R_APF = 1e-3 m``:
@@ -49,10 +52,11 @@ EPS_COINCIDENT_APF = 1e-12
 
 
 class APFParams(NamedTuple):
-    """Danger radii d, sensing radii delta (m), weights kappa (Eq. (12)) and obstacle radius (m).
+    """Danger radii d, sensing radii delta (m) and weights kappa (Eq. (12)).
 
     Section 5 of the paper: d = 1, delta = 2.5 for all three fields, kappa_ij = kappa_it = 6.5,
-    kappa_io = 5.5, obstacle radius 2.2 m (see :func:`apf_params_paper`).
+    kappa_io = 5.5 (see :func:`apf_params_paper`). Obstacle radii travel with the obstacles
+    (``obs[:, 3]``).
     """
 
     d_uav: float
@@ -64,12 +68,21 @@ class APFParams(NamedTuple):
     d_obs: float
     delta_obs: float
     kappa_obs: float
-    r_obs: float
 
 
 def apf_params_paper():
-    """The APF parameters of Section 5 (d = 1 m, delta = 2.5 m, kappa 6.5 / 6.5 / 5.5, 2.2 m)."""
-    return APFParams(1.0, 2.5, 6.5, 1.0, 2.5, 6.5, 1.0, 2.5, 5.5, 2.2)
+    """The APF parameters of Section 5 (d = 1 m, delta = 2.5 m, kappa 6.5 / 6.5 / 5.5)."""
+    return APFParams(1.0, 2.5, 6.5, 1.0, 2.5, 6.5, 1.0, 2.5, 5.5)
+
+
+def obstacles_array(p_o, r_o):
+    """``obs`` (1, 4) for one sphere of centre ``p_o`` (3,) and radius ``r_o`` (the paper's)."""
+    obs = np.zeros((1, 4))
+    obs[0, 0] = p_o[0]
+    obs[0, 1] = p_o[1]
+    obs[0, 2] = p_o[2]
+    obs[0, 3] = r_o
+    return obs
 
 
 def apf_g(r, d, delta):
@@ -167,16 +180,17 @@ def apf_pair_gradient_rate(e_W, e_dot_W, r_off, d, delta, kappa):
     return out
 
 
-def apf_distances(p_W, p_t, p_o, r_obs):
-    """Distances the fields of Eq. (11) use: UAV-UAV (N, N), UAV-leader (N,), UAV-obstacle surface.
+def apf_distances(p_W, p_t, obs):
+    """Distances the fields of Eq. (11) use: UAV-UAV (N, N), UAV-leader (N,), UAV-obstacle (N,).
 
-    The obstacle distance is ||X_i - X_o|| - r_obs (negative inside the sphere). Diagonal of the
-    UAV-UAV matrix is 0.
+    The obstacle distance of UAV i is the smallest surface distance ``||X_i - X_o|| - r_o``
+    over the obstacles ``obs`` (M, 4) (negative inside a sphere; +inf when M = 0). Diagonal of
+    the UAV-UAV matrix is 0.
     """
     n = p_W.shape[0]
     d_uav = np.zeros((n, n))
     d_leader = np.zeros(n)
-    d_obs_surface = np.zeros(n)
+    d_obs_surface = np.full(n, np.inf)
     for i in range(n):
         for j in range(i + 1, n):
             dx = p_W[i, 0] - p_W[j, 0]
@@ -191,20 +205,38 @@ def apf_distances(p_W, p_t, p_o, r_obs):
         dz = p_W[i, 2] - p_t[2]
         # ||X_i - X_t||
         d_leader[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
-        dx = p_W[i, 0] - p_o[0]
-        dy = p_W[i, 1] - p_o[1]
-        dz = p_W[i, 2] - p_o[2]
-        # s_i = ||X_i - X_o|| - r_obs
-        d_obs_surface[i] = np.sqrt(dx * dx + dy * dy + dz * dz) - r_obs
+        for m in range(obs.shape[0]):
+            dx = p_W[i, 0] - obs[m, 0]
+            dy = p_W[i, 1] - obs[m, 1]
+            dz = p_W[i, 2] - obs[m, 2]
+            # s_i = min_o ||X_i - X_o|| - r_o
+            s_im = np.sqrt(dx * dx + dy * dy + dz * dz) - obs[m, 3]
+            if s_im < d_obs_surface[i]:
+                d_obs_surface[i] = s_im
     return d_uav, d_leader, d_obs_surface
 
 
-def apf_potential(p_W, p_t, p_o, params):
+def obstacle_surface_distances(p_W, obs):
+    """Surface distance of every UAV to every obstacle, (N, M): ``||X_i - X_o|| - r_o``."""
+    n = p_W.shape[0]
+    out = np.zeros((n, obs.shape[0]))
+    for i in range(n):
+        for m in range(obs.shape[0]):
+            dx = p_W[i, 0] - obs[m, 0]
+            dy = p_W[i, 1] - obs[m, 1]
+            dz = p_W[i, 2] - obs[m, 2]
+            out[i, m] = np.sqrt(dx * dx + dy * dy + dz * dz) - obs[m, 3]
+    return out
+
+
+def apf_potential(p_W, p_t, obs, params):
     """Eq. (10): U = sum_{i<j} K_F U_ij + sum_i K_T U_it + sum_i K_O U_io (weights Eq. (12)).
 
-    U_io uses the surface distance ||X_i - X_o|| - r_obs. Returns a float (dimensionless).
+    U_io sums one term per obstacle of ``obs`` (M, 4), each on the surface distance
+    ||X_i - X_o|| - r_o. Returns a float (dimensionless).
     """
-    d_uav, d_leader, d_obs_surface = apf_distances(p_W, p_t, p_o, params.r_obs)
+    d_uav, d_leader, _d_min = apf_distances(p_W, p_t, obs)
+    d_obs_surface = obstacle_surface_distances(p_W, obs)
     n = p_W.shape[0]
     u_total = 0.0
     for i in range(n):
@@ -217,18 +249,20 @@ def apf_potential(p_W, p_t, p_o, params):
         u_total += apf_pair_potential(
             d_leader[i], params.d_leader, params.delta_leader, params.kappa_leader
         )
-        # + sum_i K_O U_io                                              (10)
-        u_total += apf_pair_potential(
-            d_obs_surface[i], params.d_obs, params.delta_obs, params.kappa_obs
-        )
+        for m in range(obs.shape[0]):
+            # + sum_i K_O U_io                                          (10)
+            u_total += apf_pair_potential(
+                d_obs_surface[i, m], params.d_obs, params.delta_obs, params.kappa_obs
+            )
     return u_total
 
 
-def apf_gradients(p_W, p_t, p_o, params):
+def apf_gradients(p_W, p_t, obs, params):
     """Eq. (16): the three weighted parts of grad_{X_i} U, each (N, 3).
 
     grad_F[i] = sum_{j != i} K_F (X_i - X_j) g_ij,  grad_T[i] = K_T (X_i - X_t) g_it,
-    grad_O[i] = K_O (X_i - X_o) g_io(s_i) s_i / ||X_i - X_o|| (surface distance s_i), and
+    grad_O[i] = sum_o K_O (X_i - X_o) g_io(s) s / ||X_i - X_o|| (surface distance s to each
+    obstacle of ``obs`` (M, 4)), and
     grad_{X_i} U = grad_F[i] + grad_T[i] + grad_O[i]. Each pair is evaluated once and enters
     rows i and j with opposite signs (Eq. (13)), so sum_i grad_F = 0 (Eq. (20)).
     """
@@ -254,20 +288,22 @@ def apf_gradients(p_W, p_t, p_o, params):
             e, 0.0, params.d_leader, params.delta_leader, params.kappa_leader
         )
         for k in range(3):
-            e[k] = p_W[i, k] - p_o[k]
-        # K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||, s = ||X_i - X_o|| - r_obs   (16)
-        gio = apf_pair_gradient(
-            e, params.r_obs, params.d_obs, params.delta_obs, params.kappa_obs
-        )
-        for k in range(3):
             grad_t[i, k] = git[k]
-            grad_o[i, k] = gio[k]
+        for m in range(obs.shape[0]):
+            for k in range(3):
+                e[k] = p_W[i, k] - obs[m, k]
+            # sum_o K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||, s = ||X_i - X_o|| - r_o  (16)
+            gio = apf_pair_gradient(
+                e, obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs
+            )
+            for k in range(3):
+                grad_o[i, k] += gio[k]
     return grad_f, grad_t, grad_o
 
 
-def apf_gradient_leader(p_W, p_t, p_o, params):
+def apf_gradient_leader(p_W, p_t, obs, params):
     """Eq. (17): grad_{X_t} U = -sum_i K_T (X_i - X_t) g_it, a (3,) array."""
-    grad_f, grad_t, grad_o = apf_gradients(p_W, p_t, p_o, params)
+    grad_f, grad_t, grad_o = apf_gradients(p_W, p_t, obs, params)
     out = np.zeros(3)
     for i in range(grad_t.shape[0]):
         for k in range(3):
@@ -276,9 +312,13 @@ def apf_gradient_leader(p_W, p_t, p_o, params):
     return out
 
 
-def apf_gradient_obstacle(p_W, p_t, p_o, params):
-    """Eq. (18): grad_{X_o} U = -sum_i K_O (X_i - X_o) g_io(s_i) s_i / ||X_i - X_o||, (3,)."""
-    grad_f, grad_t, grad_o = apf_gradients(p_W, p_t, p_o, params)
+def apf_gradient_obstacle(p_W, p_t, obs, params):
+    """Eq. (18): grad_{X_o} U = -sum_i K_O (X_i - X_o) g_io(s_i) s_i / ||X_i - X_o||, (3,).
+
+    Summed over the obstacles of ``obs``: the gradient with respect to a common translation of
+    all of them (for M = 1, the paper's single obstacle).
+    """
+    grad_f, grad_t, grad_o = apf_gradients(p_W, p_t, obs, params)
     out = np.zeros(3)
     for i in range(grad_o.shape[0]):
         for k in range(3):
@@ -287,11 +327,13 @@ def apf_gradient_obstacle(p_W, p_t, p_o, params):
     return out
 
 
-def apf_gradient_rates(p_W, v_W, p_t, v_t, p_o, v_o, params):
+def apf_gradient_rates(p_W, v_W, p_t, v_t, obs, v_o, params):
     """Exact time derivatives (dgrad_F, dgrad_T, dgrad_O), each (N, 3), of Eq. (16)'s three parts.
 
-    Along the motion X_i' = v_W[i], X_t' = v_t, X_o' = v_o: each pair term's Hessian times the
-    relative velocity (:func:`apf_pair_gradient_rate`), the obstacle in its surface-distance form.
+    Along the motion X_i' = v_W[i], X_t' = v_t, every obstacle of ``obs`` (M, 4) moving at
+    ``v_o`` (3,) (the vehicles take them as momentarily still: v_o = 0): each pair's Hessian
+    times the relative velocity (:func:`apf_pair_gradient_rate`), each obstacle in its
+    surface-distance form.
     Used for the P-dot term of Eq. (44). The weights K of Eq. (12) are piecewise constant, so the
     rate is the one-sided derivative inside the sensing radius and zero outside it.
     """
@@ -322,13 +364,15 @@ def apf_gradient_rates(p_W, v_W, p_t, v_t, p_o, v_o, params):
             e, e_dot, 0.0, params.d_leader, params.delta_leader, params.kappa_leader
         )
         for k in range(3):
-            e[k] = p_W[i, k] - p_o[k]
-            e_dot[k] = v_W[i, k] - v_o[k]
-        # d/dt [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
-        rio = apf_pair_gradient_rate(
-            e, e_dot, params.r_obs, params.d_obs, params.delta_obs, params.kappa_obs
-        )
-        for k in range(3):
             dgrad_t[i, k] = rit[k]
-            dgrad_o[i, k] = rio[k]
+        for m in range(obs.shape[0]):
+            for k in range(3):
+                e[k] = p_W[i, k] - obs[m, k]
+                e_dot[k] = v_W[i, k] - v_o[k]
+            # d/dt sum_o [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
+            rio = apf_pair_gradient_rate(
+                e, e_dot, obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs
+            )
+            for k in range(3):
+                dgrad_o[i, k] += rio[k]
     return dgrad_f, dgrad_t, dgrad_o

@@ -84,7 +84,7 @@ class Trajectories(NamedTuple):
     p_t: np.ndarray        # (K+1, 3) leader position at control instants
     v_t: np.ndarray        # (K+1, 3)
     a_t: np.ndarray        # (K+1, 3)
-    p_o: np.ndarray        # (K+1, 3) obstacle centre at control instants
+    obs: np.ndarray        # (K+1, M, 4) obstacle centres and radii at control instants
     d_half: np.ndarray     # (2 K S + 1, 3) disturbance force at half plant steps
     taud_half: np.ndarray  # (2 K S + 1, 3) disturbance torque at half plant steps
 
@@ -150,7 +150,8 @@ def tau_p_integrand(state, params):
     return out
 
 
-def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, arm_l, tel):
+def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf, ktau, arm_l,
+        tel):
     """Fly the whole scenario from plant ``state``; fill ``tel``; return the final plant state.
 
     Returns ``(state, n_logged, ok)``; ``ok`` is False when a non-finite value appeared (the
@@ -220,11 +221,11 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
         p_t = traj.p_t[k]
         v_t = traj.v_t[k]
         a_t = traj.a_t[k]
-        p_o = traj.p_o[k]
+        obs = traj.obs[k]
         zero3 = np.zeros(3)
-        gF, gT, gO = apf_gradients(state.p_W, p_t, p_o, apf_p)
-        dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, p_o, zero3, apf_p)
-        d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
+        gF, gT, gO = apf_gradients(state.p_W, p_t, obs, apf_p)
+        dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, obs, zero3, apf_p)
+        d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, obs)
         if cfg.law >= 0:
             # 4.-8. per vehicle, from the others' states and terms of the previous bus step
             new_pos = k % cfg.pos_div == 0
@@ -239,8 +240,8 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
                     p_known[i] = state.p_W[i]
                     v_known[i] = state.v_W[i]
                     po = vehicle_position_step(p_known, v_known, p_known, v_known, p_t, v_t,
-                                               a_t, p_o, in_any[i], in_obs[i], r_prev, x_prev,
-                                               vcfg, apf_p, pos_p)
+                                               a_t, obs, in_any[i], in_obs[i], r_prev, x_prev,
+                                               vcfg, apf_p, pos_p, saf_p)
                     u_ff[i] = po.u_ff_W
                     in_any[i] = po.in_any
                     in_obs[i] = po.in_obs
@@ -259,7 +260,7 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
                 filt_x[i] = at.filt_x
                 filt_xd[i] = at.filt_xd
                 u_all[i] = at.u_W
-            d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, p_o, apf_p.r_obs)
+            d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, obs)
             if new_pos:
                 p_prev = state.p_W.copy()
                 v_prev = state.v_W.copy()
@@ -327,10 +328,11 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, kf, ktau, 
                 tel.dist_obstacle[j, i] = d_obs[i]
                 tel.sigma[j, i] = pos.sigma[i]
             tel.tau_d_hat[j] = tau_d_hat
-            tel.U[j] = apf_potential(state.p_W, p_t, p_o, apf_p)
+            tel.U[j] = apf_potential(state.p_W, p_t, obs, apf_p)
             tel.p_t[j] = p_t
             tel.v_t[j] = v_t
-            tel.p_o[j] = p_o
+            for m in range(obs.shape[0]):
+                tel.p_o[j, m] = obs[m, :3]
             c = 0
             for i in range(n):
                 for m in range(i + 1, n):

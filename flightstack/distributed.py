@@ -45,9 +45,11 @@ from flightstack.position_law import (
     clip_rows,
     field_membership,
     q_term,
+    q_term_bounded,
     q_term_rate,
     remark4_sat,
 )
+from flightstack.safety import escape_acceleration, safe_acceleration
 from mixers.allocation import speeds_from_wrench
 
 #: Codes of the two distributed laws (kernel functions take ints, not strings).
@@ -99,8 +101,11 @@ def local_formation_terms(i, p_W, v_W, p_t, v_t, a_t, h, H, grad_F, grad_T, grad
     in_obs = np.array([in_obs_i])
     # sigma_i = 0 if nabla_Xi U != 0, 1 otherwise  (Eq. (42))
     sigma = 1.0 - in_any_i
-    Q = q_term(g_O, g_U, v_t, params.chi, in_obs)
-    dQ = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)
+    if params.q_norm_ratio:
+        Q, dQ = q_term_bounded(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)
+    else:
+        Q = q_term(g_O, g_U, v_t, params.chi, in_obs)
+        dQ = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)
     zgrad, zscale = clip_rows(params.zeta * g_U, params.apf_max)
     zdgrad = np.zeros((1, 3))
     zdgrad[0] = params.zeta * zscale[0] * dg_U[0]
@@ -182,6 +187,8 @@ class PositionStepOutput(NamedTuple):
     e_w: np.ndarray
     sigma: float
     U: float                # potential of the swarm as vehicle i knows it
+    n_active: int           # barriers of the safety filter that bind (Extension S)
+    h_min: float            # smallest barrier value, m/s (inf: filter off)
 
 
 class AttitudeStepOutput(NamedTuple):
@@ -197,23 +204,26 @@ class AttitudeStepOutput(NamedTuple):
     filt_xd: np.ndarray
 
 
-def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, p_o, in_any_prev,
-                          in_obs_prev, r_all, x_all, cfg, apf_p, pos_p):
+def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_prev,
+                          in_obs_prev, r_all, x_all, cfg, apf_p, pos_p, saf_p):
     """Vehicle ``cfg.i``'s position step: APF (Eq. (16)), switches (Eq. (42)) and the
     distributed Eq. (69) without its ``-d_hat`` term, which the attitude step subtracts at the
-    loop rate (so the observer's estimate is applied as fresh as it is).
+    loop rate (so the observer's estimate is applied as fresh as it is); then, when
+    ``saf_p.enabled``, the deadlock escape and the braking-aware safety filter
+    (:mod:`flightstack.safety`, Extensions D and S) on the acceleration it asks for.
 
     ``p_W``/``v_W`` (N, 3): the states vehicle i knows, for the APF (every vehicle it may sense);
     ``p_form``/``v_form`` (N, 3): the states its formation terms use (the same arrays in
     formation flight; under ``LAW_SOLO`` the others sit on their slots, so their errors are 0);
-    ``r_all``, ``x_all`` (N, 3) the others' published terms of the previous bus step.
+    ``r_all``, ``x_all`` (N, 3) the others' published terms of the previous bus step;
+    ``obs`` (M, 4) the obstacles it senses (centre, radius).
     """
     i = cfg.i
     n = p_W.shape[0]
     zero3 = np.zeros(3)
-    gF, gT, gO = apf_gradients(p_W, p_t, p_o, apf_p)
-    dgF, dgT, dgO = apf_gradient_rates(p_W, v_W, p_t, v_t, p_o, zero3, apf_p)
-    d_uav, d_lead, d_obs = apf_distances(p_W, p_t, p_o, apf_p.r_obs)
+    gF, gT, gO = apf_gradients(p_W, p_t, obs, apf_p)
+    dgF, dgT, dgO = apf_gradient_rates(p_W, v_W, p_t, v_t, obs, zero3, apf_p)
+    d_uav, d_lead, d_obs = apf_distances(p_W, p_t, obs)
     prev_any = np.zeros(n)
     prev_obs = np.zeros(n)
     prev_any[i] = in_any_prev
@@ -233,9 +243,25 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, p_o, in_any_p
     # u_i + d_hat_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I      (Eq. (69))
     u_ff = -cfg.mass * (x_i + terms.loc)
     u_ff[2] += cfg.mass * cfg.g
-    U = apf_potential(p_W, p_t, p_o, apf_p)
+    n_active = 0
+    h_min = np.inf
+    if saf_p.enabled:
+        # the acceleration the law asks for: m X_ddot = (u_ff - d_hat) + d - m g z, d_hat ~ d
+        a_nom = u_ff / cfg.mass
+        a_nom[2] -= cfg.g
+        # Extension D: slide round a blocking body towards the slot
+        grad_i = gF[i] + gT[i] + gO[i]
+        a_nom = a_nom + escape_acceleration(p_W[i], v_W[i], p_t + cfg.h[i], v_t, grad_i,
+                                            in_any[i], saf_p)
+        # Extension S: the closest acceleration whose closing speeds can still be braked
+        a_s, n_active, h_min = safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs,
+                                                 apf_p.d_uav, apf_p.d_leader, apf_p.d_obs,
+                                                 saf_p)
+        u_ff = cfg.mass * a_s
+        u_ff[2] += cfg.mass * cfg.g
+    U = apf_potential(p_W, p_t, obs, apf_p)
     return PositionStepOutput(u_ff, in_any[i], in_obs[i], terms.r, x_i, terms.e_w,
-                              terms.sigma, U)
+                              terms.sigma, U, n_active, h_min)
 
 
 def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg,

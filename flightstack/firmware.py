@@ -92,9 +92,12 @@ class Firmware:
     def __init__(self, scn, vehicle_id: int, kern: dict, *, duration_s: float | None = None,
                  noise: bool | None = None) -> None:
         built = build(scn, duration_s=duration_s)
-        state0, cfg, _traj, plant, apf, fobs_p, tobs_p, pos_p, att_p, afr, n_log, _info = built
-        if built[-1]["variant"] != "engineered":
-            raise ConfigError(scn.path, "scenario.variant", built[-1]["variant"],
+        state0, cfg, plant, apf, afr, n_log = (built.state0, built.cfg, built.plant, built.apf,
+                                               built.airframe, built.n_log)
+        fobs_p, tobs_p, pos_p, att_p = built.fobs, built.tobs, built.pos, built.att
+        self.saf_p = built.saf
+        if built.info["variant"] != "engineered":
+            raise ConfigError(scn.path, "scenario.variant", built.info["variant"],
                               "the firmware flies the engineered variant only (the literal "
                               "variant is `flightstack sim --variant literal`)")
         i = vehicle_id
@@ -149,8 +152,13 @@ class Firmware:
         self.k = 0
         self.truth: TruthMsg | None = None
         self.leader: LeaderMsg | None = None
-        self.obstacle: ObstacleMsg | None = None
-        self.obstacle_t = -1.0
+        # the obstacles the vehicle has sensed (rows [x, y, z, radius]; the scenario gives the
+        # radius of each obstacle id, OBSTACLE_DISTANCE_3D its centre); unseen ones far away
+        self.obs = np.zeros((len(scn.obstacles), 4))
+        for m, ob in enumerate(scn.obstacles):
+            self.obs[m, :3] = NO_OBSTACLE_W
+            self.obs[m, 3] = ob.radius_m
+        self.obstacle_t = np.full(len(scn.obstacles), -1.0)
         self.gps_pending: GpsMsg | None = None
         self.counters = LoopCounters()
         shapes = {"t": (n_log,), "thrust_cmd": (n_log,), "sigma": (n_log,),
@@ -247,8 +255,9 @@ class Firmware:
         elif isinstance(m, LeaderMsg):
             self.leader = m
         elif isinstance(m, ObstacleMsg):
-            self.obstacle = m
-            self.obstacle_t = m.t_s
+            if 0 <= m.obstacle_id < self.obs.shape[0]:
+                self.obs[m.obstacle_id, :3] = m.p_W
+                self.obstacle_t[m.obstacle_id] = m.t_s
 
     def _leader_at(self, t: float):
         ld = self.leader
@@ -354,7 +363,6 @@ class Firmware:
                 self.counters.neighbour_missing += missing
             self.p_known[i] = p_W
             self.v_known[i] = v_W
-            p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
             if self.mode == Mode.FORMATION or self.ref_p is None:
                 p_t, v_t, a_t = self._leader_at(t)
                 e = p_W - p_t - self.vcfg.h[i]
@@ -369,9 +377,9 @@ class Firmware:
                 v_form[i] = v_W
                 vcfg = self.vcfg._replace(law=LAW_SOLO)
             po = kern["vehicle_position_step"](self.p_known, self.v_known, p_form, v_form, p_t,
-                                               v_t, a_t, p_o, self.in_any, self.in_obs,
-                                               self.r_all, self.x_all, vcfg, self.apf,
-                                               self.pos_p)
+                                               v_t, a_t, self.obs, self.in_any,
+                                               self.in_obs, self.r_all, self.x_all, vcfg,
+                                               self.apf, self.pos_p, self.saf_p)
             self.u_ff = po.u_ff_W
             self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
             self.sigma = float(po.sigma)

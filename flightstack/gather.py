@@ -32,7 +32,7 @@ def run_meta(scenario, info: Mapping[str, object], mode: str) -> dict:
                   "sensing_obstacle": ap.sensing_obstacle_m},
         "omega_min_rad_s": scenario.airframe.omega_min,
         "omega_max_rad_s": scenario.airframe.omega_max,
-        "obstacle_radius_m": scenario.obstacle.radius_m,
+        "obstacle_radii_m": [ob.radius_m for ob in scenario.obstacles],
         "thrust_max_N": info.get("thrust_max_N"),
         "pwm_min_us": scenario.airframe.pwm_min_us,
         "pwm_max_us": scenario.airframe.pwm_max_us,
@@ -44,8 +44,12 @@ def run_meta(scenario, info: Mapping[str, object], mode: str) -> dict:
 
 
 def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.ndarray]],
-             h: np.ndarray, psi_d: float, apf: APFParams) -> dict[str, np.ndarray]:
-    """Telemetry of the whole swarm from the SITL's truth and the vehicles' logs."""
+             h: np.ndarray, psi_d: float, apf: APFParams,
+             obstacle_radii: Sequence[float]) -> dict[str, np.ndarray]:
+    """Telemetry of the whole swarm from the SITL's truth and the vehicles' logs.
+
+    ``truth["p_o"]`` is (K, M, 3), the obstacles' centres; ``obstacle_radii`` their radii.
+    """
     n_samples = min([len(truth["t"])] + [len(f["t"]) for f in fw_logs])
     if n_samples == 0:
         raise RuntimeError("no telemetry sample was recorded (the flight never made its "
@@ -69,12 +73,15 @@ def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.
     dist_obs = np.zeros((n_samples, n))
     U = np.zeros(n_samples)
     iu = np.triu_indices(n, 1)
+    obs = np.zeros((len(obstacle_radii), 4))
+    obs[:, 3] = np.asarray(obstacle_radii, dtype=float)
     for k in range(n_samples):
-        d_uav, d_lead, d_o = apf_distances(p[k], tel["p_t"][k], tel["p_o"][k], apf.r_obs)
+        obs[:, :3] = tel["p_o"][k]
+        d_uav, d_lead, d_o = apf_distances(p[k], tel["p_t"][k], obs)
         dist_uav[k] = d_uav[iu]
         dist_leader[k] = d_lead
         dist_obs[k] = d_o
-        U[k] = apf_potential(p[k], tel["p_t"][k], tel["p_o"][k], apf)
+        U[k] = apf_potential(p[k], tel["p_t"][k], obs, apf)
     tel.update(dist_uav=dist_uav, dist_leader=dist_leader, dist_obstacle=dist_obs, U=U)
     return tel
 

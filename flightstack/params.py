@@ -101,7 +101,6 @@ RANGE_NOTES: dict[str, str] = {
     "dist": "> 0 (scenario); 0.1 m is inside the 450 mm airframe, 50 m is five times the 10 m "
             "obstacle sensor range; each sensing radius must also exceed its danger radius "
             "(checked on set, as the scenario loader does)",
-    "r_obs": "> 0 (scenario obstacle.radius_m); 50 m bounds a plausible obstacle class",
     "divider": "[1, 50] as firmware.position_divider; read-only because the bus step index is "
                "k // divider: every vehicle must use the same value for the whole flight",
     "lpf": ">= 0 (scenario; 0 = off); 500 rad/s is well below the Nyquist frequency of the "
@@ -148,7 +147,7 @@ _ROWS: tuple[tuple, ...] = (
      "alpha1, reaching-law exponent (Eq. (45))", {}),
     ("POS_U_S", "pos.u_s", "position.u_s", "", 0.001, 1000.0, "gain",
      "u_s, Remark 4 saturation of |e_X|^(k-1) e_dot_X (Eq. (68))", {}),
-    ("POS_CHI", "pos.chi", "obstacle.chi_mps", None, 0.0, 20.0, "chi",
+    ("POS_CHI", "pos.chi", "chi_mps", "m/s", 0.0, 20.0, "chi",
      "chi, bound on every component of the obstacle velocity (Eq. (38))", {}),
     ("POS_E_MAX", "pos.e_max", "engineered.e_max", None, 0.01, 100.0, "bound_m",
      "row-norm bound of e_X fed to s_X (engineered)", {}),
@@ -161,6 +160,9 @@ _ROWS: tuple[tuple, ...] = (
     ("POS_LOCAL_APF", "pos.local_apf", "engineered.local_apf", "", 0.0, 1.0, "local_apf",
      "1: APF and q terms per vehicle, 0: through [H (x) I3]^-1 (engineered)",
      {"integer": True}),
+    ("POS_Q_NORM", "pos.q_norm_ratio", "engineered.q_norm_ratio", "", 0.0, 1.0, "local_apf",
+     "1: Eq. (42)'s q weight as the bounded norm ratio, 0: the paper's componentwise ratio "
+     "(engineered)", {"integer": True}),
     # --- attitude law, Eq. (46)-(50)
     ("ATT_BETA2", "att.beta2", "engineered.beta2", "", 0.001, 100.0, "gain",
      "beta2 of the attitude sliding surface (Eq. (48)); engineered default", {}),
@@ -201,8 +203,6 @@ _ROWS: tuple[tuple, ...] = (
      "delta, UAV-obstacle sensing radius (to the obstacle's surface)", {}),
     ("APF_KAPPA_OBS", "apf.kappa_obs", "apf.kappa_obstacle", "", 0.001, 100.0, "gain",
      "kappa_io, UAV-obstacle field weight", {}),
-    ("APF_R_OBS", "apf.r_obs", "obstacle.radius_m", None, 0.01, 50.0, "r_obs",
-     "radius of the obstacle class avoided (OBSTACLE_DISTANCE_3D gives its centre)", {}),
     # --- force observer, Eq. (24)-(27)
     ("FOBS_K11", "fobs.k11", "observer_force.k11", "1/s", 0.001, 100.0, "gain",
      "k11 (Eq. (24))", {}),
@@ -288,7 +288,7 @@ def range_note(name: str) -> str:
 
 def source_metadata(scn, source: str) -> dict:
     """The ``param(...)`` metadata (unit, gt/ge/lt/le, doc) of a scenario path; {} if none."""
-    if source.startswith("1/"):
+    if source.startswith("1/") or "." not in source:
         return {}
     section, _, key = source.partition(".")
     if section == "airframe":
@@ -310,6 +310,9 @@ def _source_value(scn, source: str | float) -> float:
         section, _, key = source[2:].partition(".")
         # rate = 1 / period, rounded to 1 uHz so that 1 / 0.002 reads 500
         return round(1.0 / float(getattr(getattr(scn, section), key)), 6)
+    if "." not in source:
+        # a property of the scenario itself (e.g. chi_mps, the obstacles' largest bound)
+        return float(getattr(scn, source))
     section, _, key = source.partition(".")
     return float(getattr(getattr(scn, section), key))
 

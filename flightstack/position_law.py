@@ -67,6 +67,10 @@ class PositionParams(NamedTuple):
     #: (False = literal: everything through [H (x) I3]^-1, which spreads one UAV's repulsion to
     #: every UAV, column 1 of H^-1 being all ones for the paper's H).
     local_apf: bool
+    #: Engineered: Eq. (42)'s weight K_o grad U_io / grad U as the bounded norm ratio
+    #: |grad U_io| / (|grad U_io| + |grad U - grad U_io|) in [0, 1] (False = the paper's
+    #: componentwise ratio, unbounded where a component of grad U crosses zero).
+    q_norm_ratio: bool = False
 
 
 def formation_errors(p_W, v_W, p_t, v_t, h, H):
@@ -126,6 +130,60 @@ def q_term(grad_O, grad_U, v_t, chi, in_obs):
             # q_i = (K_o grad_io ./ grad_i) .* (X_dot_t + chi sign(grad_io))
             Q[i] = safe_div(grad_O[i], grad_U[i]) * (v_t + chi * np.sign(grad_O[i]))
     return Q
+
+
+#: Bound on the rate of the bounded q weight, 1/s (its analytic rate has no bound where both
+#: fields vanish together).
+Q_WEIGHT_RATE_MAX = 10.0
+
+
+def q_weight(grad_O_i, grad_U_i, dgrad_O_i, dgrad_U_i):
+    """Engineered Eq. (42) weight and its rate: ``w = a / (a + b)`` in [0, 1].
+
+    ``a = |grad U_io|``, ``b = |grad U - grad U_io|`` (the other fields); ``w = 1`` when the
+    obstacle's field is alone (there the paper's componentwise ratio is 1 too), 0 when it is
+    absent. ``w_dot = (a_dot b - a b_dot) / (a + b)^2``, clipped to +-Q_WEIGHT_RATE_MAX.
+    Returns ``(w, w_dot)``.
+    """
+    rest = grad_U_i - grad_O_i
+    drest = dgrad_U_i - dgrad_O_i
+    a = np.sqrt(grad_O_i[0] ** 2 + grad_O_i[1] ** 2 + grad_O_i[2] ** 2)
+    b = np.sqrt(rest[0] ** 2 + rest[1] ** 2 + rest[2] ** 2)
+    if a + b <= 1e-12:
+        return 0.0, 0.0
+    # a_dot = (g_o . g_o') / |g_o|,  b_dot likewise
+    da = 0.0
+    if a > 1e-12:
+        da = (grad_O_i[0] * dgrad_O_i[0] + grad_O_i[1] * dgrad_O_i[1]
+              + grad_O_i[2] * dgrad_O_i[2]) / a
+    db = 0.0
+    if b > 1e-12:
+        db = (rest[0] * drest[0] + rest[1] * drest[1] + rest[2] * drest[2]) / b
+    # w = a / (a + b),  w_dot = (a_dot b - a b_dot) / (a + b)^2
+    w = a / (a + b)
+    dw = (da * b - a * db) / ((a + b) * (a + b))
+    dw = min(max(dw, -Q_WEIGHT_RATE_MAX), Q_WEIGHT_RATE_MAX)
+    return w, dw
+
+
+def q_term_bounded(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, chi, in_obs):
+    """Engineered Eq. (42) q and its rate with the bounded weight of :func:`q_weight`.
+
+    ``q_i = w_i (X_dot_t + chi sign(grad_io))``,
+    ``q_dot_i = w_dot_i (X_dot_t + chi sign(grad_io)) + w_i X_ddot_t``: both bounded by the
+    leader's speed and acceleration and chi. Returns ``(Q, dQ)``, each (N, 3).
+    """
+    n = grad_O.shape[0]
+    Q = np.zeros((n, 3))
+    dQ = np.zeros((n, 3))
+    for i in range(n):
+        if in_obs[i] > 0.5:
+            w, dw = q_weight(grad_O[i], grad_U[i], dgrad_O[i], dgrad_U[i])
+            # q_i = w (X_dot_t + chi sign(g_o))
+            Q[i] = w * (v_t + chi * np.sign(grad_O[i]))
+            # q_dot_i = w_dot (X_dot_t + chi sign(g_o)) + w X_ddot_t
+            dQ[i] = dw * (v_t + chi * np.sign(grad_O[i])) + w * a_t
+    return Q, dQ
 
 
 def q_term_rate(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, chi, in_obs):
@@ -232,8 +290,11 @@ def position_law(p_W, v_W, p_t, v_t, a_t, h, H, Hinv, mass, g, d_hat_W,
     dgrad_U = dgrad_F + dgrad_T + dgrad_O
     # sigma_i = 0 if nabla_Xi U != 0, 1 otherwise  (Eq. (42))
     sigma = 1.0 - in_any
-    Q = q_term(grad_O, grad_U, v_t, params.chi, in_obs)
-    dQ = q_term_rate(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, params.chi, in_obs)
+    if params.q_norm_ratio:
+        Q, dQ = q_term_bounded(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, params.chi, in_obs)
+    else:
+        Q = q_term(grad_O, grad_U, v_t, params.chi, in_obs)
+        dQ = q_term_rate(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, params.chi, in_obs)
     # Engineered: bound zeta nabla U and its rate (the field's pole makes both unbounded).
     zgrad, zscale = clip_rows(params.zeta * grad_U, params.apf_max)
     zdgrad = np.empty((n, 3))

@@ -61,7 +61,7 @@ def collect(scn, sitl: SitlCore, vehicles, info: dict, mode: str, wall_s: float)
     world = sitl.world
     fws = [v.firmware for v in vehicles]
     tel = assemble(world.truth_log(), [f.firmware_log() for f in fws], world.cfg.h,
-                   world.cfg.psi_d, world.apf)
+                   world.cfg.psi_d, world.apf, [ob.radius_m for ob in scn.obstacles])
     meta_info = dict(world.info)
     meta_info.update(wall_s=wall_s, ok=info["ok"])
     meta = run_meta(scn, meta_info, mode)

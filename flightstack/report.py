@@ -69,7 +69,10 @@ def _draw_paths(ax: object, tel: Mapping[str, np.ndarray], cols: tuple[int, ...]
     if "p_t" in tel:
         ax.plot(*[tel["p_t"][:, c] for c in cols], "k--", label="leader")
     if "p_o" in tel:
-        ax.plot(*[tel["p_o"][:, c] for c in cols], ".", color="0.5", ms=2, label="obstacle centre")
+        p_o = tel["p_o"] if tel["p_o"].ndim == 3 else tel["p_o"][:, None, :]
+        for m in range(p_o.shape[1]):
+            ax.plot(*[p_o[:, m, c] for c in cols], ".", color="0.5", ms=2,
+                    label="obstacle centre" if m == 0 else None)
 
 
 def trajectories_3d(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
@@ -78,16 +81,21 @@ def trajectories_3d(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], o
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
     _draw_paths(ax, tel, (0, 1, 2))
-    radius = meta.get("obstacle_radius_m")
-    if radius is not None and "p_o" in tel and "dist_obstacle" in tel:
-        # The obstacle sphere where it came closest to the swarm.
-        k = int(np.nanargmin(np.min(tel["dist_obstacle"], axis=1)))
+    radii = meta.get("obstacle_radii_m")
+    if radii is None and meta.get("obstacle_radius_m") is not None:
+        radii = [meta["obstacle_radius_m"]]
+    d_o = tel.get("dist_obstacle")
+    if radii and "p_o" in tel and d_o is not None and np.isfinite(d_o).any():
+        # Each obstacle sphere where the swarm came closest to any obstacle.
+        k = int(np.nanargmin(np.where(np.isfinite(d_o), d_o, np.inf).min(axis=1)))
         u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, np.pi, 12))
-        c = tel["p_o"][k]
-        r = float(radius)
-        ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
-                          c[2] + r * np.cos(v), color="0.6", lw=0.5,
-                          label=f"obstacle at t = {tel['t'][k]:.1f} s")
+        p_o = tel["p_o"] if tel["p_o"].ndim == 3 else tel["p_o"][:, None, :]
+        for m, r in enumerate(radii[:p_o.shape[1]]):
+            c = p_o[k, m]
+            ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v),
+                              c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v),
+                              color="0.6", lw=0.5,
+                              label=f"obstacles at t = {tel['t'][k]:.1f} s" if m == 0 else None)
     ax.set_xlabel("x (east), m")
     ax.set_ylabel("y (north), m")
     ax.set_zlabel("z (up), m")

@@ -84,7 +84,7 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
     from flightstack.sim import build
 
     built = build(scn, duration_s=None)
-    cfg, apf, binfo = built[1], built[4], built[-1]
+    cfg, apf, binfo = built.cfg, built.apf, built.info
     truth = dict(np.load(out / TRUTH_NPZ))
     sitl_info = json.loads((out / SITL_JSON).read_text())
     fw_logs: list[dict | None] = []
@@ -106,7 +106,8 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
     fw_logs = [f if f is not None else
                {k: np.full((n_t,) + v.shape[1:], np.nan) for k, v in present[0].items()}
                for f in fw_logs]
-    tel = assemble(truth, fw_logs, cfg.h, cfg.psi_d, apf)
+    tel = assemble(truth, fw_logs, cfg.h, cfg.psi_d, apf,
+                   [ob.radius_m for ob in scn.obstacles])
     info = dict(binfo)
     # the flown duration: the last sample's time (the scenario's duration when completed)
     info.update(duration_s=float(sitl_info.get("t_end_s", 0.0)),

@@ -169,13 +169,18 @@ class Leader:
 
     position_m: tuple[Expr, Expr, Expr] = param(unit="m", shape=(3,),
                                                 doc="X_t(t) as printed (literal variant)")
-    position_c1_m: tuple[Expr, Expr, Expr] = param(unit="m", shape=(3,),
-                                                   doc="C^1 X_t(t) (engineered variant)")
+    position_c1_m: tuple[Expr, Expr, Expr] | None = param(
+        default=None, unit="m", shape=(3,),
+        doc="C^1 X_t(t) (engineered variant); defaults to position_m")
 
 
 @dataclass(frozen=True)
 class Obstacle:
-    """The ``[obstacle]`` table: a moving sphere."""
+    """One obstacle, a moving sphere: the ``[obstacle]`` table, or one ``[[obstacles]]`` entry.
+
+    A scenario holds any number of obstacles: either one ``[obstacle]`` table or an array of
+    ``[[obstacles]]`` tables (the same keys), or neither (no obstacle).
+    """
 
     radius_m: float = param(unit="m", gt=0.0, doc="sphere radius; distances are to its surface")
     position_m: tuple[Expr, Expr, Expr] = param(unit="m", shape=(3,),
@@ -279,6 +284,33 @@ class EngineeredParams:
                                    doc="collective thrust limit as a fraction of the rotors' max")
     local_apf: bool = param(default=True,
                             doc="APF and q terms per vehicle, not through H^-1 (position_law)")
+    q_norm_ratio: bool = param(default=True,
+                               doc="Eq. (42)'s q weight as the bounded ratio of norms "
+                               "norm(grad U_io) / (norm(grad U_io) + norm(other fields)), "
+                               "not componentwise")
+    safety_filter: bool = param(default=True,
+                                doc="Extensions S and D (flightstack.safety): braking-aware "
+                                "safety filter and deadlock escape on the law's acceleration")
+    brake_frac: float = param(default=0.5, gt=0.0, le=1.0,
+                              doc="braking acceleration as a fraction of the smallest the "
+                              "vehicle can produce in any direction (tilt, thrust, ua3_min)")
+    t_react_s: float = param(default=0.3, unit="s", gt=0.0,
+                             doc="time before a commanded acceleration is there (filter + "
+                             "attitude loop)")
+    gamma: float = param(default=2.0, unit="1/s", gt=0.0,
+                         doc="barrier condition h-dot >= -gamma h")
+    safety_margin_m: float = param(default=0.3, unit="m", ge=0.0,
+                                   doc="kept beyond every danger radius by the filter")
+    accel_max_frac: float = param(default=1.5, gt=0.0,
+                                  doc="bound on the law's acceleration before the filter, as a "
+                                  "multiple of the smallest acceleration the vehicle can "
+                                  "produce in any direction")
+    slide_mps: float = param(default=1.0, unit="m/s", ge=0.0,
+                             doc="deadlock escape: tangential slide speed (0 = off)")
+    escape_error_m: float = param(default=0.5, unit="m", gt=0.0,
+                                  doc="deadlock escape acts beyond this formation error")
+    escape_gain: float = param(default=2.0, unit="1/s", ge=0.0,
+                               doc="deadlock escape: gain of the tangential velocity command")
 
 
 @dataclass(frozen=True)
@@ -362,7 +394,7 @@ class Scenario:
     vehicles: Vehicles
     disturbances: Disturbances
     leader: Leader
-    obstacle: Obstacle
+    obstacles: tuple[Obstacle, ...]
     apf: Apf
     observer_force: ObserverForce
     observer_torque: ObserverTorque
@@ -377,6 +409,11 @@ class Scenario:
     def n(self) -> int:
         """Number of vehicles N."""
         return self.topology.n
+
+    @property
+    def chi_mps(self) -> float:
+        """chi of Eq. (38) for the swarm: the largest obstacle speed bound (0 without any)."""
+        return max((ob.chi_mps for ob in self.obstacles), default=0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -535,10 +572,36 @@ def parse_section(cls: type, table: Any, file: str, prefix: str,
 # Loader.
 
 _SECTIONS = ("scenario", "timing", "topology", "vehicles", "disturbances", "leader", "obstacle",
-             "apf", "observer", "position", "attitude", "engineered", "sitl", "firmware")
+             "obstacles", "apf", "observer", "position", "attitude", "engineered", "sitl",
+             "firmware")
 
-#: Sections that may be left out (every key has a default).
-_OPTIONAL_SECTIONS = ("engineered", "sitl", "firmware")
+#: Sections that may be left out (every key has a default, or none is the default).
+_OPTIONAL_SECTIONS = ("engineered", "sitl", "firmware", "obstacle", "obstacles")
+
+
+def obstacle_keys(doc: dict) -> list[str]:
+    """The dotted key of each obstacle of a parsed TOML document, in order."""
+    if "obstacles" in doc:
+        items = doc["obstacles"]
+        return [f"obstacles[{m}]" for m in range(len(items) if isinstance(items, list) else 0)]
+    return ["obstacle"] if "obstacle" in doc else []
+
+
+def parse_obstacles(file: str, doc: dict, dims: dict) -> tuple[Obstacle, ...]:
+    """``[obstacle]`` (one), ``[[obstacles]]`` (any number) or neither (none)."""
+    if "obstacle" in doc and "obstacles" in doc:
+        raise ConfigError(file, "obstacles", "[obstacle] and [[obstacles]]",
+                          "give one [obstacle] table or an array of [[obstacles]], not both")
+    if "obstacles" in doc:
+        items = doc["obstacles"]
+        if not isinstance(items, list) or not all(isinstance(x, dict) for x in items):
+            raise ConfigError(file, "obstacles", items,
+                              "must be an array of tables ([[obstacles]] entries)")
+        return tuple(parse_section(Obstacle, x, file, f"obstacles[{m}]", dims)
+                     for m, x in enumerate(items))
+    if "obstacle" in doc:
+        return (parse_section(Obstacle, doc["obstacle"], file, "obstacle", dims),)
+    return ()
 
 
 def resolve_scenario_path(name_or_path: str | Path) -> Path:
@@ -582,7 +645,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     vehicles = parse_section(Vehicles, doc["vehicles"], file, "vehicles", dims)
     disturbances = parse_section(Disturbances, doc["disturbances"], file, "disturbances", dims)
     leader = parse_section(Leader, doc["leader"], file, "leader", dims)
-    obstacle = parse_section(Obstacle, doc["obstacle"], file, "obstacle", dims)
+    if leader.position_c1_m is None:
+        leader = dataclasses.replace(leader, position_c1_m=leader.position_m)
+    obstacles = parse_obstacles(file, doc, dims)
     apf = parse_section(Apf, doc["apf"], file, "apf", dims)
     check_apf(file, apf)
     obs = doc["observer"]
@@ -618,8 +683,14 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                               [("disturbances.force_N", disturbances.force_N),
                                ("disturbances.torque_Nm", disturbances.torque_Nm),
                                ("leader.position_m", leader.position_m),
-                               ("leader.position_c1_m", leader.position_c1_m),
-                               ("obstacle.position_m", obstacle.position_m)])
+                               ("leader.position_c1_m", leader.position_c1_m)]
+                              + [(f"{key}.position_m", ob.position_m)
+                                 for key, ob in zip(obstacle_keys(doc), obstacles,
+                                                    strict=True)])
+
+    check_start_and_formation(file, header.variant, engineered, vehicles, leader, obstacles,
+                              obstacle_keys(doc), apf)
+    check_obstacle_speeds(file, duration, timing.dt_log_s, obstacles, obstacle_keys(doc))
 
     vehicle_file = (path.parent / header.vehicle)
     if not vehicle_file.is_file():
@@ -631,7 +702,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return Scenario(
         name=header.name, path=path, duration_s=duration, settle_window_s=settle, g=header.g,
         variant=header.variant, vehicle_file=vehicle_file, timing=timing, topology=topology,
-        vehicles=vehicles, disturbances=disturbances, leader=leader, obstacle=obstacle, apf=apf,
+        vehicles=vehicles, disturbances=disturbances, leader=leader, obstacles=obstacles, apf=apf,
         observer_force=observer_force, observer_torque=observer_torque, position=position,
         attitude=attitude, engineered=engineered, airframe=airframe, sitl=sitl,
         firmware=firmware,
@@ -706,6 +777,90 @@ def check_apf(file: str, apf: Apf) -> None:
             raise ConfigError(file, f"apf.sensing_{what}_m", delta,
                               f"sensing radius must exceed the danger radius apf.danger_{what}_m"
                               f" = {d:g}")
+
+
+def check_start_and_formation(file: str, variant: str, engineered: EngineeredParams,
+                              vehicles: Vehicles, leader: Leader,
+                              obstacles: tuple[Obstacle, ...], obstacle_keys_: list[str],
+                              apf: Apf) -> None:
+    """The paper's Assumption 2 and a feasible formation, or ConfigError.
+
+    At t = 0 every UAV pair, every UAV and the leader (the path the variant flies) and every UAV
+    and obstacle surface must be farther apart than their danger radius; no two formation slots
+    ``h_i`` closer than the UAV danger radius, and no slot within the leader's.
+    """
+    p0 = vehicles.initial_position_m
+    h = vehicles.offsets_m
+    n = p0.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            d = float(np.linalg.norm(p0[i] - p0[j]))
+            if not d > apf.danger_uav_m:
+                raise ConfigError(file, "vehicles.initial_position_m", [p0[i].tolist(),
+                                                                        p0[j].tolist()],
+                                  f"UAVs {i + 1} and {j + 1} start {d:.3g} m apart, within the "
+                                  f"danger radius apf.danger_uav_m = {apf.danger_uav_m:g} "
+                                  "(Assumption 2)")
+            dh = float(np.linalg.norm(h[i] - h[j]))
+            if not dh > apf.danger_uav_m:
+                raise ConfigError(file, "vehicles.offsets_m", [h[i].tolist(), h[j].tolist()],
+                                  f"the slots of UAVs {i + 1} and {j + 1} are {dh:.3g} m apart, "
+                                  f"within the danger radius apf.danger_uav_m = "
+                                  f"{apf.danger_uav_m:g}: the formation cannot be flown")
+    for i in range(n):
+        dh = float(np.linalg.norm(h[i]))
+        if not dh > apf.danger_leader_m:
+            raise ConfigError(file, "vehicles.offsets_m", h[i].tolist(),
+                              f"UAV {i + 1}'s slot is {dh:.3g} m from the leader, within the "
+                              f"danger radius apf.danger_leader_m = {apf.danger_leader_m:g}")
+    use_c1 = variant == "engineered" and engineered.leader_c1
+    exprs = leader.position_c1_m if use_c1 else leader.position_m
+    key = "leader.position_c1_m" if use_c1 else "leader.position_m"
+    p_t0 = eval_vector(exprs, np.zeros(1))[0]
+    for i in range(n):
+        d = float(np.linalg.norm(p0[i] - p_t0))
+        if not d > apf.danger_leader_m:
+            raise ConfigError(file, "vehicles.initial_position_m", p0[i].tolist(),
+                              f"UAV {i + 1} starts {d:.3g} m from the leader ({key} at t = 0 is "
+                              f"{p_t0.tolist()}), within apf.danger_leader_m = "
+                              f"{apf.danger_leader_m:g} (Assumption 2)")
+    for key_o, ob in zip(obstacle_keys_, obstacles, strict=True):
+        c0 = eval_vector(ob.position_m, np.zeros(1))[0]
+        for i in range(n):
+            s = float(np.linalg.norm(p0[i] - c0)) - ob.radius_m
+            if not s > apf.danger_obstacle_m:
+                raise ConfigError(file, "vehicles.initial_position_m", p0[i].tolist(),
+                                  f"UAV {i + 1} starts {s:.3g} m from the surface of {key_o} "
+                                  f"(centre {c0.tolist()} at t = 0), within "
+                                  f"apf.danger_obstacle_m = {apf.danger_obstacle_m:g} "
+                                  "(Assumption 2)")
+
+
+#: A step of an obstacle's path longer than this between two samples is a jump (the paper's
+#: obstacle reappears elsewhere at 48 s and 57 s), not motion: its speed is not checked there.
+OBSTACLE_JUMP_M = 0.5
+
+
+def check_obstacle_speeds(file: str, duration: float, dt: float,
+                          obstacles: tuple[Obstacle, ...], keys: list[str]) -> None:
+    """Eq. (38): every velocity component of every obstacle within its ``chi_mps``.
+
+    Checked on [0, duration] every ``dt`` by backward differences, 1 % and 1e-6 m/s of slack
+    for the sampling; steps longer than OBSTACLE_JUMP_M are jumps and skipped.
+    """
+    t = np.arange(0.0, duration + 0.5 * dt, dt)
+    if t.shape[0] < 2:
+        return
+    for key, ob in zip(keys, obstacles, strict=True):
+        p = eval_vector(ob.position_m, t)
+        step = np.diff(p, axis=0)
+        moving = np.linalg.norm(step, axis=1) <= OBSTACLE_JUMP_M
+        v = np.abs(step[moving]) / dt
+        if v.size and v.max() > ob.chi_mps * 1.01 + 1e-6:
+            k = int(np.flatnonzero(moving)[np.argmax(v.max(axis=1))])
+            raise ConfigError(file, f"{key}.chi_mps", ob.chi_mps,
+                              f"the obstacle moves at {v.max():.3g} m/s in one component near "
+                              f"t = {t[k + 1]:g} s, above chi (Eq. (38))")
 
 
 def _check_expressions_finite(file: str, duration: float, dt: float,

@@ -13,6 +13,7 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,6 +26,7 @@ KERNEL_MODULES = [
     "flightstack.apf",
     "flightstack.observers",
     "flightstack.position_law",
+    "flightstack.safety",
     "flightstack.attitude_law",
     "mixers.allocation",
     "sitl.dynamics",
@@ -60,15 +62,70 @@ def _eval3(exprs, t: np.ndarray) -> np.ndarray:
                     axis=-1)
 
 
-def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
-    """Kernel inputs for ``scn``: ``(state0, cfg, traj, plant, apf, fobs, tobs, pos, att,
-    airframe tuple, n_log, info)``."""
+class Setup(NamedTuple):
+    """Everything :func:`flightstack.chain.fly` needs, by name (what :func:`build` returns)."""
+
+    state0: object        # sitl.dynamics.PlantState at t = 0
+    cfg: object           # chain.ChainConfig
+    traj: object          # chain.Trajectories (world signals on the time grids)
+    plant: object         # sitl.dynamics.PlantParams
+    apf: object           # apf.APFParams
+    fobs: object          # observers.ForceObserverParams
+    tobs: object          # observers.TorqueObserverParams
+    pos: object           # position_law.PositionParams
+    att: object           # attitude_law.AttitudeParams
+    saf: object           # safety.SafetyParams (Extensions S and D)
+    airframe: tuple       # (kf, ktau, arm_l)
+    n_log: int
+    info: dict
+
+
+def obstacle_grid(scn, t: np.ndarray) -> np.ndarray:
+    """Every obstacle of ``scn`` at times ``t``: (len(t), M, 4), rows [x, y, z, radius]."""
+    out = np.zeros((t.shape[0], len(scn.obstacles), 4))
+    for m, ob in enumerate(scn.obstacles):
+        out[:, m, :3] = _eval3(ob.position_m, t)
+        out[:, m, 3] = ob.radius_m
+    return out
+
+
+def obstacle_speed_bound(scn) -> float:
+    """chi of Eq. (38) for the swarm: the largest of the obstacles' bounds (0 without any)."""
+    return scn.chi_mps
+
+
+def safety_params(scn, cfg, att) -> object:
+    """Extensions S and D from the scenario's ``[engineered]`` table and the real limits.
+
+    The braking acceleration is ``brake_frac`` of the smallest acceleration the vehicle can
+    produce in any direction with the tilt limit, the thrust cap and the smallest vertical
+    demand it flies with: ``min(g tan(tilt_max), T_max / m - g, g - ua3_min)``.
+    """
+    from flightstack.safety import SafetyParams
+
+    en = scn.engineered
+    g = float(scn.g)
+    m_max = float(np.max(cfg.mass))
+    capacity = min(g * math.tan(att.tilt_max), cfg.thrust_max / m_max - g, g - att.ua3_min)
+    if not capacity > 0.0:
+        raise ConfigError(scn.path, "engineered.tilt_max_deg", en.tilt_max_deg,
+                          f"the vehicle has no braking authority left (tilt, thrust cap and "
+                          f"ua3_min give {capacity:.3g} m/s^2)")
+    return SafetyParams(en.safety_filter, en.brake_frac * capacity, en.t_react_s, en.gamma,
+                        en.safety_margin_m, math.sqrt(3.0) * obstacle_speed_bound(scn),
+                        capacity * en.accel_max_frac, en.slide_mps, en.escape_error_m,
+                        en.escape_gain, 60)
+
+
+def build(scn, *, duration_s=None, dt_control_s=None, variant=None) -> Setup:
+    """Kernel inputs for ``scn`` (a :class:`Setup`)."""
     from flightstack.apf import APFParams
     from flightstack.attitude_law import AttitudeParams
     from flightstack.chain import ChainConfig, Trajectories, initial_state
     from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI
     from flightstack.observers import ForceObserverParams, TorqueObserverParams
     from flightstack.position_law import PositionParams
+    from flightstack.safety import safety_params_off
     from sitl.dynamics import PlantParams
 
     variant = variant or scn.variant
@@ -109,9 +166,8 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
     p_t2 = _eval3(leader_exprs, tk - 2 * LEADER_DIFF_S)
     v_t = (p_t - p_t1) / LEADER_DIFF_S
     a_t = (p_t - 2 * p_t1 + p_t2) / LEADER_DIFF_S**2
-    p_o = _eval3(scn.obstacle.position_m, tk)
     th = np.arange(2 * n_steps * substeps + 1) * (dt / substeps / 2.0)
-    traj = Trajectories(p_t=p_t, v_t=v_t, a_t=a_t, p_o=p_o,
+    traj = Trajectories(p_t=p_t, v_t=v_t, a_t=a_t, obs=obstacle_grid(scn, tk),
                         d_half=_eval3(scn.disturbances.force_N, th),
                         taud_half=_eval3(scn.disturbances.torque_Nm, th))
     plant = PlantParams(mass=mass, inertia=inertia, g=float(scn.g), kf=af.kf, ktau=af.ktau,
@@ -120,7 +176,7 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
     ap = scn.apf
     apf = APFParams(ap.danger_uav_m, ap.sensing_uav_m, ap.kappa_uav, ap.danger_leader_m,
                     ap.sensing_leader_m, ap.kappa_leader, ap.danger_obstacle_m,
-                    ap.sensing_obstacle_m, ap.kappa_obstacle, scn.obstacle.radius_m)
+                    ap.sensing_obstacle_m, ap.kappa_obstacle)
     fo, to = scn.observer_force, scn.observer_torque
     fobs = ForceObserverParams(fo.k11, fo.k12, fo.k13, fo.k14, fo.alpha11)
     tobs = TorqueObserverParams(to.k21, to.k22, to.k23, to.k24, to.alpha21)
@@ -128,15 +184,16 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
     inf = math.inf
     if eng:
         pos = PositionParams(en.beta1, en.a, ps.k, ps.zeta, en.eta1, ps.eta2, ps.alpha1, ps.u_s,
-                             scn.obstacle.chi_mps, en.e_max, en.apf_max, en.apf_rate_max,
-                             en.hysteresis, en.local_apf)
+                             obstacle_speed_bound(scn), en.e_max, en.apf_max,
+                             en.apf_rate_max, en.hysteresis, en.local_apf, en.q_norm_ratio)
         att = AttitudeParams(en.beta2, at.b, at.lam, en.eta4, at.eta5, at.alpha2, at.u_s,
                              en.filter_wn, math.radians(en.tilt_max_deg), en.ua3_min)
     else:
         pos = PositionParams(ps.beta1, ps.a, ps.k, ps.zeta, ps.eta1, ps.eta2, ps.alpha1, ps.u_s,
-                             scn.obstacle.chi_mps, inf, inf, inf, 0.0, False)
+                             obstacle_speed_bound(scn), inf, inf, inf, 0.0, False)
         att = AttitudeParams(at.beta2, at.b, at.lam, at.eta4, at.eta5, at.alpha2, at.u_s,
                              en.filter_wn, math.radians(89.0), 0.1)
+    saf = safety_params(scn, cfg, att) if eng else safety_params_off()
     omega_hover = math.sqrt(float(mass.mean()) * scn.g / (4.0 * af.kf))
     state0 = initial_state(np.asarray(scn.vehicles.initial_position_m, dtype=float),
                            omega_hover, n)
@@ -144,18 +201,19 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
     info = {"variant": variant, "duration_s": duration, "dt_control_s": dt,
             "dt_plant_s": dt / substeps, "dt_log_s": dt * log_every, "n_vehicles": n,
             "thrust_max_N": cfg.thrust_max}
-    return (state0, cfg, traj, plant, apf, fobs, tobs, pos, att,
-            (af.kf, af.ktau, af.arm_l), n_log, info)
+    return Setup(state0, cfg, traj, plant, apf, fobs, tobs, pos, att, saf,
+                 (af.kf, af.ktau, af.arm_l), n_log, info)
 
 
-def alloc_telemetry(n_log: int, n: int):
+def alloc_telemetry(n_log: int, n: int, n_obs: int = 1):
     """Zeroed output buffers for :func:`flightstack.chain.fly`."""
     from flightstack.chain import Telemetry
 
     npairs = n * (n - 1) // 2
     shapes = {
         "t": (n_log,), "thrust": (n_log, n), "U": (n_log,), "p_t": (n_log, 3),
-        "v_t": (n_log, 3), "p_o": (n_log, 3), "e_form": (n_log, n), "e_psi": (n_log, n),
+        "v_t": (n_log, 3), "p_o": (n_log, n_obs, 3), "e_form": (n_log, n),
+        "e_psi": (n_log, n),
         "dist_uav": (n_log, npairs), "dist_leader": (n_log, n), "dist_obstacle": (n_log, n),
         "sigma": (n_log, n), "omega": (n_log, n, 4), "omega_cmd": (n_log, n, 4),
     }
@@ -170,13 +228,13 @@ def alloc_telemetry(n_log: int, n: int):
 
 def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compiled=True):
     """Fly ``scn``; return ``(telemetry dict, info dict)`` (info has wall_s, ok)."""
-    built = build(scn, duration_s=duration_s, dt_control_s=dt_control_s, variant=variant)
-    state0, cfg, traj, plant, apf, fobs, tobs, pos, att, afr, n_log, info = built
-    tel = alloc_telemetry(n_log, state0.p_W.shape[0])
+    b = build(scn, duration_s=duration_s, dt_control_s=dt_control_s, variant=variant)
+    info = b.info
+    tel = alloc_telemetry(b.n_log, b.state0.p_W.shape[0], b.traj.obs.shape[1])
     k = kernel(compiled)
     t0 = time.perf_counter()
-    _, n_done, ok = k["fly"](state0, cfg, traj, plant, apf, fobs, tobs, pos, att,
-                             afr[0], afr[1], afr[2], tel)
+    _, n_done, ok = k["fly"](b.state0, b.cfg, b.traj, b.plant, b.apf, b.fobs, b.tobs, b.pos,
+                             b.att, b.saf, b.airframe[0], b.airframe[1], b.airframe[2], tel)
     wall = time.perf_counter() - t0
     out = {name: np.asarray(getattr(tel, name))[:n_done] for name in tel._fields}
     info.update({"wall_s": wall, "ok": bool(ok), "n_logged": int(n_done),

@@ -73,13 +73,14 @@ SERIES: dict[str, Series] = {
     "U": Series((), "-", "-", "potential U (Eq. 10)"),
     "p_t": Series((3,), "m", "W (ENU)", "leader position X_t", XYZ),
     "v_t": Series((3,), "m/s", "W (ENU)", "leader velocity", XYZ),
-    "p_o": Series((3,), "m", "W (ENU)", "obstacle centre X_o", XYZ),
+    "p_o": Series(("M", 3), "m", "W (ENU)", "obstacle centres X_o (M obstacles)", XYZ),
     "e_form_W": Series(("N", 3), "m", "W (ENU)", "formation error X_i - X_t - h_i", XYZ),
     "e_form": Series(("N",), "m", "-", "norm of e_form_W"),
     "e_psi": Series(("N",), "rad", "-", "yaw error psi_i - psi_d"),
     "dist_uav": Series(("P",), "m", "-", "distance between UAV pairs (centres)"),
     "dist_leader": Series(("N",), "m", "-", "distance UAV - leader (centres)"),
-    "dist_obstacle": Series(("N",), "m", "-", "distance UAV centre - obstacle SURFACE"),
+    "dist_obstacle": Series(("N",), "m", "-",
+                            "distance UAV centre - nearest obstacle SURFACE (inf: none)"),
     "sigma": Series(("N",), "-", "-", "1 when UAV i tracks the formation (sigma_i, Eq. 42)"),
 }
 

@@ -35,7 +35,7 @@ class VehicleSample:
     imu: ImuSample
     gps: GpsSample | None
     leader: tuple[np.ndarray, np.ndarray, np.ndarray] | None   # p_t, v_t, a_t
-    obstacle: np.ndarray | None       # obstacle centre, when within sensor range
+    obstacles: list                   # (id, centre) of each obstacle within sensor range
     truth_p_W: np.ndarray
     truth_v_W: np.ndarray
     truth_Theta: np.ndarray
@@ -49,8 +49,9 @@ class World:
     def __init__(self, scn, *, duration_s: float | None = None, noise: bool | None = None,
                  compiled: bool = True, ground: bool | None = None) -> None:
         built = build(scn, duration_s=duration_s)
-        (self.state, self.cfg, self.traj, self.plant, self.apf, _fo, _to, _pos, _att,
-         _afr, self.n_log, self.info) = built
+        self.state, self.cfg, self.traj, self.plant = (built.state0, built.cfg, built.traj,
+                                                       built.plant)
+        self.apf, self.n_log, self.info = built.apf, built.n_log, built.info
         self.scn = scn
         self.n = self.state.p_W.shape[0]
         self.dt = self.cfg.dt_control
@@ -73,7 +74,7 @@ class World:
     def _shape(self, name: str) -> tuple[int, ...]:
         n, m = self.n_log, self.n
         return {"t": (n,), "omega": (n, m, 4), "thrust": (n, m), "p_t": (n, 3),
-                "v_t": (n, 3), "p_o": (n, 3)}.get(name, (n, m, 3))
+                "v_t": (n, 3), "p_o": (n, self.traj.obs.shape[1], 3)}.get(name, (n, m, 3))
 
     @property
     def n_steps(self) -> int:
@@ -105,9 +106,9 @@ class World:
         world = k % self.world_every == 0
         gps = k % self.gps_every == 0
         p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
-        p_o = self.traj.p_o[k]
-        if world:   # distances to the obstacle's surface, as the APF measures them
-            _d_uav, _d_lead, d_obs = self.kern["apf_distances"](st.p_W, p_t, p_o, self.apf.r_obs)
+        obs = self.traj.obs[k]
+        if world:   # distances to each obstacle's surface, as the APF measures them
+            d_obs = self.kern["obstacle_surface_distances"](st.p_W, obs)
         g_W = np.array([0.0, 0.0, self.plant.g])
         out = []
         for i in range(self.n):
@@ -118,9 +119,10 @@ class World:
             imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
             fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
             leader = (p_t.copy(), v_t.copy(), a_t.copy()) if world else None
-            obstacle = p_o.copy() if world and d_obs[i] < self.obstacle_range else None
+            obstacles = ([(m, obs[m, :3].copy()) for m in range(obs.shape[0])
+                          if d_obs[i, m] < self.obstacle_range] if world else [])
             a_W = f_W[i] - g_W
-            out.append(VehicleSample(self.t_usec, imu, fix, leader, obstacle,
+            out.append(VehicleSample(self.t_usec, imu, fix, leader, obstacles,
                                      st.p_W[i].copy(), st.v_W[i].copy(), Theta, w_B, a_W))
         return out
 
@@ -142,7 +144,7 @@ class World:
         lg["tau_d"][j] = tau_d
         lg["p_t"][j] = self.traj.p_t[self.k]
         lg["v_t"][j] = self.traj.v_t[self.k]
-        lg["p_o"][j] = self.traj.p_o[self.k]
+        lg["p_o"][j] = self.traj.obs[self.k, :, :3]
         lg["u_applied_W"][j] = u_app
         lg["thrust"][j] = T_app
         lg["tau_applied_B"][j] = tauB_app

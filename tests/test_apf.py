@@ -5,22 +5,58 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flightstack import apf as apf_mod
 from flightstack.apf import (
     EPS_R_APF,
     APFParams,
-    apf_distances,
     apf_g,
-    apf_gradient_leader,
-    apf_gradient_obstacle,
-    apf_gradient_rates,
-    apf_gradients,
     apf_pair_gradient,
     apf_pair_potential,
     apf_params_paper,
-    apf_potential,
+    obstacles_array,
 )
 
 PAR = apf_params_paper()
+#: The paper's obstacle radius (Section 5); most tests use its single sphere.
+R_OBS = 2.2
+
+
+def _single(fn_table):
+    """The APF functions with the paper's single obstacle given by its centre ``p_o`` (3,)."""
+    def on(name):
+        return fn_table[name] if isinstance(fn_table, dict) else getattr(fn_table, name)
+
+    def potential(p_W, p_t, p_o, par):
+        return on("apf_potential")(p_W, p_t, obstacles_array(p_o, R_OBS), par)
+
+    def gradients(p_W, p_t, p_o, par):
+        return on("apf_gradients")(p_W, p_t, obstacles_array(p_o, R_OBS), par)
+
+    def leader(p_W, p_t, p_o, par):
+        return on("apf_gradient_leader")(p_W, p_t, obstacles_array(p_o, R_OBS), par)
+
+    def obstacle(p_W, p_t, p_o, par):
+        return on("apf_gradient_obstacle")(p_W, p_t, obstacles_array(p_o, R_OBS), par)
+
+    def rates(p_W, v_W, p_t, v_t, p_o, v_o, par):
+        return on("apf_gradient_rates")(p_W, v_W, p_t, v_t, obstacles_array(p_o, R_OBS), v_o,
+                                        par)
+
+    def distances(p_W, p_t, p_o, r_obs):
+        return on("apf_distances")(p_W, p_t, obstacles_array(p_o, r_obs))
+
+    return {"apf_potential": potential, "apf_gradients": gradients,
+            "apf_gradient_leader": leader, "apf_gradient_obstacle": obstacle,
+            "apf_gradient_rates": rates, "apf_distances": distances}
+
+
+_PLAIN = _single(apf_mod)
+apf_potential = _PLAIN["apf_potential"]
+apf_gradients = _PLAIN["apf_gradients"]
+apf_gradient_leader = _PLAIN["apf_gradient_leader"]
+apf_gradient_obstacle = _PLAIN["apf_gradient_obstacle"]
+apf_gradient_rates = _PLAIN["apf_gradient_rates"]
+apf_distances = _PLAIN["apf_distances"]
 FAR = np.array([1e3, 1e3, 1e3])  # a leader / obstacle far outside every field
 
 # Scenes: UAVs and leader on distinct nodes of a 3 x 3 grid of spacing 2 m (z = 0), each moved by
@@ -233,7 +269,7 @@ def test_gradient_rates_match_time_differences(scene, v_list, v_t, v_o):
     v_W = np.array(v_list[:n])
     v_t = np.array(v_t)
     v_o = np.array(v_o)
-    d_uav, d_t, d_o = apf_distances(p_W, p_t, p_o, PAR.r_obs)
+    d_uav, d_t, d_o = apf_distances(p_W, p_t, p_o, R_OBS)
     off = np.abs(d_uav[np.triu_indices(n, 1)] - 2.5).min()
     off = min(off, np.abs(d_t - 2.5).min(), np.abs(d_o - 2.5).min())
     if off < 1e-4:
@@ -262,9 +298,8 @@ def test_gradient_rates_nonzero_example():
 
 
 def test_params_paper():
-    """GIVEN Section 5 WHEN apf_params_paper() THEN d = 1, delta = 2.5, kappa 6.5/6.5/5.5,
-    r_obs = 2.2."""
-    assert apf_params_paper() == APFParams(1.0, 2.5, 6.5, 1.0, 2.5, 6.5, 1.0, 2.5, 5.5, 2.2)
+    """GIVEN Section 5 WHEN apf_params_paper() THEN d = 1, delta = 2.5, kappa 6.5/6.5/5.5."""
+    assert apf_params_paper() == APFParams(1.0, 2.5, 6.5, 1.0, 2.5, 6.5, 1.0, 2.5, 5.5)
 
 
 def test_compiled_equals_plain():
@@ -274,7 +309,8 @@ def test_compiled_equals_plain():
     may differ in the last bit)."""
     from flightstack.accel import compile_modules
 
-    c = compile_modules(["flightstack.mathutil", "flightstack.apf"])
+    c = _single(compile_modules(["flightstack.mathutil", "flightstack.apf"]))
+    craw = compile_modules(["flightstack.mathutil", "flightstack.apf"])
     rng = np.random.default_rng(7)
     for trial in range(3):
         p_W = rng.uniform(-2.0, 2.0, (5, 3))
@@ -300,5 +336,30 @@ def test_compiled_equals_plain():
         np.testing.assert_allclose(c["apf_gradient_obstacle"](p_W, p_t, p_o, PAR),
                                    apf_gradient_obstacle(p_W, p_t, p_o, PAR), rtol=1e-12,
                                    atol=1e-12)
-    assert c["apf_pair_potential"](0.5, 1.0, 2.5, 6.5) == apf_pair_potential(0.5, 1.0, 2.5, 6.5)
-    assert c["apf_params_paper"]() == apf_params_paper()
+    assert craw["apf_pair_potential"](0.5, 1.0, 2.5, 6.5) == apf_pair_potential(0.5, 1.0, 2.5,
+                                                                                 6.5)
+    assert craw["apf_params_paper"]() == apf_params_paper()
+
+
+def test_several_obstacles_sum_and_none_is_empty():
+    """GIVEN two spheres of different radii WHEN the fields are evaluated THEN the obstacle part
+    is the sum of the single-sphere parts, the potential's gradient matches finite differences,
+    the distance is to the nearest surface; with no obstacle the part is zero, the distance
+    inf."""
+    p_W = np.array([[0.0, 0.0, 0.0], [3.0, 0.5, 0.0]])
+    p_t = FAR
+    obs = np.array([[0.0, 3.5, 0.0, 1.5], [3.0, 0.5, 4.2, 2.0]])
+    go = apf_mod.apf_gradients(p_W, p_t, obs, PAR)[2]
+    go0 = apf_mod.apf_gradients(p_W, p_t, obs[:1], PAR)[2]
+    go1 = apf_mod.apf_gradients(p_W, p_t, obs[1:], PAR)[2]
+    assert np.any(go0 != 0.0) and np.any(go1 != 0.0)
+    np.testing.assert_allclose(go, go0 + go1, rtol=1e-14, atol=0.0)
+    fd = _fd_grad(lambda x: apf_mod.apf_potential(x, p_t, obs, PAR), p_W, H_FD)
+    grads = apf_mod.apf_gradients(p_W, p_t, obs, PAR)
+    np.testing.assert_allclose(sum(grads), fd, rtol=1e-6, atol=1e-7)
+    _, _, d_o = apf_mod.apf_distances(p_W, p_t, obs)
+    np.testing.assert_allclose(d_o, [3.5 - 1.5, 4.2 - 2.0])
+    none = np.zeros((0, 4))
+    assert np.all(apf_mod.apf_gradients(p_W, p_t, none, PAR)[2] == 0.0)
+    assert np.all(np.isinf(apf_mod.apf_distances(p_W, p_t, none)[2]))
+    assert apf_mod.apf_potential(p_W, p_t, none, PAR) == 0.0

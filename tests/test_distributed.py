@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients
+from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients, obstacles_array
 from flightstack.distributed import exchange_row, jacobi_row, local_formation_terms
 from flightstack.position_law import field_membership, position_law
 from flightstack.scenario import load_scenario
@@ -29,7 +29,7 @@ def _swarm_instant(seed, spread):
     p_t = rng.normal(0.0, spread, 3)
     v_t = rng.normal(0.0, 1.0, 3)
     a_t = rng.normal(0.0, 1.0, 3)
-    p_o = rng.normal(0.0, spread, 3)
+    p_o = obstacles_array(rng.normal(0.0, spread, 3), 2.2)
     d_hat = rng.normal(0.0, 1.0, (4, 3))
     return p, v, p_t, v_t, a_t, p_o, d_hat
 
@@ -45,7 +45,7 @@ def test_rows_reproduce_swarm_law(paper_built, seed, spread):
     p, v, p_t, v_t, a_t, p_o, d_hat = _swarm_instant(seed, spread)
     gF, gT, gO = apf_gradients(p, p_t, p_o, apf)
     dgF, dgT, dgO = apf_gradient_rates(p, v, p_t, v_t, p_o, np.zeros(3), apf)
-    d_uav, d_lead, d_obs = apf_distances(p, p_t, p_o, apf.r_obs)
+    d_uav, d_lead, d_obs = apf_distances(p, p_t, p_o)
     in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf.delta_uav, apf.delta_leader,
                                       apf.delta_obs, np.zeros(4), np.zeros(4), pos.hysteresis)
     ref = position_law(p, v, p_t, v_t, a_t, cfg.h, cfg.H, cfg.Hinv, cfg.mass, cfg.g, d_hat,

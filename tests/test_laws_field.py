@@ -9,7 +9,13 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients, apf_params_paper
+from flightstack.apf import (
+    apf_distances,
+    apf_gradient_rates,
+    apf_gradients,
+    apf_params_paper,
+    obstacles_array,
+)
 from flightstack.mathutil import sig
 from flightstack.position_law import (
     PositionParams,
@@ -140,7 +146,7 @@ def test_q_term_rate_equals_central_difference():
     Tolerance: h = 1e-5 s, truncation h^2 |q'''| / 6 and rounding eps |q| / h are both < 1e-9
     for |q| ~ 1; rtol 1e-6, atol 1e-8 leaves margin yet catches any missing term (>= 1e-2)."""
     prm = apf_params_paper()
-    p_o = np.array([0.0, 0.0, 0.0])
+    p_o = obstacles_array(np.array([0.0, 0.0, 0.0]), 2.2)
     # surface distances 1.88 m, 1.74 m (outside the 1.001 m clamp); UAV 0 2.27 m from the leader
     p0 = np.array([[4.0, 0.5, 0.6], [-2.5, -2.8, 1.2], [30.0, 30.0, 30.0]])
     v = np.array([[0.3, -0.2, 0.1], [-0.1, 0.25, -0.15], [0.0, 0.0, 0.0]])
@@ -183,7 +189,7 @@ def _field_state():
     p[1] = p[0] + np.array([1.8, 0.6, math.sqrt(4.0 - 1.8 ** 2 - 0.6 ** 2)])
     v = rng.uniform(-1.0, 1.0, size=(4, 3))
     v_t, a_t = np.array([0.5, -0.3, 0.2]), np.array([0.2, 0.1, -0.3])
-    p_o = np.array([200.0, 200.0, 200.0])
+    p_o = obstacles_array(np.array([200.0, 200.0, 200.0]), 2.2)
     d = rng.uniform(-2.0, 2.0, size=(4, 3))
     return p, v, p_t, v_t, a_t, p_o, d
 
@@ -213,7 +219,7 @@ def test_eq69_reaching_law_inside_uav_field_and_sigma_reading():
     alternative reading misses by ~|e_ddot_X| (measured ~4.7 x max|s_dot|); asserted > 1e-2."""
     prm = apf_params_paper()
     p, v, p_t, v_t, a_t, p_o, d = _field_state()
-    d_uav, d_t, d_o = apf_distances(p, p_t, p_o, prm.r_obs)
+    d_uav, d_t, d_o = apf_distances(p, p_t, p_o)
     assert abs(d_uav[0, 1] - 2.0) < 1e-12
     in_any, in_obs = field_membership(d_uav, d_t, d_o, prm.delta_uav, prm.delta_leader,
                                       prm.delta_obs, np.zeros(4), np.zeros(4), 0.0)
@@ -262,10 +268,10 @@ def test_local_apf_equals_literal_without_field(seed):
     p = p_t + OFFSETS + rng.uniform(-0.5, 0.5, size=(4, 3))
     v = rng.uniform(-2.0, 2.0, size=(4, 3))
     v_t, a_t = rng.uniform(-1.0, 1.0, 3), rng.uniform(-1.0, 1.0, 3)
-    p_o = p_t + 100.0
+    p_o = obstacles_array(p_t + 100.0, 2.2)
     d = rng.uniform(-2.0, 2.0, size=(4, 3))
     prm = apf_params_paper()
-    d_uav, d_t, d_o = apf_distances(p, p_t, p_o, prm.r_obs)
+    d_uav, d_t, d_o = apf_distances(p, p_t, p_o)
     in_any, in_obs = field_membership(d_uav, d_t, d_o, prm.delta_uav, prm.delta_leader,
                                       prm.delta_obs, np.zeros(4), np.zeros(4), 0.0)
     assert np.all(in_any == 0.0)

@@ -15,7 +15,7 @@ def random_telemetry(n: int, k: int, seed: int = 0) -> tuple[dict, dict]:
     """Every documented series with its documented shape, random but plausible values."""
     rng = np.random.default_rng(seed)
     p = n * (n - 1) // 2
-    sizes = {"N": n, "P": p}
+    sizes = {"N": n, "P": p, "M": 1}
     tel = {"t": np.linspace(0.0, 0.01 * (k - 1), k)}
     for key, spec in SERIES.items():
         if key == "t":
@@ -29,7 +29,7 @@ def random_telemetry(n: int, k: int, seed: int = 0) -> tuple[dict, dict]:
     meta = {"scenario": "random", "mode": "sim", "n_vehicles": n, "settle_window_s": 0.1,
             "radii": {"danger_uav": 1.0, "sensing_uav": 2.5, "danger_leader": 1.0,
                       "sensing_leader": 2.5, "danger_obstacle": 1.0, "sensing_obstacle": 2.5},
-            "omega_min_rad_s": 0.0, "omega_max_rad_s": 900.0, "obstacle_radius_m": 2.2}
+            "omega_min_rad_s": 0.0, "omega_max_rad_s": 900.0, "obstacle_radii_m": [2.2]}
     return tel, meta
 
 

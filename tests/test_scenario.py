@@ -96,7 +96,7 @@ def test_paper_values_and_shapes(paper_scenario):
     assert s.vehicles.offsets_m.shape == s.vehicles.initial_position_m.shape == (4, 3)
     assert s.attitude.lam == 0.6 and s.position.k == 0.6
     assert s.observer_force.k13 == 70.0 and s.observer_torque.k23 == 100.0
-    assert s.apf.kappa_obstacle == 5.5 and s.obstacle.radius_m == 2.2
+    assert s.apf.kappa_obstacle == 5.5 and s.obstacles[0].radius_m == 2.2
     assert all(isinstance(e, Expr) for e in (*s.disturbances.force_N, *s.leader.position_m))
     assert s.vehicle_file.name == "quad_1200g.toml"
     assert s.airframe is not None
@@ -230,6 +230,20 @@ def test_missing_key_without_default(tmp_path):
     ("hysteresis = 0.2", "hysteresis = -0.2", "engineered.hysteresis", ">= 0"),
     ("ua3_min = 3.0", "ua3_minimum = 3.0", "engineered.ua3_minimum", "unknown key"),
     ('vehicle = "quad_1200g.toml"', 'vehicle = "nope.toml"', "scenario.vehicle", "not found"),
+    # Assumption 2 at t = 0, a feasible formation, Eq. (38) (issue: start states validated)
+    ("[4.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [2.0, 0.0, 0.0], [8.0, 0.0, 0.0]]",
+     "[4.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [4.3, 0.0, 0.0], [8.0, 0.0, 0.0]]",
+     "vehicles.initial_position_m", "UAVs 1 and 3 start 0.3 m apart"),
+    ("[4.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [2.0, 0.0, 0.0], [8.0, 0.0, 0.0]]",
+     "[0.2, 0.0, 0.0], [-2.0, 0.0, 0.0], [2.0, 0.0, 0.0], [8.0, 0.0, 0.0]]",
+     "vehicles.initial_position_m", "from the leader"),
+    ("offsets_m = [[-3.0, 3.0, 0.0], [3.0, 3.0, 0.0]",
+     "offsets_m = [[-3.0, 3.0, 0.0], [-2.5, 3.0, 0.0]",
+     "vehicles.offsets_m", "slots of UAVs 1 and 2"),
+    ("offsets_m = [[-3.0, 3.0, 0.0]", "offsets_m = [[0.0, 0.5, 0.0]",
+     "vehicles.offsets_m", "slot is 0.5 m from the leader"),
+    ('"where(t <= 57, 16, 3 - 0.4*(t - 57))"', '"where(t <= 57, 16, 3 - 0.8*(t - 57))"',
+     "obstacle.chi_mps", "above chi"),
     ("[apf]", "[apff]", "apff", "unknown section"),
     ("[observer.torque]", "[observer.torqe]", "observer.torqe", "unknown table"),
     ('force_N = ["sin(t)', 'force_N = ["sin(t)", "0"]\nx = ["', "disturbances.x",
@@ -341,7 +355,8 @@ def test_every_key_is_documented():
                 "vehicles": sc.Vehicles, "disturbances": sc.Disturbances, "leader": sc.Leader,
                 "obstacle": sc.Obstacle, "apf": sc.Apf, "observer.force": sc.ObserverForce,
                 "observer.torque": sc.ObserverTorque, "position": sc.PositionGains,
-                "attitude": sc.AttitudeGains, "engineered": sc.EngineeredParams}
+                "attitude": sc.AttitudeGains, "engineered": sc.EngineeredParams,
+                "sitl": sc.SitlParams, "firmware": sc.FirmwareParams}
     missing = []
     for name, cls in sections.items():
         start = doc.index(f"### [{name}]")
@@ -351,3 +366,42 @@ def test_every_key_is_documented():
             if f.init and f"`{sc.toml_key(f)}`" not in part:
                 missing.append(f"{name}.{sc.toml_key(f)}")
     assert not missing, f"keys missing from docs/scenarios.md: {missing}"
+
+
+def test_obstacles_array_none_and_both(tmp_path):
+    """GIVEN [[obstacles]] with two spheres / no obstacle table / both forms WHEN loaded THEN two
+    obstacles in order / none / a ConfigError naming both."""
+    base = (REPO / "scenarios" / "paper.toml").read_text()
+    start = base.index("[obstacle]")
+    end = base.index("[apf]")
+    two = ('[[obstacles]]\nradius_m = 1.5\nposition_m = ["40", "0", "0"]\nchi_mps = 0.0\n\n'
+           '[[obstacles]]\nradius_m = 2.0\nposition_m = ["-40", "0.1*t", "0"]\n'
+           'chi_mps = 0.1\n\n')
+    (tmp_path / "quad_1200g.toml").write_text((REPO / "scenarios" / "quad_1200g.toml")
+                                              .read_text())
+    f = tmp_path / "two.toml"
+    f.write_text(base[:start] + two + base[end:])
+    s = load_scenario(f)
+    assert [o.radius_m for o in s.obstacles] == [1.5, 2.0] and s.chi_mps == 0.1
+    f.write_text(base[:start] + base[end:])
+    assert load_scenario(f).obstacles == ()
+    f.write_text(base[:start] + two + base[start:])
+    with pytest.raises(ConfigError, match="not both"):
+        load_scenario(f)
+    bad = two.replace("chi_mps = 0.1", "chi_mps = 0.05")
+    f.write_text(base[:start] + bad + base[end:])
+    with pytest.raises(ConfigError) as e:
+        load_scenario(f)
+    assert e.value.key == "obstacles[1].chi_mps"
+
+
+def test_leader_c1_defaults_to_printed_path(tmp_path):
+    base = (REPO / "scenarios" / "paper.toml").read_text()
+    i = base.index("position_c1_m")
+    j = base.index("[obstacle]")
+    (tmp_path / "quad_1200g.toml").write_text((REPO / "scenarios" / "quad_1200g.toml")
+                                              .read_text())
+    f = tmp_path / "c1.toml"
+    f.write_text(base[:i] + "\n" + base[j:])
+    s = load_scenario(f)
+    assert s.leader.position_c1_m == s.leader.position_m

@@ -1,0 +1,271 @@
+"""Braking-aware safety filter and deadlock escape: extensions beyond Huang et al. 2020.
+
+The paper (doi:10.1016/j.jfranklin.2020.01.014, Section 2.4 and Theorem 2) proves collision
+avoidance for its unbounded APF law. Once the force is bounded by real actuators (tilt and thrust
+limits, a finite attitude response) the proof no longer holds: a UAV that reaches a 1.5 m APF band
+at 10 m/s cannot brake in it. This module adds two named extensions to the engineered variant
+(docs/equations.md, "Extension S" and "Extension D"); the paper's APF stays the base of the law
+and the literal variant does not call them. numpy only, kernel-compatible (docs/architecture.md).
+
+**Extension S, braking-aware safety filter.** For every hazard k of vehicle i (another UAV, the
+leader, an obstacle's surface) with centre distance ``r``, gap ``gap = r - r_body - (d + margin)``
+to its danger radius ``d`` (plus a margin), outward unit vector ``n`` and range rate
+``r_dot = n . (v_i - v_k)``, the largest closing speed from which the vehicle can still stop in
+the gap, reacting after ``t_react`` and then braking at ``a_b``, solves
+``c t_react + c^2 / (2 a_b) = gap``:
+
+    c_max(gap) = a_b (sqrt(t_react^2 + 2 gap / a_b) - t_react),   gap >= 0
+    c_max(gap) = gap / t_react,                                   gap < 0  (C^1 continuation)
+
+The barrier ``h = r_dot + c_max(gap) >= 0`` says "the closing speed is one the vehicle can brake
+from". A control-barrier-function condition ``h_dot >= -gamma h`` with
+``r_ddot = n . a_rel + (|v_rel|^2 - r_dot^2) / r`` is linear in the vehicle's acceleration:
+
+    n . a_rel >= -gamma h - c_max'(gap) r_dot - (|v_rel|^2 - r_dot^2) / r.
+
+A UAV pair shares it (each vehicle takes half, both braking: ``a_b = 2 a_brake``), the leader's
+acceleration is known (``a_rel = a_i - a_t``), and an obstacle of unknown velocity is taken as
+approaching at its bound ``chi_obs`` (``r_dot = n . v_i - chi_obs``). The filtered acceleration is
+the one closest to the law's (a quadratic programme, :func:`qp_halfspaces`, Hildreth's method).
+It runs per vehicle on what that vehicle knows: its estimate, its neighbours' bus states, the
+leader and the obstacles it senses.
+
+**Extension D, deadlock escape.** Inside an APF field Eq. (42) switches the formation term off
+(sigma = 0): the vehicle only matches the leader's velocity and is repelled, so a slot behind the
+repelling body (a UAV under the leader, a formation under an obstacle) is never reached (a local
+minimum of the potential). :func:`escape_acceleration` adds, inside a field and far from the slot,
+a bounded velocity command tangential to the field's gradient, towards the slot: the vehicle
+slides around the blocking body. When the slot lies exactly behind it, a fixed perpendicular
+(``n x z``, else ``n x x``) breaks the symmetry deterministically.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class SafetyParams(NamedTuple):
+    """Parameters of Extensions S and D (docs/equations.md); ``enabled`` False = paper's law."""
+
+    enabled: bool
+    #: braking acceleration one vehicle can count on, m/s^2 (a fraction of its real limits)
+    a_brake: float
+    #: time before the commanded acceleration is there (command filter + attitude loop), s
+    t_react: float
+    #: class-K gain of the barrier condition h_dot >= -gamma h, 1/s
+    gamma: float
+    #: kept beyond every danger radius, m
+    margin: float
+    #: bound on an obstacle's speed (norm), m/s: sqrt(3) chi of Eq. (38)
+    chi_obs: float
+    #: bound on the norm of the law's acceleration before the filter, m/s^2
+    a_max: float
+    #: Extension D: tangential slide speed, m/s (0 = off)
+    v_slide: float
+    #: Extension D: formation error above which the escape acts, m
+    e_escape: float
+    #: Extension D: gain of the tangential velocity command, 1/s
+    k_escape: float
+    #: Hildreth sweeps of the quadratic programme
+    iters: int
+
+
+def safety_params_off():
+    """Extensions S and D disabled (the literal variant)."""
+    return SafetyParams(False, 1.0, 0.1, 1.0, 0.0, 0.0, np.inf, 0.0, 0.5, 0.0, 1)
+
+
+def brake_speed(gap, a_b, t_react):
+    """Largest closing speed stoppable in ``gap`` (m), and its derivative d c_max / d gap.
+
+    ``c t_react + c^2 / (2 a_b) = gap`` for ``gap >= 0``; linear (slope 1/t_react, the value
+    and slope at gap = 0 continue) below, so an intruded barrier asks for separation.
+    """
+    if gap >= 0.0:
+        root = np.sqrt(t_react * t_react + 2.0 * gap / a_b)
+        # c_max = a_b (sqrt(t^2 + 2 gap / a_b) - t)
+        return a_b * (root - t_react), 1.0 / root
+    # c_max = gap / t (C^1 continuation below the gap)
+    return gap / t_react, 1.0 / t_react
+
+
+def barrier_row(e_W, v_rel_W, r_body, d_safe, a_b, t_react, gamma, closing_bias):
+    """One hazard's half-space ``n . a_rel >= beta``: returns ``(n (3,), beta, h)``.
+
+    ``e_W`` = X_i - X_k, ``v_rel_W`` = v_i - v_k, ``r_body`` the hazard's radius (0 for a
+    point), ``d_safe`` the danger radius plus margin, ``closing_bias`` a closing speed added to
+    the measured one (an obstacle's unknown speed bound). Coincident points give a zero row.
+    """
+    n = np.zeros(3)
+    r = np.sqrt(e_W[0] * e_W[0] + e_W[1] * e_W[1] + e_W[2] * e_W[2])
+    if r < 1e-9:
+        return n, -np.inf, np.inf
+    for k in range(3):
+        n[k] = e_W[k] / r
+    gap = r - r_body - d_safe
+    r_dot = n[0] * v_rel_W[0] + n[1] * v_rel_W[1] + n[2] * v_rel_W[2]
+    v2 = v_rel_W[0] * v_rel_W[0] + v_rel_W[1] * v_rel_W[1] + v_rel_W[2] * v_rel_W[2]
+    perp2 = max(v2 - r_dot * r_dot, 0.0)
+    r_dot = r_dot - closing_bias
+    c_max, dc = brake_speed(gap, a_b, t_react)
+    # h = r_dot + c_max(gap)
+    h = r_dot + c_max
+    # n . a_rel >= -gamma h - c_max'(gap) r_dot - (|v_rel|^2 - r_dot^2) / r
+    beta = -gamma * h - dc * r_dot - perp2 / r
+    return n, beta, h
+
+
+def qp_halfspaces(a_nom, A, b, n_rows, iters):
+    """``argmin ||a - a_nom||^2`` subject to ``A[k] . a >= b[k]``, k < n_rows (Hildreth).
+
+    Dual coordinate ascent on the multipliers: exact at convergence for a feasible problem;
+    bounded (the last iterate) for an infeasible one. Returns ``(a, n_active)``.
+    """
+    a = a_nom.copy()
+    lam = np.zeros(n_rows)
+    for _ in range(iters):
+        moved = 0.0
+        for k in range(n_rows):
+            nk2 = A[k, 0] * A[k, 0] + A[k, 1] * A[k, 1] + A[k, 2] * A[k, 2]
+            if nk2 <= 0.0:
+                continue
+            viol = b[k] - (A[k, 0] * a[0] + A[k, 1] * a[1] + A[k, 2] * a[2])
+            # lambda_k <- max(0, lambda_k + (b_k - A_k . a) / |A_k|^2)
+            new = max(0.0, lam[k] + viol / nk2)
+            dl = new - lam[k]
+            if dl != 0.0:
+                for c in range(3):
+                    a[c] += dl * A[k, c]
+                lam[k] = new
+                moved = max(moved, abs(dl))
+        if moved < 1e-10:
+            break
+    n_active = 0
+    for k in range(n_rows):
+        if lam[k] > 0.0:
+            n_active += 1
+    return a, n_active
+
+
+def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d_obs, sp):
+    """Extension S: vehicle i's acceleration closest to ``a_nom`` that keeps every barrier.
+
+    ``p_W``/``v_W`` (N, 3): the states vehicle i knows (its own in row i; non-finite rows are
+    skipped); ``obs`` (M, 4) obstacle centres and radii; ``d_*`` the danger radii.
+    Returns ``(a (3,), n_active, h_min)``: the filtered acceleration (``a_nom`` bounded to
+    ``a_max`` before the filter, the result to ``2 a_max``), how many barriers bind, and the
+    smallest barrier value (m/s).
+    """
+    n = p_W.shape[0]
+    a0 = a_nom.copy()
+    nrm = np.sqrt(a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2])
+    if nrm > sp.a_max:
+        for c in range(3):
+            a0[c] *= sp.a_max / nrm
+    rows = n + obs.shape[0]
+    A = np.zeros((rows, 3))
+    b = np.zeros(rows)
+    e = np.zeros(3)
+    vr = np.zeros(3)
+    h_min = np.inf
+    k = 0
+    for j in range(n):
+        if j == i or not (np.isfinite(p_W[j, 0]) and np.isfinite(p_W[j, 1])
+                          and np.isfinite(p_W[j, 2]) and np.isfinite(v_W[j, 0])
+                          and np.isfinite(v_W[j, 1]) and np.isfinite(v_W[j, 2])):
+            continue
+        for c in range(3):
+            e[c] = p_W[i, c] - p_W[j, c]
+            vr[c] = v_W[i, c] - v_W[j, c]
+        nv, beta, h = barrier_row(e, vr, 0.0, d_uav + sp.margin, 2.0 * sp.a_brake,
+                                  sp.t_react, sp.gamma, 0.0)
+        # each of the pair takes half: n . a_i >= beta / 2 (and n_ji . a_j >= beta / 2)
+        A[k] = nv
+        b[k] = 0.5 * beta
+        h_min = min(h_min, h)
+        k += 1
+    for c in range(3):
+        e[c] = p_W[i, c] - p_t[c]
+        vr[c] = v_W[i, c] - v_t[c]
+    nv, beta, h = barrier_row(e, vr, 0.0, d_leader + sp.margin, sp.a_brake, sp.t_react,
+                              sp.gamma, 0.0)
+    # n . (a_i - a_t) >= beta
+    A[k] = nv
+    b[k] = beta + nv[0] * a_t[0] + nv[1] * a_t[1] + nv[2] * a_t[2]
+    h_min = min(h_min, h)
+    k += 1
+    for m in range(obs.shape[0]):
+        for c in range(3):
+            e[c] = p_W[i, c] - obs[m, c]
+            vr[c] = v_W[i, c]
+        nv, beta, h = barrier_row(e, vr, obs[m, 3], d_obs + sp.margin, sp.a_brake,
+                                  sp.t_react, sp.gamma, sp.chi_obs)
+        A[k] = nv
+        b[k] = beta
+        h_min = min(h_min, h)
+        k += 1
+    a, n_active = qp_halfspaces(a0, A, b, k, sp.iters)
+    # an infeasible set (boxed in from opposite sides) leaves Hildreth's last iterate: bound it
+    nrm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    if nrm > 2.0 * sp.a_max:
+        for c in range(3):
+            a[c] *= 2.0 * sp.a_max / nrm
+    return a, n_active, h_min
+
+
+def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, sp):
+    """Extension D: a tangential slide towards the slot while inside an APF field.
+
+    ``grad_U_i`` (3,) is vehicle i's APF gradient (it points towards the repelling bodies:
+    g < 0 inside the sensing radius, Eq. (15)). Zero outside a field, near the slot
+    (``|X_i - slot| <= e_escape``) or when the slot lies away from the bodies. In the switch's
+    hysteresis band (sigma = 0 but no gradient) t is the slot direction. Otherwise the
+    velocity command ``v_slide t`` along the unit tangent t (the slot direction with its
+    component along the gradient removed) is tracked with gain ``k_escape`` in the tangent
+    plane, weighted by ``w = max(0, 1 - |v_rel| / (2 v_slide))`` so that it acts on a vehicle
+    that is stuck, not on one the formation law is moving; bounded by ``3 k_escape v_slide``.
+    """
+    out = np.zeros(3)
+    if in_any_i < 0.5 or sp.v_slide <= 0.0:
+        return out
+    e = p_slot - p_i
+    e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    g_n = np.sqrt(grad_U_i[0] ** 2 + grad_U_i[1] ** 2 + grad_U_i[2] ** 2)
+    if e_n <= sp.e_escape:
+        return out
+    sh = e / e_n
+    gh = np.zeros(3)
+    along = 0.0
+    if g_n > 1e-12:
+        gh = grad_U_i / g_n
+        along = sh[0] * gh[0] + sh[1] * gh[1] + sh[2] * gh[2]
+    # (no gradient: the hysteresis band of Eq. (42)'s switch, sigma = 0 with no field; the
+    # slot direction itself is free)
+    if along < 0.0:
+        # the slot lies away from the bodies: repulsion and the field's exit lead there
+        return out
+    t = sh - along * gh
+    t_n = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+    if t_n < 0.2 and g_n > 1e-12:
+        # slot straight behind the body: a fixed perpendicular, n x z (else n x x)
+        t[0] = gh[1]
+        t[1] = -gh[0]
+        t[2] = 0.0
+        t_n = np.sqrt(t[0] * t[0] + t[1] * t[1])
+        if t_n < 0.2:
+            t[0] = 0.0
+            t[1] = gh[2]
+            t[2] = -gh[1]
+            t_n = np.sqrt(t[1] * t[1] + t[2] * t[2])
+    t = t / t_n
+    speed = sp.v_slide * min(1.0, e_n / (4.0 * sp.e_escape))
+    v_rel = v_i - v_slot
+    v_rel_n = np.sqrt(v_rel[0] * v_rel[0] + v_rel[1] * v_rel[1] + v_rel[2] * v_rel[2])
+    # engaged only while the vehicle is (nearly) still relative to its slot: stuck, not
+    # in a transient that the formation law is flying
+    w = max(0.0, 1.0 - v_rel_n / (2.0 * sp.v_slide))
+    v_t_along = v_rel[0] * gh[0] + v_rel[1] * gh[1] + v_rel[2] * gh[2]
+    for c in range(3):
+        # a_D = w k (v_slide t - (I - g g^T) v_rel),  w = max(0, 1 - |v_rel| / (2 v_slide))
+        out[c] = w * sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
+    return out

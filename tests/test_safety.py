@@ -1,0 +1,184 @@
+"""Tests of flightstack.safety: Extension S (braking-aware safety filter) and D (escape)."""
+
+import itertools
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flightstack.safety import (
+    SafetyParams,
+    barrier_row,
+    brake_speed,
+    escape_acceleration,
+    qp_halfspaces,
+    safe_acceleration,
+)
+
+SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200)
+
+
+@given(gap=st.floats(0.0, 50.0), a_b=st.floats(0.5, 10.0), t_r=st.floats(0.01, 1.0))
+def test_brake_speed_stops_exactly_in_the_gap(gap, a_b, t_r):
+    """GIVEN a gap, braking and reaction WHEN c = c_max(gap) THEN reacting for t_r at speed c
+    and braking at a_b covers exactly the gap; the derivative matches a finite difference."""
+    c, dc = brake_speed(gap, a_b, t_r)
+    assert c >= 0.0
+    np.testing.assert_allclose(c * t_r + c * c / (2.0 * a_b), gap, rtol=1e-9, atol=1e-12)
+    # central difference (second-order accurate) away from the C^1 joint at gap = 0
+    h = 1e-7
+    g = max(gap, 2 * h)
+    _, dc_g = brake_speed(g, a_b, t_r)
+    c_p, _ = brake_speed(g + h, a_b, t_r)
+    c_m, _ = brake_speed(g - h, a_b, t_r)
+    np.testing.assert_allclose((c_p - c_m) / (2 * h), dc_g, rtol=1e-5, atol=1e-6)
+
+
+def test_brake_speed_is_c1_through_zero_gap():
+    c_m, d_m = brake_speed(-1e-9, 3.0, 0.3)
+    c_p, d_p = brake_speed(1e-9, 3.0, 0.3)
+    assert abs(c_m - c_p) < 1e-8 and abs(d_m - d_p) < 1e-6
+    assert brake_speed(-0.3, 3.0, 0.3)[0] == -1.0
+
+
+def _qp_brute(a_nom, A, b):
+    """Exact QP by enumerating active sets (3-D, few rows): the independent reference."""
+    best, best_cost = None, np.inf
+    rows = range(A.shape[0])
+    for k in range(0, min(3, A.shape[0]) + 1):
+        for act in itertools.combinations(rows, k):
+            if k == 0:
+                a = a_nom.copy()
+            else:
+                Aa, ba = A[list(act)], b[list(act)]
+                if np.linalg.matrix_rank(Aa) < k:
+                    continue
+                lam = np.linalg.solve(Aa @ Aa.T, ba - Aa @ a_nom)
+                if np.any(lam < -1e-12):
+                    continue
+                a = a_nom + Aa.T @ lam
+            if np.all(A @ a >= b - 1e-9):
+                cost = float(np.sum((a - a_nom) ** 2))
+                if cost < best_cost:
+                    best, best_cost = a, cost
+    return best
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 10**6), m=st.integers(1, 4))
+def test_hildreth_equals_brute_force_qp(seed, m):
+    """GIVEN random feasible half-space sets (a known feasible point) WHEN solved by Hildreth
+    THEN the result equals the exact QP by active-set enumeration."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(m, 3))
+    A /= np.linalg.norm(A, axis=1)[:, None]
+    x_feas = rng.normal(size=3)
+    b = A @ x_feas - rng.uniform(0.0, 2.0, m)
+    a_nom = rng.normal(scale=3.0, size=3)
+    a, _ = qp_halfspaces(a_nom, A, b, m, 5000)
+    ref = _qp_brute(a_nom, A, b)
+    assert np.all(A @ a >= b - 1e-6)
+    np.testing.assert_allclose(a, ref, atol=1e-5)
+
+
+def test_barrier_rate_matches_finite_difference():
+    """GIVEN two bodies with constant accelerations WHEN h(t) is differenced numerically
+    THEN h_dot = n . a_rel + |v_perp|^2 / r + c_max'(gap) r_dot (the row's linear form)."""
+    p, v, a = np.array([3.0, 1.0, -0.5]), np.array([-2.0, 0.3, 0.4]), np.array([0.5, -1.0, 2.0])
+
+    def h_at(t):
+        e = p + v * t + 0.5 * a * t * t
+        return barrier_row(e, v + a * t, 0.0, 1.3, 3.0, 0.3, 2.0, 0.0)[2]
+
+    dt = 1e-6
+    h_dot = (h_at(dt) - h_at(-dt)) / (2 * dt)
+    n, beta, h = barrier_row(p, v, 0.0, 1.3, 3.0, 0.3, 2.0, 0.0)
+    # beta = -gamma h - (h_dot - n . a): so h_dot = n . a - beta - gamma h
+    np.testing.assert_allclose(h_dot, n @ a - beta - 2.0 * h, rtol=1e-6)
+
+
+def _fly_point_masses(p0, v_nom_dir, n_steps, dt, a_cap, obs, sp, p_t=None):
+    """Double integrators, each vehicle's law asking for 20 m/s^2 along its direction, the
+    filter on top, the result clipped to the real limit a_cap; returns min distances."""
+    p = p0.copy()
+    v = np.zeros_like(p)
+    far = np.array([1e6, 1e6, 1e6]) if p_t is None else p_t
+    d_min_uav, d_min_obs, d_min_lead = np.inf, np.inf, np.inf
+    for _ in range(n_steps):
+        acc = np.zeros_like(p)
+        for i in range(p.shape[0]):
+            a_nom = 20.0 * v_nom_dir[i]
+            a, _, _ = safe_acceleration(i, a_nom, p, v, far, np.zeros(3), np.zeros(3), obs,
+                                        1.0, 1.0, 1.0, sp)
+            nrm = np.linalg.norm(a)
+            acc[i] = a if nrm <= a_cap else a * a_cap / nrm
+        v = v + acc * dt
+        p = p + v * dt
+        if p.shape[0] > 1:
+            d_min_uav = min(d_min_uav, float(np.linalg.norm(p[0] - p[1])))
+        for m in range(obs.shape[0]):
+            d_min_obs = min(d_min_obs,
+                            float(np.min(np.linalg.norm(p - obs[m, :3], axis=1)) - obs[m, 3]))
+        d_min_lead = min(d_min_lead, float(np.min(np.linalg.norm(p - far, axis=1))))
+    return d_min_uav, d_min_obs, d_min_lead, v
+
+
+def test_head_on_pair_and_obstacle_stay_out_of_the_danger_radius():
+    """GIVEN two UAVs driven head-on at full demand and one driven into a sphere, the real
+    acceleration limited to 2 a_brake WHEN the filter runs at 500 Hz THEN nobody comes within
+    the 1 m danger radius (without the filter they collide: checked)."""
+    p0 = np.array([[-10.0, 0.0, 0.0], [10.0, 0.1, 0.0]])
+    dirs = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    none = np.zeros((0, 4))
+    d_uav, _, _, _ = _fly_point_masses(p0, dirs, 3000, 0.002, 6.0, none, SP)
+    assert d_uav > 1.0
+    off = SP._replace(enabled=False, margin=-1e9)
+    d_off, _, _, _ = _fly_point_masses(p0, dirs, 3000, 0.002, 6.0, none, off)
+    assert d_off < 1.0
+    obs = np.array([[0.0, 0.0, 0.0, 2.0]])
+    _, d_obs, _, _ = _fly_point_masses(np.array([[-15.0, 0.05, 0.0]]), dirs[:1], 3000, 0.002,
+                                       6.0, obs, SP)
+    assert d_obs > 1.0
+
+
+def test_filter_leaves_a_safe_demand_unchanged():
+    p = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
+    a_nom = np.array([1.0, 2.0, -0.5])
+    a, n_active, h_min = safe_acceleration(0, a_nom, p, np.zeros((2, 3)), np.full(3, 1e6),
+                                           np.zeros(3), np.zeros(3), np.zeros((0, 4)), 1.0,
+                                           1.0, 1.0, SP)
+    np.testing.assert_array_equal(a, a_nom)
+    assert n_active == 0 and h_min > 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(seed=st.integers(0, 10**6), n=st.integers(2, 6))
+def test_filter_output_finite_and_bounded(seed, n):
+    """GIVEN random states (bodies overlapping, huge demands, fast closing) WHEN filtered
+    THEN the acceleration is finite and within 2 a_max."""
+    rng = np.random.default_rng(seed)
+    p = rng.normal(scale=rng.choice([0.3, 2.0, 10.0]), size=(n, 3))
+    v = rng.normal(scale=rng.choice([0.1, 5.0, 30.0]), size=(n, 3))
+    obs = np.column_stack([rng.normal(scale=3.0, size=(2, 3)), rng.uniform(0.5, 3.0, 2)])
+    a_nom = rng.normal(scale=rng.choice([1.0, 1e3, 1e8]), size=3)
+    a, _, _ = safe_acceleration(0, a_nom, p, v, rng.normal(size=3), rng.normal(size=3),
+                                rng.normal(size=3), obs, 1.0, 1.0, 1.0, SP)
+    assert np.all(np.isfinite(a)) and np.linalg.norm(a) <= 2.0 * SP.a_max * (1 + 1e-12)
+
+
+def test_escape_slides_round_a_body_straight_ahead():
+    """GIVEN a UAV at rest, its slot straight behind the leader (gradient along the slot
+    direction) WHEN the escape is evaluated THEN it pushes perpendicular to the gradient; it is
+    zero outside a field, near the slot, or when the slot lies away from the body."""
+    p_i, slot = np.zeros(3), np.array([0.0, 0.0, 6.0])
+    grad = np.array([0.0, 0.0, 1.0])            # the body above, between UAV and slot
+    a = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, SP)
+    assert np.linalg.norm(a) > 0.5 and abs(a @ grad) < 1e-12
+    assert np.all(escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, SP) == 0)
+    assert np.all(escape_acceleration(p_i, np.zeros(3), np.array([0, 0, 0.3]), np.zeros(3),
+                                      grad, 1.0, SP) == 0)
+    assert np.all(escape_acceleration(p_i, np.zeros(3), -slot, np.zeros(3), grad, 1.0, SP) == 0)
+    # an oblique slot: the push has the slot's tangential direction
+    a2 = escape_acceleration(p_i, np.zeros(3), np.array([3.0, 0.0, 3.0]), np.zeros(3), grad,
+                             1.0, SP)
+    assert a2[0] > 0.5 and abs(a2[2]) < 1e-12
