@@ -157,7 +157,9 @@ class Firmware:
                   "omega_cmd": (n_log, 4), "rotor_sat": (n_log, 4), "pwm_us": (n_log, 4),
                   "out_norm": (n_log, 4), "armed": (n_log,), "mode": (n_log,)}
         self.log = {k: np.zeros(shapes.get(k, (n_log, 3))) for k in FIRMWARE_FIELDS}
-        self.n_logged = 0
+        self.n_logged = 0      # samples in self.log (since the last flush to the record sink)
+        self.n_recorded = 0    # samples recorded in all
+        self.sink = None
         lpf = fw.observer_lpf_wn if self.noise else 0.0
         self.lpf_wn = lpf
         self.pos_div = fw.position_divider
@@ -408,7 +410,7 @@ class Firmware:
             self.landed = True
         self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, Theta, imu.w_B
         self.last_valid, self.last_sat = valid, bool(out.sat.any())
-        if self.k % self.log_every == 0 and self.n_logged < self.n_log:
+        if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
             j = self.n_logged
             lg = self.log
             lg["t"][j] = t
@@ -430,9 +432,25 @@ class Firmware:
             lg["armed"][j] = float(self.armed)
             lg["mode"][j] = float(self.mode)
             self.n_logged += 1
+            self.n_recorded += 1
+            if self.sink is not None and self.n_logged == len(lg["t"]):
+                self.flush_log()
         self.k += 1
         self.counters.steps += 1
         return controls, msg
+
+    def attach_sink(self, sink, chunk: int) -> None:
+        """Keep only ``chunk`` samples in memory and hand every full chunk to ``sink.append(log,
+        n)`` (a :class:`flightstack.record.RecordWriter`); :meth:`flush_log` hands the rest."""
+        self.log = {k: np.zeros((chunk, *v.shape[1:])) for k, v in self.log.items()}
+        self.n_logged = 0
+        self.sink = sink
+
+    def flush_log(self) -> None:
+        """Hand the samples held in memory to the sink (no-op without one)."""
+        if self.sink is not None and self.n_logged:
+            n, self.n_logged = self.n_logged, 0
+            self.sink.append(self.log, n)
 
     def firmware_log(self) -> dict[str, np.ndarray]:
         """The recorded channels, trimmed to the samples logged so far."""

@@ -14,27 +14,28 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from comms.bus import Bus, client_config, config_from_file, loopback_peer_config
 from comms.gcs import GcsLink
 from flightstack.firmware import VehicleCore
 from flightstack.params import load_params
+from flightstack.record import (
+    EXIT_NO_SPACE,
+    RecordWriter,
+    StopError,
+    StopSignals,
+    chunk_samples,
+    is_no_space,
+    record_to_npz,
+)
 from flightstack.sim import kernel
-
-
-class _StopError(Exception):
-    pass
-
-
-def _on_signal(signum, _frame):
-    raise _StopError(signal.Signals(signum).name)
 
 
 def loop_stats(arrive: np.ndarray, done: np.ndarray, period_s: float) -> dict:
@@ -79,9 +80,11 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    sigs = StopSignals().install()
     i = vehicle_id
+    rec_path = out / f"vehicle_{i}.rec"
+    rec = None
+    no_space = False
     info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": ""}
     core = None
     arrive: list[float] = []
@@ -93,6 +96,8 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise, wait_gcs=wait_gcs)
         fw = core.firmware
         ap = core.autopilot
+        rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})
+        fw.attach_sink(rec, chunk_samples(fw.dt_nominal * fw.log_every))
         if params_file:
             refused = load_params(fw.params, params_file)
             info["params_file"] = {"path": str(params_file), "refused": refused}
@@ -109,8 +114,8 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                       qgc_port=scn.firmware.gcs_stream_port or None)
         with Bus(i, cfg, needed) as bus, gcs:
             if not bus.wait_peers(peer_timeout_s):
-                raise _StopError(f"peers {needed} not reachable on the bus within "
-                            f"{peer_timeout_s:g} s")
+                raise StopError(f"peers {needed} not reachable on the bus within "
+                                f"{peer_timeout_s:g} s")
             info["ready_s"] = time.perf_counter() - t_start
             sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
             try:
@@ -144,14 +149,27 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                 sock.close()
                 bus_stats = bus.stats()
         info["ok"] = True
-    except _StopError as exc:
+    except StopError as exc:
         info["reason"] = str(exc)
+    except zenoh.ZError as exc:
+        info["reason"] = f"cannot open the Zenoh bus ({info.get('bus_mode')}): {exc}"
     except (OSError, ValueError) as exc:
+        no_space = is_no_space(exc)
         info["reason"] = f"{type(exc).__name__}: {exc}"
     finally:
+        sigs.begin_writing()   # no signal interrupts what follows
+        info["signals"] = sigs.received
         if core is not None:
             fw = core.firmware
-            np.savez(out / f"vehicle_{i}.npz", **fw.firmware_log())
+            if rec is not None:
+                try:
+                    fw.flush_log()
+                    rec.close()
+                    info["samples"] = record_to_npz(rec_path, out / f"vehicle_{i}.npz")
+                except (OSError, ValueError) as exc:
+                    no_space = no_space or is_no_space(exc)
+                    info["ok"] = False
+                    info["reason"] += f"; record not written: {exc}"
             ap = core.autopilot
             info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
                         params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
@@ -163,7 +181,13 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
                         bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})
         info["wall_s"] = time.perf_counter() - t_start
-        (out / f"vehicle_{i}.json").write_text(json.dumps(info, indent=2, default=str) + "\n")
-        print(f"vehicle {i}: {info['reason'] or 'done'}", flush=True,
-              file=sys.stdout if info["ok"] else sys.stderr)
+        try:
+            (out / f"vehicle_{i}.json").write_text(json.dumps(info, indent=2, default=str)
+                                                   + "\n")
+            print(f"vehicle {i}: {info['reason'] or 'done'}", flush=True,
+                  file=sys.stdout if info["ok"] else sys.stderr)
+        except OSError as exc:   # the log is on the full disk too
+            no_space = no_space or is_no_space(exc)
+    if no_space:
+        return EXIT_NO_SPACE
     return 0 if info["ok"] else 1

@@ -14,27 +14,26 @@ from __future__ import annotations
 import json
 import os
 import select
-import signal
 import socket
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
+from flightstack.record import (
+    EXIT_NO_SPACE,
+    RecordWriter,
+    StopError,
+    StopSignals,
+    chunk_samples,
+    is_no_space,
+    record_to_npz,
+)
 from sitl.core import SitlCore
 
 STATUS_JSON = "status.json"
 TRUTH_NPZ = "sitl_truth.npz"
+TRUTH_REC = "sitl_truth.rec"
 SITL_JSON = "sitl.json"
-
-
-class _StopError(Exception):
-    """Raised by the signal handler to leave the loop cleanly."""
-
-
-def _on_signal(signum, _frame):
-    raise _StopError(signal.Signals(signum).name)
 
 
 def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> None:
@@ -49,9 +48,16 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
     """Run the SITL until the flight ends; return the exit status (0 ok, 1 failure)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
+    sigs = StopSignals().install()
     core = SitlCore(scn, duration_s=duration_s, noise=noise, ground=ground)
+    world = core.world
+    try:
+        rec = RecordWriter(out / TRUTH_REC, {k: v.shape[1:] for k, v in world.log.items()})
+    except OSError as exc:
+        print(f"sitl: cannot write the record in {out}: {exc}", file=sys.stderr, flush=True)
+        return EXIT_NO_SPACE if is_no_space(exc) else 1
+    world.attach_sink(rec, chunk_samples(world.info["dt_log_s"]))
+    no_space = False
     n = core.n
     base = scn.firmware.hil_base_port
     timeout = scn.sitl.step_timeout_s
@@ -64,7 +70,12 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         for i in range(n):
             s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            s.bind(("127.0.0.1", base + i))
+            try:
+                s.bind(("127.0.0.1", base + i))
+            except OSError as exc:
+                s.close()
+                raise StopError(f"cannot listen on HIL TCP 127.0.0.1:{base + i} (vehicle {i}): "
+                                f"{exc.strerror}") from None
             s.listen(1)
             listeners.append(s)
         print(f"sitl: listening on TCP 127.0.0.1:{base}..{base + n - 1}", flush=True)
@@ -75,7 +86,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                 c, _addr = s.accept()
             except TimeoutError:
                 info["reason"] = f"vehicle {i} did not connect within {connect_timeout_s:g} s"
-                raise _StopError(info["reason"]) from None
+                raise StopError(info["reason"]) from None
             c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conns.append(c)
         for i, c in enumerate(conns):  # HEARTBEAT first, as PX4's simulator expects
@@ -83,7 +94,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             while core.decoders[i].heartbeats == 0:
                 data = c.recv(65536)
                 if not data:
-                    raise _StopError(f"vehicle {i} closed its link before its HEARTBEAT")
+                    raise StopError(f"vehicle {i} closed its link before its HEARTBEAT")
                 core.decoders[i].feed(data)
             c.setblocking(False)
         print(f"sitl: {n} vehicles connected, flying {core.world.info['duration_s']:g} s "
@@ -99,7 +110,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                 try:
                     c.sendall(outs[i])
                 except OSError as exc:
-                    raise _StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
+                    raise StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
                                      f"{exc}") from None
                 c.setblocking(False)
             pending = set(range(n))
@@ -108,17 +119,17 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             while pending:
                 ready, _, _ = select.select([conns[i] for i in pending], [], [], wait)
                 if not ready:
-                    raise _StopError(f"vehicles {sorted(pending)} did not answer step "
+                    raise StopError(f"vehicles {sorted(pending)} did not answer step "
                                      f"{core.world.k} within {wait:g} s")
                 for c in ready:
                     i = fd_to_i[c.fileno()]
                     try:
                         data = c.recv(65536)
                     except OSError as exc:
-                        raise _StopError(f"vehicle {i} link error at t = {core.world.t:.3f} "
+                        raise StopError(f"vehicle {i} link error at t = {core.world.t:.3f} "
                                          f"s: {exc}") from None
                     if not data:
-                        raise _StopError(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
+                        raise StopError(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
                     if core.take_actuators(i, data):
                         pending.discard(i)
             if core.done:
@@ -136,26 +147,43 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             if now >= next_status:
                 _write_status(out, core.world.t, core.world.info["duration_s"], now)
                 next_status = now + 0.25
-    except _StopError as exc:
+    except StopError as exc:
         info["reason"] = info["reason"] or str(exc)
     except OSError as exc:
-        info["reason"] = f"link error: {exc}"
+        if is_no_space(exc):
+            no_space = True
+            info["reason"] = f"cannot write the record: {exc}"
+        else:
+            info["reason"] = f"link error: {exc}"
     except Exception as exc:  # a bug must still leave the record (reported, with traceback)
         import traceback
 
         traceback.print_exc()
         info["reason"] = f"internal error: {exc!r}"
     finally:
-        wall = time.perf_counter() - t_wall0
-        info.update(t_end_s=core.world.t, steps=core.world.k, wall_s=wall,
-                    fly_wall_s=wall - info.get("fly_start_wall_s", wall),
-                    stale_answers=core.stale_answers,
-                    bad_packets=[d.bad for d in core.decoders])
-        np.savez(out / TRUTH_NPZ, **core.world.truth_log())
-        (out / SITL_JSON).write_text(json.dumps(info, indent=2) + "\n")
-        _write_status(out, core.world.t, core.world.info["duration_s"], info["fly_wall_s"])
+        sigs.begin_writing()   # no signal interrupts what follows
         for c in conns + listeners:
             c.close()
-        print(f"sitl: {info['reason']} (t = {core.world.t:.3f} s)", flush=True,
-              file=sys.stdout if info["ok"] else sys.stderr)
+        wall = time.perf_counter() - t_wall0
+        info.update(t_end_s=world.t, steps=world.k, wall_s=wall,
+                    fly_wall_s=wall - info.get("fly_start_wall_s", wall),
+                    stale_answers=core.stale_answers,
+                    bad_packets=[d.bad for d in core.decoders], signals=sigs.received)
+        try:
+            world.flush_log()
+            rec.close()
+            info["samples"] = record_to_npz(out / TRUTH_REC, out / TRUTH_NPZ)
+            (out / SITL_JSON).write_text(json.dumps(info, indent=2) + "\n")
+            _write_status(out, world.t, world.info["duration_s"], info["fly_wall_s"])
+        except OSError as exc:
+            no_space = no_space or is_no_space(exc)
+            info["ok"] = False
+            info["reason"] += f"; record not written: {exc}"
+        try:
+            print(f"sitl: {info['reason']} (t = {world.t:.3f} s)", flush=True,
+                  file=sys.stdout if info["ok"] else sys.stderr)
+        except OSError:   # the log is on the full disk too
+            pass
+    if no_space:
+        return EXIT_NO_SPACE
     return 0 if info["ok"] else 1

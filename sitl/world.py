@@ -67,7 +67,9 @@ class World:
         self.world_every = max(1, round(1.0 / (sp.world_rate_hz * self.dt)))
         self.obstacle_range = sp.obstacle_range_m
         self.log = {name: np.zeros(self._shape(name)) for name in TRUTH_FIELDS}
-        self.n_logged = 0
+        self.n_logged = 0      # samples in self.log (since the last flush to the record sink)
+        self.n_recorded = 0    # samples recorded in all
+        self.sink = None
         self._buf = [np.empty((self.n, 3)) for _ in range(6)]
 
     def _shape(self, name: str) -> tuple[int, ...]:
@@ -126,7 +128,7 @@ class World:
 
     def record(self) -> None:
         """Log the ground truth of the current sample when it falls on the telemetry grid."""
-        if self.k % self.cfg.log_every != 0 or self.n_logged >= self.n_log:
+        if self.k % self.cfg.log_every != 0 or self.n_recorded >= self.n_log:
             return
         j = self.n_logged
         st = self.state
@@ -147,6 +149,22 @@ class World:
         lg["thrust"][j] = T_app
         lg["tau_applied_B"][j] = tauB_app
         self.n_logged += 1
+        self.n_recorded += 1
+        if self.sink is not None and self.n_logged == len(lg["t"]):
+            self.flush_log()
+
+    def attach_sink(self, sink, chunk: int) -> None:
+        """Keep only ``chunk`` samples in memory and hand every full chunk to ``sink.append(log,
+        n)`` (a :class:`flightstack.record.RecordWriter`); :meth:`flush_log` hands the rest."""
+        self.log = {k: np.zeros((chunk, *v.shape[1:])) for k, v in self.log.items()}
+        self.n_logged = 0
+        self.sink = sink
+
+    def flush_log(self) -> None:
+        """Hand the samples held in memory to the sink (no-op without one)."""
+        if self.sink is not None and self.n_logged:
+            n, self.n_logged = self.n_logged, 0
+            self.sink.append(self.log, n)
 
     def step(self, omega_cmd: np.ndarray) -> bool:
         """Integrate every plant from ``t_k`` to ``t_{k+1}`` with ``omega_cmd`` (N, 4) held.

@@ -1,0 +1,194 @@
+"""Incremental records of the processes of ``flightstack run``; signals and parent death.
+
+A process of the run (the SITL, a vehicle) keeps only the last ``chunk`` telemetry samples in
+memory and appends them to an append-only *record file* (``sitl_truth.rec``,
+``vehicle_<i>.rec``) every ``chunk`` samples (at most 0.1 s of simulated time): one JSON header
+line naming the fields and their per-sample shapes, then float64 rows (little-endian, C order,
+fields concatenated in header order). A process killed at any instant (``kill -9`` included)
+leaves a record complete up to its last flushed chunk; a trailing partial row is ignored on
+reading. At a clean end the process converts its record into the ``.npz`` of the run folder
+(written to a temporary name, then renamed) and removes the ``.rec``; ``flightstack run``
+converts whatever ``.rec`` a killed process left.
+
+Also here: the signal discipline of the child processes (:class:`StopSignals`) and
+:func:`die_with_parent` (Linux ``prctl(PR_SET_PDEATHSIG)``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import json
+import os
+import signal
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+RECORD_FORMAT = "flightstack-record/1"
+
+#: Simulated time covered by one flushed chunk at most [s].
+CHUNK_S = 0.1
+
+#: Exit status of a child process that could not write its record (disk full, read-only).
+EXIT_NO_SPACE = 28
+
+#: Environment variable naming the PID of the ``flightstack run`` parent of a child process.
+PARENT_ENV = "FLIGHTSTACK_PARENT_PID"
+
+
+def chunk_samples(dt_log_s: float) -> int:
+    """Samples per flushed chunk: as many as fit in :data:`CHUNK_S` of simulated time (>= 1)."""
+    return max(1, int(CHUNK_S / dt_log_s + 1e-9))
+
+
+class RecordWriter:
+    """Append-only record file; ``append(log, n)`` writes rows ``0..n-1`` of ``log`` and flushes.
+
+    Raises OSError (ENOSPC, EROFS, ...) from the write like any file; the caller decides.
+    """
+
+    def __init__(self, path: str | Path, shapes: Mapping[str, tuple[int, ...]]) -> None:
+        self.path = Path(path)
+        self.names = list(shapes)
+        self.shapes = {k: tuple(int(d) for d in shapes[k]) for k in self.names}
+        self.rows = 0
+        header = {"format": RECORD_FORMAT,
+                  "fields": [[k, list(self.shapes[k])] for k in self.names]}
+        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed by close()
+        self._fh.write(json.dumps(header).encode() + b"\n")
+        self._fh.flush()
+
+    def append(self, log: Mapping[str, np.ndarray], n: int) -> None:
+        if n <= 0:
+            return
+        block = np.concatenate([np.asarray(log[k][:n], dtype="<f8").reshape(n, -1)
+                                for k in self.names], axis=1)
+        self._fh.write(np.ascontiguousarray(block).tobytes())
+        self._fh.flush()
+        self.rows += n
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+def read_record(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of a record file (complete rows only); ValueError if it is not one."""
+    raw = Path(path).read_bytes()
+    head, sep, body = raw.partition(b"\n")
+    if not sep:
+        raise ValueError(f"{path}: no record header (empty or truncated file)")
+    try:
+        header = json.loads(head)
+    except ValueError as exc:
+        raise ValueError(f"{path}: bad record header: {exc}") from None
+    if not isinstance(header, dict) or header.get("format") != RECORD_FORMAT:
+        raise ValueError(f"{path}: not a {RECORD_FORMAT} file")
+    fields = [(str(k), tuple(int(d) for d in s)) for k, s in header["fields"]]
+    width = sum(int(np.prod(s)) for _k, s in fields)
+    n = len(body) // (8 * width) if width else 0
+    mat = np.frombuffer(body[: n * 8 * width], dtype="<f8").reshape(n, width)
+    out: dict[str, np.ndarray] = {}
+    col = 0
+    for k, s in fields:
+        w = int(np.prod(s))
+        out[k] = mat[:, col:col + w].reshape((n, *s)).astype(np.float64)
+        col += w
+    return out
+
+
+def record_to_npz(rec: str | Path, npz: str | Path) -> int:
+    """Convert a record file into ``npz`` (atomically: temporary name, then rename); remove the
+    record. Returns the number of samples."""
+    rec, npz = Path(rec), Path(npz)
+    arrays = read_record(rec)
+    tmp = npz.with_name(npz.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, npz)
+    rec.unlink(missing_ok=True)
+    return len(next(iter(arrays.values()))) if arrays else 0
+
+
+def load_record(npz: str | Path) -> dict[str, np.ndarray] | None:
+    """The arrays of ``X.npz``, or of ``X.rec`` (converted to ``X.npz`` first) when only the record
+    survives; None when neither (or only an unreadable one) exists."""
+    npz = Path(npz)
+    rec = npz.with_suffix(".rec")
+    if not npz.is_file() and rec.is_file():
+        try:
+            record_to_npz(rec, npz)
+        except (OSError, ValueError) as exc:
+            print(f"warning: {rec}: {exc}", file=sys.stderr)
+            return None
+    if not npz.is_file():
+        return None
+    try:
+        with np.load(npz) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        print(f"warning: {npz}: unreadable ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return None
+
+
+def is_no_space(exc: BaseException) -> bool:
+    """True for the OSErrors of a full or read-only file system."""
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EDQUOT)
+
+
+class StopError(Exception):
+    """Raised (once) by :class:`StopSignals` to leave a process's main loop."""
+
+
+class StopSignals:
+    """SIGINT/SIGTERM discipline of a child process.
+
+    The first signal raises :class:`StopError` in the main thread (to break out of blocking
+    socket calls) unless the record is being written; every later signal, and any signal while
+    ``writing`` is set, only counts. So a second Ctrl-C (the terminal's group SIGINT followed by
+    the parent's) never interrupts the writing of the record.
+    """
+
+    def __init__(self) -> None:
+        self.received: list[str] = []
+        self.writing = False
+        self._raised = False
+
+    def install(self) -> StopSignals:
+        signal.signal(signal.SIGINT, self._handler)
+        signal.signal(signal.SIGTERM, self._handler)
+        return self
+
+    def _handler(self, signum, _frame) -> None:
+        name = signal.Signals(signum).name
+        self.received.append(name)
+        if self._raised or self.writing:
+            return
+        self._raised = True
+        raise StopError(name)
+
+    def begin_writing(self) -> None:
+        """From here on no signal raises (call first thing in the ``finally`` that writes)."""
+        self.writing = True
+        self._raised = True
+
+
+def die_with_parent() -> None:
+    """Ask the kernel to send SIGTERM to this process when its parent dies (Linux).
+
+    Only when started by ``flightstack run`` (``FLIGHTSTACK_PARENT_PID`` in the environment);
+    exits at once if that parent is already gone (it died before the request was made).
+    """
+    ppid = os.environ.get(PARENT_ENV)
+    if not ppid or not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != int(ppid):
+        os._exit(1)
