@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -16,6 +17,7 @@ from pathlib import Path
 
 from flightstack import __version__
 from flightstack.errors import ConfigError
+from flightstack.record import PARENT_ENV
 
 #: Subcommands that are declared but not implemented yet -> the issue that tracks them.
 
@@ -37,6 +39,15 @@ def _nonneg_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
     if x < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return x
+
+
+def _instance(text: str) -> int:
+    from flightstack.ports import MAX_INSTANCE
+
+    x = _nonneg_int(text)
+    if x > MAX_INSTANCE:
+        raise argparse.ArgumentTypeError(f"must be <= {MAX_INSTANCE}, got {text!r}")
     return x
 
 
@@ -74,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--wait-gcs", action="store_true",
                    help="vehicles start disarmed on the ground (SITL ground plane on) and wait "
                         "for a ground station to arm them")
+    r.add_argument("--instance", type=_instance, default=0, metavar="K",
+                   help="move every port by 100 K (HIL, GCS, bus, router) so that runs with "
+                        "different instances fly side by side (default 0)")
     sensors(r)
 
     s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
@@ -104,6 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--duration", type=_positive_float, metavar="S")
     si.add_argument("--realtime", action="store_true")
     si.add_argument("--ground", action="store_true", help="a ground plane at z = 0")
+    si.add_argument("--instance", type=_instance, default=0, metavar="K",
+                   help="move every port by 100 K (HIL, GCS, bus, router) so that runs with "
+                        "different instances fly side by side (default 0)")
     sensors(si)
 
     v = sub.add_parser("vehicle", help="one vehicle's firmware process")
@@ -120,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="peer on loopback, or a client of the router on firmware.router_port")
     v.add_argument("--params", metavar="FILE",
                    help="parameter file (NAME VALUE lines, MAVProxy's `param save` format)")
+    v.add_argument("--instance", type=_instance, default=0, metavar="K",
+                   help="move every port by 100 K (HIL, GCS, bus, router) so that runs with "
+                        "different instances fly side by side (default 0)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
@@ -171,7 +191,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     out = _default_out(args, scenario.name)
+    from flightstack.run import _check_out_dir
     from flightstack.sim import run_sim
+
+    _check_out_dir(Path(out))
 
     if args.firmware:
         from flightstack.replay import run_replay
@@ -206,7 +229,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = _default_out(args, f"{scenario.name}-run")
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
-                          wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params)
+                          wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params,
+                          instance=args.instance)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -229,36 +253,70 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _child(args: argparse.Namespace) -> int:
+    """``sitl``, ``vehicle`` and ``router``: the processes ``run`` starts (or a user by hand)."""
+    from flightstack.record import die_with_parent
+
+    die_with_parent()
+    if args.command == "router":
+        import zenoh
+
+        from comms.router import run_router
+
+        print(f"flightstack router: listening on {args.listen} (Ctrl-C stops)", flush=True)
+        try:
+            run_router(args.listen)
+        except (zenoh.ZError, ValueError) as exc:
+            print(f"error: router --listen {args.listen}: cannot listen there: {exc} (an "
+                  f"endpoint is PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447)",
+                  file=sys.stderr)
+            return 2
+        return 0
+    from flightstack.ports import with_instance
+    from flightstack.scenario import load_scenario
+
+    scn = with_instance(load_scenario(args.scenario), args.instance)
+    if args.command == "sitl":
+        from sitl.server import serve
+
+        return serve(scn, args.out, duration_s=args.duration, noise=args.noise,
+                     realtime=args.realtime, ground=True if args.ground else None)
+    from flightstack.vehicle import vehicle_main
+
+    return vehicle_main(scn, args.id, args.out, duration_s=args.duration, noise=args.noise,
+                        zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
+                        params_file=args.params, bus_mode=args.bus)
+
+
+def _exit_now(code: int) -> None:
+    """End a child process without the interpreter's teardown (docs/reliability.md: Zenoh's and
+    numba's threads at interpreter exit under a signal); its records are closed already."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = build_parser().parse_args(argv)
+    if args.command in ("sitl", "vehicle", "router") and os.environ.get(PARENT_ENV):
+        # started by `run`: leave without the interpreter's teardown
+        try:
+            code = _child(args)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            code = 2
+        _exit_now(code)
     try:
         if args.command == "sim":
             return _cmd_sim(args)
         if args.command == "run":
             return _cmd_run(args)
-        if args.command == "sitl":
-            from flightstack.scenario import load_scenario
-            from sitl.server import serve
-
-            return serve(load_scenario(args.scenario), args.out, duration_s=args.duration,
-                         noise=args.noise, realtime=args.realtime,
-                         ground=True if args.ground else None)
-        if args.command == "vehicle":
-            from flightstack.scenario import load_scenario
-            from flightstack.vehicle import vehicle_main
-
-            return vehicle_main(load_scenario(args.scenario), args.id, args.out,
-                                duration_s=args.duration, noise=args.noise,
-                                zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
-                                params_file=args.params, bus_mode=args.bus)
-        if args.command == "router":
-            from comms.router import run_router
-
-            print(f"flightstack router: listening on {args.listen} (Ctrl-C stops)",
-                  flush=True)
-            run_router(args.listen)
-            return 0
+        if args.command in ("sitl", "vehicle", "router"):
+            return _child(args)
         return _cmd_report(args)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)

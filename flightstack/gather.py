@@ -80,8 +80,9 @@ def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.
 
 
 def write_run_folder(out: Path, tel: Mapping[str, np.ndarray], meta: dict,
-                     extra_metrics: Mapping[str, object] | None = None) -> dict:
-    """Write telemetry, metrics and plots into ``out``; return the metrics."""
+                     extra_metrics: Mapping[str, object] | None = None, *,
+                     draw: bool = True) -> dict:
+    """Write telemetry, metrics and (``draw``) the plots into ``out``; return the metrics."""
     from flightstack.metrics import compute_metrics, write_metrics
     from flightstack.report import draw_report
     from flightstack.telemetry import save_telemetry
@@ -93,5 +94,6 @@ def write_run_folder(out: Path, tel: Mapping[str, np.ndarray], meta: dict,
     if extra_metrics:
         metrics.update(extra_metrics)
     write_metrics(out, metrics)
-    draw_report(out)
+    if draw:
+        draw_report(out)
     return metrics

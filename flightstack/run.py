@@ -3,16 +3,27 @@
 Separate OS processes (``flightstack sitl``, ``flightstack vehicle --id i``), each logging to
 ``<out>/<name>.log``. The numba kernels are compiled (or loaded from the cache) here first, so the
 children only load them. Progress (simulated time, real-time factor, ETA) is read from the SITL's
-``status.json``. Ctrl-C (or SIGTERM) stops every child within 5 s (SIGINT, then SIGKILL) and the
-run folder is still written from what the processes recorded. A child that crashes is reported
-and does not take the others or the logs down: the SITL notices the closed link, ends the
-flight and writes its truth; the others exit when their link closes.
+``status.json``.
+
+Before anything starts: the run folder must be writable, the ports distinct (else exit 2) and free
+(else exit 1, naming the port: another run on the same ports? ``--instance K``), the machine must
+have the memory for N vehicle processes (estimate :data:`VEHICLE_RSS_MB`).
+
+Stopping (docs/reliability.md): each child runs in its own process group (a terminal's Ctrl-C
+reaches only this process, which forwards one SIGINT), asks the kernel for SIGTERM when this
+process dies (``prctl(PR_SET_PDEATHSIG)``), ignores a second signal while it writes its record, and
+writes its telemetry incrementally (:mod:`flightstack.record`). SIGINT, SIGTERM or SIGHUP here
+(once or repeatedly) stop every child and still write ``metrics.json``; the exit status says how
+the run ended: :data:`EXIT_OK`, :data:`EXIT_FAILED`, 2 (bad input), 128 + the signal number when
+stopped by a signal (130 SIGINT, 143 SIGTERM, 129 SIGHUP). A child that fails (exit status,
+the last line of its log) is reported once and ends the flight at once.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,11 +32,25 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ
+from flightstack.errors import ConfigError
+from flightstack.record import EXIT_NO_SPACE, PARENT_ENV, is_no_space, load_record, read_record
+from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ, TRUTH_REC
 
 #: Ctrl-C must leave no child after 5 s: SIGINT, this long to finish and write the records,
 #: then SIGKILL (the remaining second covers the kill and the reaping).
 STOP_GRACE_S = 4.0
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+
+#: Resident memory of one vehicle process [MB], measured (docs/reliability.md): Python, numpy,
+#: numba's loaded kernels, pymavlink, filterpy, Zenoh.
+VEHICLE_RSS_MB = 260.0
+#: The SITL and this process [MB], measured likewise (together).
+BASE_RSS_MB = 600.0
+
+#: Signals that stop a run (SIGINT: Ctrl-C; SIGTERM: kill, systemd; SIGHUP: the terminal closed).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def _child_cmd(kind: str, scenario_path: Path, out: Path, extra: list[str]) -> list[str]:
@@ -37,17 +62,75 @@ def _child_cmd(kind: str, scenario_path: Path, out: Path, extra: list[str]) -> l
 
 
 def _child_env() -> dict[str, str]:
-    """The environment of the children: unbuffered output, this package first on the path."""
+    """The environment of the children: unbuffered output, this package first on the path, the
+    PID of this process (they die with it, flightstack.record.die_with_parent)."""
     import flightstack
 
     root = str(Path(flightstack.__file__).resolve().parent.parent)
     path = os.environ.get("PYTHONPATH", "")
-    return dict(os.environ, PYTHONUNBUFFERED="1",
+    return dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())},
                 PYTHONPATH=root + (os.pathsep + path if path else ""))
 
 
-def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
-    """SIGINT every live child, wait up to ``grace_s`` in total, SIGKILL what is left."""
+def _spawn(cmd: list[str], log, env: dict[str, str]) -> subprocess.Popen:
+    # own process group: the terminal's Ctrl-C goes to this process only, which forwards one
+    # SIGINT (a second one used to abort a child's writing of its record)
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                            env=env, process_group=0)
+
+
+class _Signals:
+    """SIGINT/SIGTERM/SIGHUP of ``run``: before the children start a signal raises
+    KeyboardInterrupt; afterwards it is only recorded, and the main loop stops the run."""
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self.raise_now = True
+        self._previous = {}
+
+    def install(self) -> _Signals:
+        for sig in STOP_SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def restore(self) -> None:
+        for sig, h in self._previous.items():
+            signal.signal(sig, h)
+
+    def _handler(self, signum, _frame) -> None:
+        self.received.append(signum)
+        if self.raise_now:
+            self.raise_now = False
+            raise KeyboardInterrupt
+
+    @property
+    def first(self) -> int | None:
+        return self.received[0] if self.received else None
+
+
+def _record_state(out: Path, name: str) -> str:
+    """What the record files of child ``name`` hold (for the message about a killed child)."""
+    npz = out / (TRUTH_NPZ if name == "sitl" else f"{name}.npz")
+    if name == "router":
+        return "it keeps no record"
+    if npz.is_file():
+        return f"its record {npz.name} is complete"
+    rec = npz.with_suffix(".rec")
+    if rec.is_file():
+        try:
+            arr = read_record(rec)
+        except (OSError, ValueError) as exc:
+            return f"its record {rec.name} is unreadable ({exc})"
+        t = arr.get("t")
+        if t is not None and len(t):
+            return f"its record {rec.name} holds t = 0 .. {t[-1]:.2f} s (the rest is lost)"
+        return f"its record {rec.name} is empty"
+    return "it left no record"
+
+
+def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float, out: Path | None = None) -> None:
+    """SIGINT every live child, wait up to ``grace_s`` in total, SIGKILL what is left and say
+    what of its record survived."""
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
@@ -59,8 +142,66 @@ def _stop_all(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
-            print(f"{name} did not stop within {grace_s:g} s of SIGINT: killed (its record "
-                  f"may be missing)", file=sys.stderr)
+            what = _record_state(out, name) if out is not None else "its record may be missing"
+            print(f"{name} did not stop within {grace_s:g} s of SIGINT: killed ({what})",
+                  file=sys.stderr)
+
+
+def _log_tail(path: Path) -> str:
+    """The last non-empty line of a child's log ('' when none)."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(max(0, os.path.getsize(path) - 4096))
+            lines = [ln.strip() for ln in fh.read().decode(errors="replace").splitlines()]
+    except OSError:
+        return ""
+    lines = [ln for ln in lines if ln]
+    return lines[-1] if lines else ""
+
+
+def _check_out_dir(out: Path) -> None:
+    """Raise ConfigError unless ``out`` is (or can be made) a writable directory."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError("--out", "out", str(out), "exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".flightstack-write-test"
+        probe.write_bytes(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError("--out", "out", str(out),
+                          f"cannot write there: {exc.strerror or exc}") from None
+
+
+def _mem_available_mb() -> float | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _check_memory(scn, n: int) -> None:
+    """Refuse a swarm whose processes would not fit in the memory available now."""
+    avail = _mem_available_mb()
+    need = BASE_RSS_MB + n * VEHICLE_RSS_MB
+    if avail is not None and need > avail:
+        most = max(0, int((avail - BASE_RSS_MB) // VEHICLE_RSS_MB))
+        raise ConfigError(scn.path, "vehicles.mass_kg", f"{n} vehicles",
+                          f"{n} vehicle processes need about {need / 1024:.1f} GB "
+                          f"({VEHICLE_RSS_MB:g} MB each + {BASE_RSS_MB:g} MB for the SITL and "
+                          f"run, measured), but only {avail / 1024:.1f} GB is available "
+                          f"(MemAvailable); this machine holds about {most}")
+
+
+def _disk_need_bytes(scn, n: int, duration: float) -> int:
+    """A generous estimate of the run folder's size [bytes]: the records, telemetry.npz/.csv."""
+    samples = int(duration / scn.timing.dt_log_s) + 2
+    per_sample = n * 250 * (8 * 3 + 14)   # ~250 values per vehicle: records, npz, csv text
+    return samples * per_sample + 8 * 2**20
 
 
 def _progress(out: Path, duration: float, t_start: float) -> str | None:
@@ -78,27 +219,47 @@ def _progress(out: Path, duration: float, t_start: float) -> str | None:
             f"{rtf:5.2f}x real time  ETA {eta:5.0f} s  (wall {wall_now:.0f} s)")
 
 
-def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
-    """Merge the processes' records in ``out`` into the run folder; return the metrics."""
+def _read_json(path: Path) -> dict:
+    """A child's JSON record, or {} when it is missing or unreadable (a killed child)."""
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return obj if isinstance(obj, dict) else {}
+
+
+def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True) -> dict:
+    """Merge the processes' records in ``out`` into the run folder; return the metrics.
+
+    A record that only survives as its incremental ``.rec`` (a process killed before it could
+    convert it) is converted first; ``sitl.json`` missing (the SITL killed) is rebuilt from the
+    truth record. Raises RuntimeError when nothing usable is left.
+    """
     from flightstack.gather import assemble, run_meta, write_run_folder
     from flightstack.sim import build
 
     built = build(scn, duration_s=None)
     cfg, apf, binfo = built[1], built[4], built[-1]
-    truth = dict(np.load(out / TRUTH_NPZ))
-    sitl_info = json.loads((out / SITL_JSON).read_text())
+    truth = load_record(out / TRUTH_NPZ)
+    if truth is None or len(truth.get("t", ())) == 0:
+        raise RuntimeError(f"the SITL left no truth record in {out} (see sitl.log)")
+    sitl_info = _read_json(out / SITL_JSON)
+    if not sitl_info:
+        print(f"sitl.json missing in {out} (the SITL was killed): its record ends at t = "
+              f"{truth['t'][-1]:.3f} s", file=sys.stderr)
+        sitl_info = {"ok": False, "reason": "the SITL was killed", "t_end_s": float(truth["t"][-1])}
     fw_logs: list[dict | None] = []
     vinfo = []
     for i in range(n):
         f = out / f"vehicle_{i}.npz"
-        if f.is_file():
-            fw_logs.append(dict(np.load(f)))
+        log = load_record(f)
+        if log is not None and len(log.get("t", ())) > 0:
+            fw_logs.append(log)
         else:
             print(f"vehicle {i} left no telemetry ({f} missing; see vehicle_{i}.log): its "
                   f"channels are NaN", file=sys.stderr)
             fw_logs.append(None)
-        j = out / f"vehicle_{i}.json"
-        vinfo.append(json.loads(j.read_text()) if j.is_file() else {})
+        vinfo.append(_read_json(out / f"vehicle_{i}.json"))
     present = [f for f in fw_logs if f is not None]
     if not present:
         raise RuntimeError(f"no vehicle left telemetry in {out}")
@@ -130,116 +291,200 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
             "neighbour_missing": [v.get("counters", {}).get("neighbour_missing") for v in vinfo],
             "realtime": bool(sitl_info.get("realtime"))}
     meta["loop"] = loop
-    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")})
+    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")}, draw=draw)
+
+
+def _params_check(scn, params_file: str) -> None:
+    """Refuse a bad parameter file here, before any process starts."""
+    from flightstack.params import ParamTable, load_params, param_specs
+
+    if not Path(params_file).is_file():
+        raise ConfigError(str(params_file), "<file>", str(params_file), "no such file")
+    refused = load_params(ParamTable(param_specs(scn)), params_file)
+    if refused:
+        name, why = refused[0]
+        value = next((ln.split()[1] for ln in Path(params_file).read_text().splitlines()
+                      if ln.split()[:1] == [name] and len(ln.split()) > 1), "")
+        why = why[len(name) + 2:] if why.startswith(name + ": ") else why
+        raise ConfigError(str(params_file), name, value,
+                          f"{why} ({len(refused)} line(s) refused)")
+
+
+def _draw_in_background(out: Path) -> int | None:
+    """Start ``flightstack report OUT`` detached (it outlives this process); return its PID."""
+    try:
+        with open(out / "report.log", "w") as log:
+            p = subprocess.Popen([sys.executable, "-P", "-m", "flightstack", "report", str(out)],
+                                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                 env={k: v for k, v in _child_env().items() if k != PARENT_ENV},
+                                 start_new_session=True)
+    except OSError:
+        return None
+    return p.pid
 
 
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
-        bus_mode: str | None = None, params_file: str | None = None) -> tuple[int, dict | None]:
-    """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``."""
+        bus_mode: str | None = None, params_file: str | None = None,
+        instance: int = 0) -> tuple[int, dict | None]:
+    """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
+
+    ``instance`` moves every port by ``flightstack.ports.INSTANCE_STRIDE * instance``. Raises
+    ConfigError for bad input (exit 2).
+    """
+    from flightstack.ports import busy_port, check_distinct, with_instance
     from flightstack.replay import replay
 
+    scn = with_instance(scn, instance)
+    bus_mode = bus_mode or scn.firmware.bus_mode
     out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / SITL_JSON,
-                  *out.glob("vehicle_*.npz"), *out.glob("vehicle_*.json")]:
-        stale.unlink(missing_ok=True)
     n = len(scn.vehicles.mass_kg)
     duration = float(duration_s if duration_s is not None else scn.duration_s)
-    if params_file:   # refuse a bad file here, before any process starts
-        from flightstack.errors import ConfigError
-        from flightstack.params import ParamTable, load_params, param_specs
+    ports = check_distinct(scn, bus_mode, instance)
+    _check_out_dir(out)
+    if params_file:
+        _params_check(scn, params_file)
+    _check_memory(scn, n)
+    free = shutil.disk_usage(out).free
+    need = _disk_need_bytes(scn, n, duration)
+    if free < need:
+        print(f"error: {out}: {free / 2**20:.1f} MB free, the run folder needs about "
+              f"{need / 2**20:.1f} MB ({n} vehicles, {duration:g} s)", file=sys.stderr)
+        return EXIT_FAILED, None
+    busy = busy_port(ports)
+    if busy is not None:
+        port, why = busy
+        hint = f"--instance {instance + 1}" if instance else "--instance 1"
+        print(f"error: {port.what} (127.0.0.1:{port.port}, {port.key}) is {why}: another run "
+              f"flying on these ports? Fly beside it with {hint}, or stop it", file=sys.stderr)
+        return EXIT_FAILED, None
+    for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / TRUTH_REC, out / SITL_JSON,
+                  out / "metrics.json", *out.glob("vehicle_*.npz"), *out.glob("vehicle_*.rec"),
+                  *out.glob("vehicle_*.json")]:
+        stale.unlink(missing_ok=True)
 
-        if not Path(params_file).is_file():
-            raise ConfigError(str(params_file), "<file>", str(params_file), "no such file")
-        refused = load_params(ParamTable(param_specs(scn)), params_file)
-        if refused:
-            name, why = refused[0]
-            value = next((ln.split()[1] for ln in Path(params_file).read_text().splitlines()
-                          if ln.split()[:1] == [name] and len(ln.split()) > 1), "")
-            why = why[len(name) + 2:] if why.startswith(name + ": ") else why
-            raise ConfigError(str(params_file), name, value,
-                              f"{why} ({len(refused)} line(s) refused)")
-    if progress:
-        print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
-    replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
-    extra = []
-    if duration_s is not None:
-        extra += ["--duration", repr(float(duration_s))]
-    if noise is not None:
-        extra += ["--noise" if noise else "--ideal"]
+    sigs = _Signals().install()
     procs: dict[str, subprocess.Popen] = {}
     logs = []
+    failed_first: dict[str, str] = {}
+    no_space = False
     t_start = time.perf_counter()
-    status = 1
-    interrupted = False
-    env = _child_env()
+    status = EXIT_FAILED
     try:
-        sitl_extra = extra + (["--realtime"] if realtime else []) + (
-            ["--ground"] if wait_gcs else [])
-        bus_mode = bus_mode or scn.firmware.bus_mode
-        veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode]
-        if params_file:
-            veh_extra += ["--params", str(Path(params_file).resolve())]
-        lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
-        logs.append(lf)
-        procs["sitl"] = subprocess.Popen(_child_cmd("sitl", scn.path, out, sitl_extra),
-                                         stdout=lf, stderr=subprocess.STDOUT, env=env)
-        if bus_mode == "router":
-            lf = open(out / "router.log", "w")  # noqa: SIM115
+        try:
+            if progress:
+                print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
+            replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
+            extra = []
+            if duration_s is not None:
+                extra += ["--duration", repr(float(duration_s))]
+            if noise is not None:
+                extra += ["--noise" if noise else "--ideal"]
+            if instance:
+                extra += ["--instance", str(int(instance))]
+            env = _child_env()
+            sitl_extra = extra + (["--realtime"] if realtime else []) + (
+                ["--ground"] if wait_gcs else [])
+            veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode]
+            if params_file:
+                veh_extra += ["--params", str(Path(params_file).resolve())]
+            lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
             logs.append(lf)
-            procs["router"] = subprocess.Popen(
-                [sys.executable, "-P", "-m", "flightstack", "router", "--listen",
-                 f"tcp/127.0.0.1:{scn.firmware.router_port}"],
-                stdout=lf, stderr=subprocess.STDOUT, env=env)
-        for i in range(n):
-            lf = open(out / f"vehicle_{i}.log", "w")  # noqa: SIM115
-            logs.append(lf)
-            procs[f"vehicle_{i}"] = subprocess.Popen(
-                _child_cmd("vehicle", scn.path, out, ["--id", str(i), *veh_extra]),
-                stdout=lf, stderr=subprocess.STDOUT, env=env)
-        (out / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
-        while procs["sitl"].poll() is None:
+            procs["sitl"] = _spawn(_child_cmd("sitl", scn.path, out, sitl_extra), lf, env)
+            if bus_mode == "router":
+                lf = open(out / "router.log", "w")  # noqa: SIM115
+                logs.append(lf)
+                procs["router"] = _spawn(
+                    [sys.executable, "-P", "-m", "flightstack", "router", "--listen",
+                     f"tcp/127.0.0.1:{scn.firmware.router_port}"], lf, env)
+            for i in range(n):
+                lf = open(out / f"vehicle_{i}.log", "w")  # noqa: SIM115
+                logs.append(lf)
+                procs[f"vehicle_{i}"] = _spawn(
+                    _child_cmd("vehicle", scn.path, out, ["--id", str(i), *veh_extra]), lf, env)
+            sigs.raise_now = False   # from here on a signal only asks the loop below to stop
+            (out / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
+        except KeyboardInterrupt:
+            pass
+        while not sigs.received and procs["sitl"].poll() is None:
             if progress:
                 line = _progress(out, duration, t_start)
                 if line:
                     print(line, end="", file=sys.stderr, flush=True)
             for name, p in procs.items():
-                if name not in ("sitl", "router") and p.poll() not in (None, 0):
-                    print(f"\n{name} exited with status {p.returncode}; see "
-                          f"{out / (name + '.log')}", file=sys.stderr)
-            time.sleep(0.25)
+                if name != "sitl" and name not in failed_first and p.poll() not in (None, 0):
+                    failed_first[name] = _log_tail(out / f"{name}.log")
+                    no_space = no_space or p.returncode == EXIT_NO_SPACE
+            if failed_first:
+                # lockstep cannot go on without it: give the SITL a second to notice and end
+                # the flight itself (its reason names the vehicle), then stop everyone
+                t_fail = time.monotonic()
+                while procs["sitl"].poll() is None and time.monotonic() - t_fail < 1.0:
+                    time.sleep(0.05)
+                break
+            time.sleep(0.1)
         if progress:
             line = _progress(out, duration, t_start)
             print((line or "") + "\n", end="", file=sys.stderr)
-        deadline = time.monotonic() + 15.0
-        for name, p in procs.items():
-            if name == "router":   # serves until told to stop (below)
-                continue
-            try:
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        _stop_all({k: p for k, p in procs.items() if k == "router"}, STOP_GRACE_S)
-        status = 0 if all(p.returncode == 0 for p in procs.values()) else 1
-    except KeyboardInterrupt:
-        interrupted = True
-        print("\ninterrupted: stopping every process ...", file=sys.stderr)
+        for name, why in failed_first.items():
+            p = procs[name]
+            print(f"{name} exited with status {p.returncode}: {why or '(empty log)'} (log "
+                  f"{out / (name + '.log')})", file=sys.stderr)
+        if sigs.received:
+            print(f"interrupted ({signal.Signals(sigs.first).name}): stopping every process "
+                  f"...", file=sys.stderr, flush=True)
+        elif "sitl" in procs and not failed_first and procs["sitl"].returncode == 0:
+            # the SITL ended the flight; vehicles leave when their link closes
+            deadline = time.monotonic() + 15.0
+            for name, p in procs.items():
+                if name == "router":   # serves until told to stop (below)
+                    continue
+                try:
+                    p.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
     finally:
-        _stop_all(procs, STOP_GRACE_S)
+        _stop_all(procs, STOP_GRACE_S, out)
         for lf in logs:
             lf.close()
-    failed = {k: p.returncode for k, p in procs.items() if p.returncode != 0}
-    if failed and not interrupted:
-        print(f"processes that failed: {failed} (logs in {out})", file=sys.stderr)
-    if not (out / TRUTH_NPZ).is_file():
-        print(f"error: the SITL left no record in {out}", file=sys.stderr)
-        return 1, None
-    try:
-        metrics = gather(scn, out, n)
-    except RuntimeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1, None
-    if interrupted:
-        return 130, metrics
+    # from here on signals are recorded and ignored: the record is being written
+    stopped_by = sigs.first
+    codes = {k: p.returncode for k, p in procs.items()}
+    no_space = no_space or EXIT_NO_SPACE in codes.values()
+    if codes.get("sitl", 0) != 0 and stopped_by is None and not failed_first:
+        print(f"sitl exited with status {codes['sitl']}: {_log_tail(out / 'sitl.log')}",
+              file=sys.stderr)
+    if no_space:
+        print(f"error: {out}: no space left (or read-only): a process could not write its "
+              f"record", file=sys.stderr)
+    if stopped_by is None and procs:
+        status = EXIT_OK if all(c == 0 for c in codes.values()) else EXIT_FAILED
+    metrics = None
+    if procs:
+        try:
+            metrics = gather(scn, out, n, draw=False)
+        except RuntimeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            status = EXIT_FAILED if stopped_by is None else status
+        except OSError as exc:
+            why = "no space left" if is_no_space(exc) else str(exc)
+            print(f"error: cannot write the run folder {out}: {why}", file=sys.stderr)
+            status = EXIT_FAILED if stopped_by is None else status
+    if metrics is not None:
+        if stopped_by is None and not sigs.received:
+            from flightstack.report import draw_report
+
+            sigs.raise_now = True   # metrics.json is written: Ctrl-C may cut the plots short
+            try:
+                draw_report(out)
+            except KeyboardInterrupt:
+                print("plots interrupted; `flightstack report DIR` redraws them", file=sys.stderr)
+        else:
+            pid = _draw_in_background(out)
+            if pid is not None:
+                print(f"plots: drawing in the background (pid {pid}, report.log); "
+                      f"`flightstack report {out}` redraws them", file=sys.stderr)
+    sigs.restore()
+    if sigs.received:
+        return 128 + int(sigs.first), metrics
     return status, metrics
