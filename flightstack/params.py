@@ -518,10 +518,16 @@ def load_params_text(table: ParamTable, text: str) -> list[tuple[str, str]]:
     """
     refused: list[tuple[str, str]] = []
     pending: list[tuple[str, float]] = []
-    for raw in text.splitlines():
+    first_line: dict[str, int] = {}
+    for lineno, raw in enumerate(text.splitlines(), start=1):
         name, value_text = _parse_line(raw)
         if name is None:
             continue
+        if name in first_line:
+            refused.append((name, f"{name}: duplicate (line {lineno}; first on line "
+                                  f"{first_line[name]}): which value is meant?"))
+            continue
+        first_line[name] = lineno
         if value_text is None:
             refused.append((name, f"invalid line {raw.strip()!r}: expected 'NAME VALUE'"))
             continue
@@ -552,8 +558,21 @@ def load_params_text(table: ParamTable, text: str) -> list[tuple[str, str]]:
 
 
 def load_params(table: ParamTable, path) -> list[tuple[str, str]]:
-    """Load a MAVProxy parameter file into ``table``; return the refused ``(name, reason)``."""
-    return load_params_text(table, Path(path).read_text(encoding="ascii", errors="replace"))
+    """Load a MAVProxy parameter file into ``table``; return the refused ``(name, reason)``.
+
+    Raises ConfigError when the file cannot be read or is not UTF-8 text."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), "<file>", str(path),
+                          f"cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "<file>", str(path),
+                          f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset "
+                          f"{exc.start}): a parameter file holds NAME VALUE lines") from None
+    return load_params_text(table, text)
 
 
 # --------------------------------------------------------------------------------------------

@@ -564,6 +564,13 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ConfigError(file, "<file>", str(name_or_path), "is a directory") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(file, "<file>", str(name_or_path), f"not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(file, "<file>", str(name_or_path),
+                          f"not UTF-8 text (byte offset {exc.start}): a scenario is a TOML "
+                          f"file") from None
+    except OSError as exc:
+        raise ConfigError(file, "<file>", str(name_or_path),
+                          f"cannot read: {exc.strerror or exc}") from None
 
     for k in doc:
         if k not in _SECTIONS:
@@ -624,10 +631,19 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     vehicle_file = (path.parent / header.vehicle)
     if not vehicle_file.is_file():
         raise ConfigError(file, "scenario.vehicle", header.vehicle,
-                          f"vehicle file not found: {vehicle_file}")
+                          f"vehicle file not found: {vehicle_file.resolve()} (a relative "
+                          f"path is taken from the scenario file's folder)")
     from mixers.vehicle import load_vehicle  # lazy: the mixer package is not needed to parse
 
-    airframe = load_vehicle(vehicle_file)
+    try:
+        airframe = load_vehicle(vehicle_file)
+    except ConfigError as exc:
+        if exc.key != "<file>":
+            raise
+        raise ConfigError(file, "scenario.vehicle", header.vehicle,
+                          f"{vehicle_file.resolve()} is not a vehicle file: {exc.reason}") from None
+    check_vehicles(file, vehicles, airframe, float(header.g), header.variant,
+                           engineered.thrust_max_frac)
     return Scenario(
         name=header.name, path=path, duration_s=duration, settle_window_s=settle, g=header.g,
         variant=header.variant, vehicle_file=vehicle_file, timing=timing, topology=topology,
@@ -636,6 +652,40 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         attitude=attitude, engineered=engineered, airframe=airframe, sitl=sitl,
         firmware=firmware,
     )
+
+
+#: Physical ranges of [vehicles] (sub-100 g micro quadrotors to heavy-lift multirotors).
+MASS_RANGE_KG = (0.01, 1000.0)
+INERTIA_RANGE_KGM2 = (1e-6, 1000.0)
+
+#: Least ratio of the thrust the controller may command (the rotors' 4 kf omega_max^2, times
+#: engineered.thrust_max_frac in the engineered variant) to a vehicle's weight.
+MIN_THRUST_TO_WEIGHT = 1.5
+
+
+def check_vehicles(file: str, vehicles: Vehicles, airframe, g: float, variant: str,
+                   thrust_max_frac: float) -> None:
+    """Refuse masses and inertias outside their physical ranges, and a vehicle whose hover
+    thrust is not well within what its rotors give (:data:`MIN_THRUST_TO_WEIGHT`)."""
+    masses = np.asarray(vehicles.mass_kg, dtype=float)
+    for key, arr, (lo, hi), unit in (("mass_kg", masses, MASS_RANGE_KG, "kg"),
+                                     ("inertia_kgm2", np.asarray(vehicles.inertia_kgm2, float),
+                                      INERTIA_RANGE_KGM2, "kg m^2")):
+        for i, x in enumerate(arr):
+            if not lo <= x <= hi:
+                raise ConfigError(file, f"vehicles.{key}[{i}]", float(x),
+                                  f"outside the physical range [{lo:g}, {hi:g}] {unit}")
+    cap = (thrust_max_frac if variant == "engineered" else 1.0) * airframe.thrust_max
+    for i, m in enumerate(masses):
+        ratio = cap / (m * g)
+        if not ratio >= MIN_THRUST_TO_WEIGHT:
+            m_max = cap / (MIN_THRUST_TO_WEIGHT * g)
+            raise ConfigError(file, f"vehicles.mass_kg[{i}]", float(m),
+                              f"cannot fly: thrust-to-weight {ratio:.3g} < "
+                              f"{MIN_THRUST_TO_WEIGHT:g} (thrust limit {cap:.4g} N = "
+                              f"{thrust_max_frac if variant == 'engineered' else 1.0:g} x 4 kf "
+                              f"omega_max^2 of {airframe.source}; weight {m * g:.4g} N); at "
+                              f"most {m_max:.3g} kg")
 
 
 def _integer_ratio(num: float, den: float) -> int | None:

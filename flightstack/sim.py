@@ -137,7 +137,8 @@ def build(scn, *, duration_s=None, dt_control_s=None, variant=None):
                              scn.obstacle.chi_mps, inf, inf, inf, 0.0, False)
         att = AttitudeParams(at.beta2, at.b, at.lam, at.eta4, at.eta5, at.alpha2, at.u_s,
                              en.filter_wn, math.radians(89.0), 0.1)
-    omega_hover = math.sqrt(float(mass.mean()) * scn.g / (4.0 * af.kf))
+    # each rotor starts at its own vehicle's hover speed (equal masses: one value, as before)
+    omega_hover = np.array([[math.sqrt(float(m) * scn.g / (4.0 * af.kf))] for m in mass])
     state0 = initial_state(np.asarray(scn.vehicles.initial_position_m, dtype=float),
                            omega_hover, n)
     n_log = n_steps // log_every + 1

@@ -33,6 +33,16 @@ AIRFRAME_KEYS: dict[str, tuple[str, str]] = {
     "pwm_max_us": ("us", "ESC pulse width at omega_max"),
 }
 
+#: Physical ranges of the coefficients and the geometry (from sub-100 g micro quadrotors to
+#: heavy-lift octo-class rotors); outside them a value is a typo or a unit mistake.
+PHYSICAL_RANGES: dict[str, tuple[float, float]] = {
+    "kf": (1e-9, 1e-2),
+    "ktau": (1e-12, 1e-3),
+    "arm_l": (0.01, 10.0),
+    "omega_max": (10.0, 1e5),
+    "tau_motor": (1e-4, 5.0),
+}
+
 #: Keys that may be zero (all others must be strictly positive).
 _NON_NEGATIVE_KEYS = frozenset({"omega_min"})
 
@@ -79,9 +89,14 @@ def load_vehicle(path: str | Path) -> Airframe:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
     except FileNotFoundError as exc:
-        raise ConfigError(file, "", None, "file not found") from exc
+        raise ConfigError(file, "<file>", file, "file not found") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(file, "", None, f"not valid TOML: {exc}") from exc
+        raise ConfigError(file, "<file>", file, f"not valid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(file, "<file>", file,
+                          f"not UTF-8 text (byte offset {exc.start})") from exc
+    except OSError as exc:
+        raise ConfigError(file, "<file>", file, f"cannot read: {exc.strerror or exc}") from exc
 
     for top in doc:
         if top not in ("airframe", "sensors"):
@@ -108,6 +123,11 @@ def load_vehicle(path: str | Path) -> Airframe:
                 raise ConfigError(file, full, table[key], f"must be >= 0 [{unit}]")
         elif x <= 0.0:
             raise ConfigError(file, full, table[key], f"must be > 0 [{unit}]")
+        if key in PHYSICAL_RANGES:
+            lo, hi = PHYSICAL_RANGES[key]
+            if not lo <= x <= hi:
+                raise ConfigError(file, full, table[key],
+                                  f"outside the physical range [{lo:g}, {hi:g}] {unit}")
         values[key] = x
 
     if values["omega_min"] >= values["omega_max"]:
