@@ -143,7 +143,7 @@ class StopError(Exception):
 
 
 class StopSignals:
-    """SIGINT/SIGTERM discipline of a child process.
+    """SIGINT/SIGTERM/SIGHUP discipline of a child process.
 
     The first signal raises :class:`StopError` in the main thread (to break out of blocking
     socket calls) unless the record is being written; every later signal, and any signal while
@@ -157,8 +157,8 @@ class StopSignals:
         self._raised = False
 
     def install(self) -> StopSignals:
-        signal.signal(signal.SIGINT, self._handler)
-        signal.signal(signal.SIGTERM, self._handler)
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, self._handler)
         return self
 
     def _handler(self, signum, _frame) -> None:
