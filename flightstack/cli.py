@@ -267,7 +267,8 @@ def _child(args: argparse.Namespace) -> int:
         try:
             run_router(args.listen)
         except (zenoh.ZError, ValueError) as exc:
-            print(f"error: router --listen {args.listen}: cannot listen there: {exc} (an "
+            why = str(exc).split(" at /", 1)[0]   # without Zenoh's Rust source location
+            print(f"error: router --listen {args.listen}: cannot listen there: {why} (an "
                   f"endpoint is PROTOCOL/ADDRESS:PORT, e.g. tcp/127.0.0.1:7447)",
                   file=sys.stderr)
             return 2

@@ -202,3 +202,130 @@ def test_run_refuses_a_bad_parameter_file(tmp_path, capsys):
     err = capsys.readouterr().err
     assert str(bad) in err and "POS_ETA1" in err and "outside" in err
     assert not (tmp_path / "run" / "pids.json").exists()
+
+
+def _variant(tmp_path: Path, name: str, old: str, new: str) -> Path:
+    """paper.toml with one line replaced, beside a copy of its vehicle file."""
+    text = PAPER.read_text()
+    assert old in text
+    shutil.copy(REPO / "scenarios" / "quad_1200g.toml", tmp_path / "quad_1200g.toml")
+    path = tmp_path / name
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize("old, new, expect", [
+    ("mass_kg = [1.2, 1.2, 1.2, 1.2]", "mass_kg = [1.2, 2.0, 1.2, 1.2]",
+     "vehicles.mass_kg[1] = 2.0: cannot fly: thrust-to-weight 1.14 < 1.5"),
+    ("mass_kg = [1.2, 1.2, 1.2, 1.2]", "mass_kg = [1.2, 1e6, 1.2, 1.2]",
+     "vehicles.mass_kg[1] = 1000000.0: outside the physical range [0.01, 1000] kg"),
+    ("mass_kg = [1.2, 1.2, 1.2, 1.2]", "mass_kg = [1.2, 1e-300, 1.2, 1.2]",
+     "vehicles.mass_kg[1] = 1e-300: outside the physical range"),
+    ("inertia_kgm2 = [0.015, 0.015, 0.026]", "inertia_kgm2 = [0.015, 1e9, 0.026]",
+     "vehicles.inertia_kgm2[1] = 1000000000.0: outside the physical range"),
+    ('vehicle = "quad_1200g.toml"', 'vehicle = "/etc/passwd"',
+     "scenario.vehicle = '/etc/passwd': /etc/passwd is not a vehicle file: not valid TOML"),
+    ('vehicle = "quad_1200g.toml"', 'vehicle = "nope.toml"',
+     "scenario.vehicle = 'nope.toml': vehicle file not found: {tmp}/nope.toml"),
+])
+def test_what_cannot_fly_exits_2(tmp_path, old, new, expect):
+    """GIVEN a scenario whose vehicle cannot fly (thrust-to-weight, physical ranges) or whose
+    vehicle file is not one WHEN `flightstack sim` THEN exit 2 with one clear line."""
+    path = _variant(tmp_path, "v.toml", old, new)
+    res = run_cli("sim", "--scenario", str(path), "--duration", "0.1", "--out",
+                  str(tmp_path / "run"), cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith(f"error: {path}: " + expect.format(tmp=tmp_path.resolve()))
+    assert "Traceback" not in res.stderr and not (tmp_path / "run").exists()
+
+
+def test_airframe_out_of_physical_range_exits_2(tmp_path):
+    """GIVEN a vehicle file with kf a million times too large THEN exit 2 naming the key."""
+    path = _variant(tmp_path, "v.toml", "x", "x")
+    vf = tmp_path / "quad_1200g.toml"
+    vf.write_text(vf.read_text().replace("kf = 1.42e-5", "kf = 14.2", 1))
+    res = run_cli("sim", "--scenario", str(path), "--duration", "0.1", cwd=tmp_path)
+    assert res.returncode == 2
+    assert "airframe.kf = 14.2: outside the physical range [1e-09, 0.01]" in res.stderr
+
+
+def test_equal_masses_start_at_the_same_hover_speed_as_before():
+    """GIVEN the paper (equal masses) THEN every rotor starts at sqrt(m g / (4 kf)) of the mean
+    mass, bit for bit (the per-vehicle hover speed changes nothing for equal masses)."""
+    import math
+
+    from flightstack.scenario import load_scenario
+    from flightstack.sim import build
+
+    scn = load_scenario("paper")
+    state0 = build(scn, duration_s=0.1)[0]
+    w = math.sqrt(float(scn.vehicles.mass_kg.mean()) * scn.g / (4.0 * scn.airframe.kf))
+    assert (state0.omega == w).all()
+
+
+@pytest.mark.parametrize("what", ["scenario", "params"])
+def test_non_utf8_files_exit_2(tmp_path, what):
+    """GIVEN a scenario or parameter file that is not UTF-8 THEN exit 2, one line."""
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"name = \"x\xff\"\n" if what == "scenario" else b"POS_K 1.0\xff\n")
+    args = (["sim", "--scenario", str(bad)] if what == "scenario"
+            else ["run", "--params", str(bad), "--duration", "0.1", "--out", str(tmp_path / "r")])
+    res = run_cli(*args, cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith(f"error: {bad}: <file> = ") and "not UTF-8 text" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_duplicate_parameter_exits_2(tmp_path):
+    """GIVEN a params file naming POS_K twice WHEN `run --params` THEN exit 2 before flying."""
+    parm = tmp_path / "dup.parm"
+    parm.write_text("POS_K 1.0\nPOS_K 2.0\n")
+    res = run_cli("run", "--params", str(parm), "--duration", "0.1", "--out",
+                  str(tmp_path / "r"), cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith(f"error: {parm}: POS_K = '1.0': duplicate (line 2; first on "
+                                 f"line 1)")
+    assert not (tmp_path / "r" / "pids.json").exists()
+
+
+@pytest.mark.parametrize("kind", ["file", "readonly"])
+def test_unusable_out_exits_2(tmp_path, kind):
+    """GIVEN --out naming a file, or a directory that cannot be written THEN exit 2, one line."""
+    if kind == "file":
+        out = tmp_path / "afile"
+        out.write_text("x")
+        why = "exists and is not a directory"
+    else:
+        if os.geteuid() == 0:   # root writes anywhere; /proc is read-only for everyone
+            out = Path("/proc/flightstack-out")
+        else:
+            ro = tmp_path / "ro"
+            ro.mkdir()
+            ro.chmod(0o500)
+            out = ro / "run"
+        why = "cannot write there"
+    for cmd in ("sim", "run"):
+        res = run_cli(cmd, "--out", str(out), "--duration", "0.1", cwd=tmp_path)
+        assert res.returncode == 2, res.stderr
+        assert res.stderr.startswith(f"error: --out: out = '{out}': {why}"), res.stderr
+
+
+@pytest.mark.parametrize("endpoint", ["bogus", "tcp/127.0.0.1:99999"])
+def test_router_bad_listen_exits_2(tmp_path, endpoint):
+    """GIVEN `router --listen` with an address Zenoh cannot listen on THEN exit 2, no traceback."""
+    res = run_cli("router", "--listen", endpoint, cwd=tmp_path)
+    assert res.returncode == 2
+    assert f"error: router --listen {endpoint}: cannot listen there" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_instance_moves_every_port():
+    """GIVEN --instance 2 THEN HIL, GCS, bus and router ports move by 200, the rest not."""
+    from flightstack.ports import run_ports, with_instance
+    from flightstack.scenario import load_scenario
+
+    scn = load_scenario("paper")
+    a, b = run_ports(scn, "peer"), run_ports(with_instance(scn, 2), "peer")
+    assert [p.port + 200 for p in a] == [p.port for p in b]
+    assert with_instance(scn, 2).firmware.router_port == scn.firmware.router_port + 200
+    assert with_instance(scn, 2).firmware.gcs_stream_port == scn.firmware.gcs_stream_port
