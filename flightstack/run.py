@@ -45,9 +45,9 @@ EXIT_FAILED = 1
 
 #: Resident memory of one vehicle process [MB], measured (docs/reliability.md): Python, numpy,
 #: numba's loaded kernels, pymavlink, filterpy, Zenoh.
-VEHICLE_RSS_MB = 260.0
-#: The SITL and this process [MB], measured likewise (together).
-BASE_RSS_MB = 600.0
+VEHICLE_RSS_MB = 240.0
+#: The SITL (measured 181 MB) and this process (estimated like a vehicle) [MB].
+BASE_RSS_MB = 450.0
 
 #: Signals that stop a run (SIGINT: Ctrl-C; SIGTERM: kill, systemd; SIGHUP: the terminal closed).
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
