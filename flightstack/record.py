@@ -106,8 +106,12 @@ def record_to_npz(rec: str | Path, npz: str | Path) -> int:
     rec, npz = Path(rec), Path(npz)
     arrays = read_record(rec)
     tmp = npz.with_name(npz.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, npz)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, npz)
+    except OSError:
+        tmp.unlink(missing_ok=True)   # no half-written file beside the intact record
+        raise
     rec.unlink(missing_ok=True)
     return len(next(iter(arrays.values()))) if arrays else 0
 
