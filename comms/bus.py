@@ -2,220 +2,115 @@
 
 Two layers, kept apart (STYLE.md 4):
 
-* a pure **codec** (no Zenoh needed): `NeighbourState` <-> 116-byte little-endian frames,
-  `Hello` handshake frames, and the key expressions;
-* a thin **transport**, `Bus`, opened only by ``with Bus(...) as bus:``. It publishes this
-  vehicle's state, keeps the last few messages of every other vehicle by sequence number,
-  counts lost / stale / malformed messages, and lets the lockstep loop wait for the messages of
-  one step (`Bus.wait_for`).
+* the pure **codec** lives in `comms.busframe` (authenticated 140-byte state frames, hello
+  frames, key expressions, the per-sender acceptance rules); its names are re-exported here;
+* this module is the thin **transport**: `Bus`, opened only by ``with Bus(...) as bus:``. It
+  publishes this vehicle's state, keeps the last few messages of every other vehicle by sequence
+  number, counts lost / stale / malformed / forged / rejected messages, and lets the lockstep
+  loop wait for the messages of one step (`Bus.wait_for`); and the swarm key file
+  (`read_key_file`, `write_key_file`).
 
 Config builders: `loopback_peer_config` (the embedded default: a peer mesh on 127.0.0.1 only),
 `client_config` and `router_config` (a swarm through `flightstack router`), and
 `config_from_file` (a user's json5 file, e.g. to span machines).
 
-Wire format and rules are documented in ``docs/interfaces.md`` ("## Zenoh bus").
+Wire format and rules are documented in ``docs/interfaces.md`` ("## Zenoh bus"), the threat
+model in ``docs/security.md``.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import struct
+import os
+import stat
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import zenoh
 
+from comms.busframe import (  # noqa: F401 (re-exported: the bus's public names)
+    ALIVE_WILDCARD,
+    FLAG_IN_FIELD,
+    FLAG_VALID,
+    HELLO_WILDCARD,
+    KEY_BYTES,
+    KEY_MIN_BYTES,
+    KIND_HELLO,
+    KIND_STATE,
+    MAGIC,
+    STATE_SIZE,
+    STATE_WILDCARD,
+    TAG_SIZE,
+    WIRE_VERSION,
+    AuthError,
+    BusKey,
+    CodecError,
+    Hello,
+    NeighbourState,
+    RejectedError,
+    SenderGuard,
+    StateFrame,
+    Verdict,
+    _check_u,
+    alive_key,
+    decode_hello,
+    decode_state,
+    encode_hello,
+    encode_state,
+    hello_key,
+    new_epoch,
+    state_key,
+    vehicle_id_from_key,
+)
 from flightstack.errors import ConfigError
 
-# ---------------------------------------------------------------------------------------------
-# Codec (pure)
-# ---------------------------------------------------------------------------------------------
-
-#: First two bytes of every frame.
-MAGIC = b"FS"
-#: Wire version. Bump it when a frame's layout or a field's meaning changes (docs/interfaces.md).
-WIRE_VERSION = 1
-#: Frame kinds (byte 3).
-KIND_STATE = 1
-KIND_HELLO = 2
-
-#: Flag bits of `NeighbourState.flags` (u16). Bits not defined here are reserved and sent as 0.
-FLAG_VALID = 0x0001  # the sender's laws returned a valid output at this step
-FLAG_IN_FIELD = 0x0002  # the sender is inside an APF sensing field (sigma = 0)
-
-# Common header: magic (2s), version u8, kind u8, vehicle_id u16, flags u16, seq u32.
-_HEADER = struct.Struct("<2sBBHHI")
-# State frame: header, t_s f64, then p_W, v_W, r, a (12 f64).
-_STATE = struct.Struct("<2sBBHHId12d")
-# Hello frame: header, count u16, then `count` u16 vehicle ids.
-_HELLO_COUNT = struct.Struct("<H")
-
-#: Size of a state frame in bytes (12 header + 8 + 96).
-STATE_SIZE = _STATE.size
 _U16_MAX = 0xFFFF
 _U32_MAX = 0xFFFFFFFF
 
-#: Subscribe to every vehicle's state.
-STATE_WILDCARD = "swarm/*/state"
-#: Subscribe to every vehicle's liveliness token.
-ALIVE_WILDCARD = "swarm/*/alive"
-#: Subscribe to every vehicle's handshake frames.
-HELLO_WILDCARD = "swarm/*/hello"
+
+# ---------------------------------------------------------------------------------------------
+# Swarm key file
+# ---------------------------------------------------------------------------------------------
 
 
-class CodecError(ValueError):
-    """A frame that cannot be encoded or decoded (length, magic, version, kind, range, NaN/inf)."""
-
-
-class NeighbourState(NamedTuple):
-    """One vehicle's state at one control step, as its neighbours receive it.
-
-    vehicle_id: sender, 0..65535.  seq: the sender's control step k, 0..2**32-1.
-    t_s: simulated time of step k [s].  p_W [m], v_W [m/s]: position and velocity in the world
-    frame (ENU).  r, a: the sender's terms for the distributed law (see docs/interfaces.md).
-    flags: u16 bit field (`FLAG_VALID`, `FLAG_IN_FIELD`; other bits reserved, 0).
-    """
-
-    vehicle_id: int
-    seq: int
-    t_s: float
-    p_W: tuple[float, float, float]  # noqa: N815 (frame-carrying name, docs/architecture.md)
-    v_W: tuple[float, float, float]  # noqa: N815
-    r: tuple[float, float, float]
-    a: tuple[float, float, float]
-    flags: int = 0
-
-
-class Hello(NamedTuple):
-    """Handshake frame: `vehicle_id` says which vehicles' frames it has received (`heard`)."""
-
-    vehicle_id: int
-    seq: int
-    heard: frozenset[int]
-
-
-def state_key(vehicle_id: int) -> str:
-    """Key expression of vehicle ``vehicle_id``'s state: ``swarm/<i>/state``."""
-    return f"swarm/{int(vehicle_id)}/state"
-
-
-def alive_key(vehicle_id: int) -> str:
-    """Key expression of vehicle ``vehicle_id``'s liveliness token: ``swarm/<i>/alive``."""
-    return f"swarm/{int(vehicle_id)}/alive"
-
-
-def hello_key(vehicle_id: int) -> str:
-    """Key expression of vehicle ``vehicle_id``'s handshake frames: ``swarm/<i>/hello``."""
-    return f"swarm/{int(vehicle_id)}/hello"
-
-
-def vehicle_id_from_key(key: str) -> int:
-    """The ``<i>`` of ``swarm/<i>/...``; raises `CodecError` if it is not a decimal u16."""
-    parts = str(key).split("/")
-    if len(parts) != 3 or parts[0] != "swarm" or not parts[1].isdigit():
-        raise CodecError(f"key {key!r} is not swarm/<id>/<topic>")
-    vid = int(parts[1])
-    if vid > _U16_MAX:
-        raise CodecError(f"key {key!r}: vehicle id out of u16 range")
-    return vid
-
-
-def _check_u(name: str, value: int, top: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= top:
-        raise CodecError(f"{name} = {value!r} is not an integer in [0, {top}]")
-
-
-def _vec3(name: str, value) -> tuple[float, float, float]:
+def read_key_file(path: str | Path) -> BusKey:
+    """The swarm key in ``path``: hexadecimal text (>= 32 hex digits = 16 bytes; `run` writes
+    64), surrounding whitespace ignored. Raises `ConfigError` naming the file if it is missing,
+    not hex, too short, or readable or writable by group or others (``chmod 600 FILE``)."""
+    p = Path(path)
     try:
-        x, y, z = (float(c) for c in value)
-    except (TypeError, ValueError) as exc:
-        raise CodecError(f"{name} = {value!r} is not 3 numbers") from exc
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        raise CodecError(f"{name} = {value!r} is not finite")
-    return (x, y, z)
+        st = p.stat()
+        text = p.read_text(encoding="ascii")
+    except FileNotFoundError:
+        raise ConfigError(str(p), "bus_key", str(p), "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(p), "bus_key", str(p), f"cannot read it: {exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(str(p), "bus_key", str(p), "not a regular file")
+    if st.st_mode & 0o077:
+        raise ConfigError(str(p), "bus_key", str(p),
+                          f"mode {stat.S_IMODE(st.st_mode):04o} lets group/others read or write "
+                          f"it (chmod 600 it)")
+    try:
+        raw = bytes.fromhex(text.strip())
+    except ValueError:
+        raise ConfigError(str(p), "bus_key", str(p), "not hexadecimal text") from None
+    if len(raw) < KEY_MIN_BYTES:
+        raise ConfigError(str(p), "bus_key", str(p),
+                          f"{len(raw)} bytes; a key is at least {KEY_MIN_BYTES} bytes "
+                          f"({2 * KEY_MIN_BYTES} hex digits)")
+    return BusKey(raw)
 
 
-def encode_state(msg: NeighbourState) -> bytes:
-    """The 116-byte wire frame of ``msg``; raises `CodecError` on out-of-range or non-finite."""
-    _check_u("vehicle_id", msg.vehicle_id, _U16_MAX)
-    _check_u("seq", msg.seq, _U32_MAX)
-    _check_u("flags", msg.flags, _U16_MAX)
-    t_s = float(msg.t_s)
-    if not math.isfinite(t_s):
-        raise CodecError(f"t_s = {msg.t_s!r} is not finite")
-    vecs = (
-        _vec3("p_W", msg.p_W) + _vec3("v_W", msg.v_W) + _vec3("r", msg.r) + _vec3("a", msg.a)
-    )
-    return _STATE.pack(
-        MAGIC, WIRE_VERSION, KIND_STATE, msg.vehicle_id, msg.flags, msg.seq, t_s, *vecs
-    )
-
-
-def _check_header(buf: bytes, kind: int) -> tuple[int, int, int]:
-    """Validate the common header; returns (vehicle_id, flags, seq)."""
-    if len(buf) < _HEADER.size:
-        raise CodecError(f"frame of {len(buf)} bytes is shorter than the header ({_HEADER.size})")
-    magic, version, got_kind, vehicle_id, flags, seq = _HEADER.unpack_from(buf)
-    if magic != MAGIC:
-        raise CodecError(f"bad magic {magic!r} (expected {MAGIC!r})")
-    if version != WIRE_VERSION:
-        raise CodecError(f"wire version {version} (this build reads {WIRE_VERSION})")
-    if got_kind != kind:
-        raise CodecError(f"frame kind {got_kind} (expected {kind})")
-    return vehicle_id, flags, seq
-
-
-def decode_state(buf: bytes) -> NeighbourState:
-    """Parse a state frame; raises `CodecError` on wrong length, magic, version, kind, NaN/inf."""
-    buf = bytes(buf)
-    vehicle_id, flags, seq = _check_header(buf, KIND_STATE)
-    if len(buf) != STATE_SIZE:
-        raise CodecError(f"state frame of {len(buf)} bytes (expected {STATE_SIZE})")
-    values = _STATE.unpack(buf)[6:]
-    for v in values:
-        if not math.isfinite(v):
-            raise CodecError("state frame holds a non-finite number")
-    return NeighbourState(
-        vehicle_id=vehicle_id,
-        seq=seq,
-        t_s=values[0],
-        p_W=values[1:4],
-        v_W=values[4:7],
-        r=values[7:10],
-        a=values[10:13],
-        flags=flags,
-    )
-
-
-def encode_hello(msg: Hello) -> bytes:
-    """Handshake frame: header (kind 2, flags 0), count u16, sorted u16 vehicle ids."""
-    _check_u("vehicle_id", msg.vehicle_id, _U16_MAX)
-    _check_u("seq", msg.seq, _U32_MAX)
-    ids = sorted(msg.heard)
-    for vid in ids:
-        _check_u("heard id", vid, _U16_MAX)
-    if len(ids) > _U16_MAX:
-        raise CodecError("too many heard ids")
-    head = _HEADER.pack(MAGIC, WIRE_VERSION, KIND_HELLO, msg.vehicle_id, 0, msg.seq)
-    return head + _HELLO_COUNT.pack(len(ids)) + struct.pack(f"<{len(ids)}H", *ids)
-
-
-def decode_hello(buf: bytes) -> Hello:
-    """Parse a handshake frame; raises `CodecError` if malformed."""
-    buf = bytes(buf)
-    vehicle_id, _flags, seq = _check_header(buf, KIND_HELLO)
-    off = _HEADER.size
-    if len(buf) < off + _HELLO_COUNT.size:
-        raise CodecError("hello frame without a count")
-    (count,) = _HELLO_COUNT.unpack_from(buf, off)
-    off += _HELLO_COUNT.size
-    if len(buf) != off + 2 * count:
-        raise CodecError(f"hello frame of {len(buf)} bytes does not hold {count} ids")
-    ids = struct.unpack_from(f"<{count}H", buf, off)
-    return Hello(vehicle_id=vehicle_id, seq=seq, heard=frozenset(ids))
+def write_key_file(path: str | Path) -> BusKey:
+    """Create ``path`` (must not exist) holding a fresh random 32-byte key as 64 hex digits,
+    mode 0600 from its creation on; return the key."""
+    raw = os.urandom(KEY_BYTES)
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    with os.fdopen(fd, "w", encoding="ascii") as fh:
+        fh.write(raw.hex() + "\n")
+    return BusKey(raw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -324,31 +219,44 @@ HELLO_PERIOD_S = 0.05
 class Bus:
     """One vehicle's end of the neighbour bus. Nothing opens before ``with Bus(...) as bus:``.
 
+    ``key`` is the swarm key (`BusKey`): every frame this bus puts is tagged with it, every
+    frame it receives must verify under it. ``epoch`` (default: random, `new_epoch`) names this
+    session in its frames. ``period_s``, if given, is the bus period [s]: a state frame of seq k
+    stamped more than `busframe.TIME_TOLERANCE_PERIODS` periods from k * period_s is rejected.
+
     On entry: opens the session, declares subscribers on `STATE_WILDCARD` and `HELLO_WILDCARD`
     (remote samples only: its own are never seen), a liveliness subscriber on `ALIVE_WILDCARD`,
     a publisher on ``state_key(vehicle_id)`` and ``hello_key(vehicle_id)``, and the liveliness
     token ``alive_key(vehicle_id)``. On exit everything is undeclared and the session closed.
 
-    Receiving (Zenoh's threads): per sender, the last ``history`` messages by seq. A message
-    whose seq is not above the sender's last seen seq is counted `stale` and dropped; a jump
-    above last+1 adds the gap to `lost` (the first message of a sender opens its sequence, so
-    nothing before it counts as lost); undecodable frames, and frames whose vehicle id differs
-    from their key's, are counted `malformed` and dropped.
+    Receiving (Zenoh's threads), per frame, in this order; the first rule that fails drops it:
+    undecodable frames (length, magic, version, kind) and frames whose vehicle id differs from
+    their key's: `malformed`; tag does not verify: `auth_failed`; values no vehicle can have
+    (non-finite, |p| > 1e6 m, |v| > 1e3 m/s, ...) or stamped far from their step: `rejected`;
+    then the sender guard (`SenderGuard`): not the sender's current epoch: `wrong_epoch`;
+    ``seq <= last``: `stale`; more than `busframe.SEQ_WINDOW` steps ahead: `seq_jump`. An
+    accepted frame whose seq jumps above last + 1 adds the gap to `lost`; per sender the last
+    ``history`` accepted messages are kept by seq.
     """
 
     def __init__(
-        self, vehicle_id: int, config: zenoh.Config, needed_ids, history: int = 16
+        self, vehicle_id: int, config: zenoh.Config, needed_ids, *, key: BusKey,
+        history: int = 16, period_s: float | None = None, epoch: int | None = None,
     ) -> None:
         _check_u("vehicle_id", vehicle_id, _U16_MAX)
         if history < 1:
             raise ValueError("history must be >= 1")
+        if not isinstance(key, BusKey):
+            raise TypeError("key must be a BusKey (see read_key_file)")
         self.vehicle_id = int(vehicle_id)
         self.needed_ids = tuple(sorted({int(j) for j in needed_ids} - {self.vehicle_id}))
+        self.epoch = new_epoch() if epoch is None else int(epoch)
+        self._key = key
         self._config = config
         self._history = int(history)
         self._cond = threading.Condition()
+        self._guard = SenderGuard(self.vehicle_id, self.epoch, period_s=period_s)
         self._msgs: dict[int, dict[int, NeighbourState]] = {j: {} for j in self.needed_ids}
-        self._last_seq: dict[int, int] = {}
         self._latest: dict[int, NeighbourState] = {}
         self._alive: set[int] = set()
         self._heard: set[int] = set()
@@ -356,7 +264,8 @@ class Bus:
         self._hello_due = False
         self._hello_seq = 0
         self._counts = {
-            "received": 0, "lost": 0, "stale": 0, "malformed": 0, "timeouts": 0, "missed": 0,
+            "received": 0, "lost": 0, "stale": 0, "malformed": 0, "auth_failed": 0,
+            "rejected": 0, "seq_jump": 0, "wrong_epoch": 0, "timeouts": 0, "missed": 0,
             "hellos": 0,
         }
         self._session = None
@@ -416,29 +325,37 @@ class Bus:
         return self._session is not None
 
     # -- callbacks (Zenoh threads; never raise) ----------------------------------------------
+    def _count(self, name: str) -> None:
+        with self._cond:
+            self._counts[name] += 1
+
     def _on_state(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            msg = decode_state(sample.payload.to_bytes())
-            if vehicle_id_from_key(key) != msg.vehicle_id:
-                raise CodecError(f"key {key} carries vehicle {msg.vehicle_id}")
-        except CodecError:
-            with self._cond:
-                self._counts["malformed"] += 1
+            frame = decode_state(sample.payload.to_bytes(), self._key)
+            if vehicle_id_from_key(key) != frame.msg.vehicle_id:
+                raise CodecError(f"key {key} carries vehicle {frame.msg.vehicle_id}")
+        except AuthError:
+            self._count("auth_failed")
             return
+        except RejectedError:
+            self._count("rejected")
+            return
+        except CodecError:
+            self._count("malformed")
+            return
+        msg = frame.msg
         j = msg.vehicle_id
         if j == self.vehicle_id:
             return
         with self._cond:
             self._counts["received"] += 1
-            self._heard.add(j)
-            last = self._last_seq.get(j)
-            if last is not None and msg.seq <= last:
-                self._counts["stale"] += 1
+            verdict, lost = self._guard.check_state(frame)
+            if verdict is not Verdict.ACCEPT:
+                self._counts[verdict.value] += 1
                 return
-            if last is not None and msg.seq > last + 1:
-                self._counts["lost"] += msg.seq - last - 1
-            self._last_seq[j] = msg.seq
+            self._heard.add(j)
+            self._counts["lost"] += lost
             self._latest[j] = msg
             buf = self._msgs.setdefault(j, {})
             buf[msg.seq] = msg
@@ -449,23 +366,32 @@ class Bus:
     def _on_hello(self, sample) -> None:
         key = str(sample.key_expr)
         try:
-            hello = decode_hello(sample.payload.to_bytes())
+            hello = decode_hello(sample.payload.to_bytes(), self._key)
             if vehicle_id_from_key(key) != hello.vehicle_id:
                 raise CodecError(f"key {key} carries vehicle {hello.vehicle_id}")
+        except AuthError:
+            self._count("auth_failed")
+            return
+        except RejectedError:
+            self._count("rejected")
+            return
         except CodecError:
-            with self._cond:
-                self._counts["malformed"] += 1
+            self._count("malformed")
             return
         j = hello.vehicle_id
         if j == self.vehicle_id:
             return
         with self._cond:
             self._counts["hellos"] += 1
+            if not self._guard.on_hello(hello):
+                self._counts["wrong_epoch"] += 1
+                return
             self._heard.add(j)
-            if self.vehicle_id in hello.heard:
+            if hello.heard.get(self.vehicle_id) == self.epoch:
                 self._heard_me.add(j)
             else:
-                # j has not heard us yet: answer with a hello at our next publish/wait_peers.
+                # j has not heard this session yet: answer with a hello at our next
+                # publish/wait_peers.
                 self._hello_due = True
             self._cond.notify_all()
 
@@ -490,7 +416,9 @@ class Bus:
         with self._cond:
             self._hello_due = False
             self._hello_seq = (self._hello_seq + 1) & _U32_MAX
-            frame = encode_hello(Hello(self.vehicle_id, self._hello_seq, frozenset(self._heard)))
+            heard = {j: self._guard.epoch[j] for j in self._heard if j in self._guard.epoch}
+            frame = encode_hello(Hello(self.vehicle_id, self._hello_seq, self.epoch, heard),
+                                 self._key)
         self._pub_hello.put(frame)
 
     def publish(self, msg: NeighbourState) -> None:
@@ -501,7 +429,10 @@ class Bus:
         self._require_open()
         if msg.vehicle_id != self.vehicle_id:
             raise ValueError(f"Bus {self.vehicle_id} cannot publish vehicle {msg.vehicle_id}")
-        self._pub_state.put(encode_state(msg))
+        frame = encode_state(msg, self._key, self.epoch)
+        with self._cond:
+            self._guard.published(msg.seq)
+        self._pub_state.put(frame)
         if self._hello_due:
             self._send_hello()
 
@@ -544,7 +475,7 @@ class Bus:
         buf = self._msgs.get(j)
         if buf is not None and seq in buf:
             return True
-        last = self._last_seq.get(j)
+        last = self._guard.last_seq.get(j)
         return last is not None and last > seq
 
     def wait_for(self, seq: int, timeout_s: float) -> dict[int, NeighbourState]:
@@ -589,11 +520,13 @@ class Bus:
             return frozenset(self._alive)
 
     def stats(self) -> dict:
-        """Counters: received, lost, stale, malformed, timeouts, missed, hellos; and last_seq.
+        """Counters: received, lost, stale, malformed, auth_failed, rejected, seq_jump,
+        wrong_epoch, timeouts, missed, hellos; and last_seq.
 
-        ``last_seq`` maps each sender heard so far to the highest seq received from it.
+        ``received`` counts authentic, plausible state frames of other vehicles (accepted or
+        not by the sender guard); ``last_seq`` maps each sender to its last accepted seq.
         """
         with self._cond:
             out: dict = dict(self._counts)
-            out["last_seq"] = dict(self._last_seq)
+            out["last_seq"] = dict(self._guard.last_seq)
             return out

@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--wait-gcs", action="store_true",
                    help="vehicles start disarmed on the ground (SITL ground plane on) and wait "
                         "for a ground station to arm them")
+    r.add_argument("--bus-key", metavar="FILE",
+                   help="swarm key file (hex, mode 0600) instead of a fresh key per run "
+                        "(default: the scenario's firmware.bus_key, else <out>/bus.key)")
     sensors(r)
 
     s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
@@ -120,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="peer on loopback, or a client of the router on firmware.router_port")
     v.add_argument("--params", metavar="FILE",
                    help="parameter file (NAME VALUE lines, MAVProxy's `param save` format)")
+    v.add_argument("--bus-key", metavar="FILE",
+                   help="swarm key file (hex, mode 0600; default: the scenario's "
+                        "firmware.bus_key; one of them is required)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
@@ -206,7 +212,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = _default_out(args, f"{scenario.name}-run")
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
-                          wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params)
+                          wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params,
+                          bus_key=args.bus_key)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -251,7 +258,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return vehicle_main(load_scenario(args.scenario), args.id, args.out,
                                 duration_s=args.duration, noise=args.noise,
                                 zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
-                                params_file=args.params, bus_mode=args.bus)
+                                params_file=args.params, bus_mode=args.bus,
+                                bus_key=args.bus_key)
         if args.command == "router":
             from comms.router import run_router
 

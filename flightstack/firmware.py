@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from comms.bus import FLAG_IN_FIELD, FLAG_VALID, NeighbourState
+from comms.busframe import FLAG_IN_FIELD, FLAG_VALID, NeighbourState
 from comms.frames import LocalTangent
 from comms.hil import (
     ActuatorEncoder,

@@ -1,15 +1,17 @@
 """In-process replay of the firmware path (``flightstack sim --firmware``): the oracle of ``run``.
 
 The SITL core and N vehicle cores exchange the very bytes ``run`` sends over TCP (MAVLink) and
-Zenoh (the bus codec), but through memory, in lockstep: step k of every vehicle uses the bus
-messages of step k-1, as ``run`` does. Same code, same bytes, same order -> same telemetry.
+Zenoh (the bus codec, authenticated under a key drawn for the replay), but through memory, in
+lockstep: step k of every vehicle uses the bus messages of step k-1, as ``run`` does. Same code,
+same bytes, same order -> same telemetry. A frame the decoder refuses (values no vehicle can
+have) is dropped and the sender's last accepted message used instead, as ``Bus.wait_for`` does.
 """
 
 from __future__ import annotations
 
 import time
 
-from comms.bus import decode_state, encode_state
+from comms.busframe import BusKey, CodecError, decode_state, encode_state, new_epoch
 from flightstack.firmware import VehicleCore
 from flightstack.sim import kernel
 from sitl.core import SitlCore
@@ -25,7 +27,10 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
     sitl = SitlCore(scn, duration_s=duration_s, noise=noise)
     vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise)
                 for i in range(sitl.n)]
+    key = BusKey.generate()
+    epochs = [new_epoch() for _ in range(sitl.n)]
     prev: dict[int, bytes] = {}
+    accepted: dict[int, object] = {}   # sender -> its last accepted NeighbourState
     t0 = time.perf_counter()
     ok = True
     while True:
@@ -35,11 +40,20 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
             imus = v.feed(out_bytes[i])
             for imu in imus:
                 pos_step = v.firmware.is_position_step
-                neigh = ({j: decode_state(b) for j, b in prev.items() if j != i}
-                         if pos_step else {})
+                neigh = {}
+                if pos_step:
+                    for j, b in prev.items():
+                        if j == i:
+                            continue
+                        try:
+                            accepted[j] = decode_state(b, key).msg
+                        except CodecError:
+                            pass
+                        if j in accepted:
+                            neigh[j] = accepted[j]
                 res = v.step(imu, neigh)
                 if res.publish is not None:
-                    new[i] = encode_state(res.publish)
+                    new[i] = encode_state(res.publish, key, epochs[i])
                 sitl.take_actuators(i, res.actuator_bytes)
         if new:
             prev = new

@@ -23,6 +23,8 @@ import numpy as np
 
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ
 
+#: The per-run swarm key `run` draws when none is given (hex, mode 0600; docs/security.md).
+BUS_KEY = "bus.key"
 #: Ctrl-C must leave no child after 5 s: SIGINT, this long to finish and write the records,
 #: then SIGKILL (the remaining second covers the kill and the reaping).
 STOP_GRACE_S = 4.0
@@ -135,13 +137,18 @@ def gather(scn, out: Path, n: int, *, mode: str = "run") -> dict:
 
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
-        bus_mode: str | None = None, params_file: str | None = None) -> tuple[int, dict | None]:
-    """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``."""
+        bus_mode: str | None = None, params_file: str | None = None,
+        bus_key: str | None = None) -> tuple[int, dict | None]:
+    """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
+
+    The bus key: ``bus_key`` (a key file), else the scenario's ``firmware.bus_key``, else a
+    fresh random 32-byte key written to ``<out>/bus.key`` (mode 0600) for this run only.
+    """
     from flightstack.replay import replay
 
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / SITL_JSON,
+    for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / SITL_JSON, out / BUS_KEY,
                   *out.glob("vehicle_*.npz"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
     n = len(scn.vehicles.mass_kg)
@@ -160,6 +167,16 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             why = why[len(name) + 2:] if why.startswith(name + ": ") else why
             raise ConfigError(str(params_file), name, value,
                               f"{why} ({len(refused)} line(s) refused)")
+    from comms.bus import read_key_file, write_key_file
+
+    if bus_key is None and scn.firmware.bus_key:
+        bus_key = str(Path(scn.path).parent / scn.firmware.bus_key)
+    if bus_key is not None:
+        key_file = Path(bus_key).resolve()
+        read_key_file(key_file)   # refuse a bad key file here, before any process starts
+    else:
+        key_file = out / BUS_KEY
+        write_key_file(key_file)
     if progress:
         print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
     replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
@@ -178,7 +195,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         sitl_extra = extra + (["--realtime"] if realtime else []) + (
             ["--ground"] if wait_gcs else [])
         bus_mode = bus_mode or scn.firmware.bus_mode
-        veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode]
+        veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode,
+                                                                 "--bus-key", str(key_file)]
         if params_file:
             veh_extra += ["--params", str(Path(params_file).resolve())]
         lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally

@@ -333,6 +333,10 @@ class FirmwareParams:
                           "one `flightstack router` process")
     router_port: int = param(default=7447, ge=1024, le=65000,
                              doc="bus_mode router: the router listens on tcp/127.0.0.1:router_port")
+    bus_key: str = param(default="",
+                         doc="swarm key file of the bus (hex, mode 0600), relative to the "
+                         "scenario file's folder; empty: `run` draws a fresh key per run "
+                         "(docs/security.md)")
     hil_base_port: int = param(default=4560, ge=1024, le=65000,
                                doc="SITL serves vehicle i on TCP 127.0.0.1:(hil_base_port + i)")
     gcs_base_port: int = param(default=18570, ge=1024, le=65000,

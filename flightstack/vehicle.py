@@ -22,8 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from comms.bus import Bus, client_config, config_from_file, loopback_peer_config
+from comms.bus import (
+    Bus,
+    client_config,
+    config_from_file,
+    loopback_peer_config,
+    read_key_file,
+)
 from comms.gcs import GcsLink
+from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.params import load_params
 from flightstack.sim import kernel
@@ -75,8 +82,13 @@ def _connect(port: int, timeout_s: float) -> socket.socket:
 def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = None,
                  noise: bool | None = None, zenoh_config: str | None = None,
                  peer_timeout_s: float = 120.0, wait_gcs: bool = False,
-                 params_file: str | None = None, bus_mode: str | None = None) -> int:
-    """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status."""
+                 params_file: str | None = None, bus_mode: str | None = None,
+                 bus_key: str | None = None) -> int:
+    """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status.
+
+    ``bus_key``: the swarm key file; default the scenario's ``firmware.bus_key`` (relative to
+    the scenario's folder). Without either the vehicle refuses to start (ConfigError).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     signal.signal(signal.SIGTERM, _on_signal)
@@ -97,6 +109,14 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
             refused = load_params(fw.params, params_file)
             info["params_file"] = {"path": str(params_file), "refused": refused}
         n = fw.n
+        key_path = bus_key or (str(Path(scn.path).parent / scn.firmware.bus_key)
+                               if scn.firmware.bus_key else None)
+        if key_path is None:
+            raise ConfigError(str(scn.path), "firmware.bus_key", "",
+                              "no swarm key: pass --bus-key FILE or set firmware.bus_key "
+                              "(`flightstack run` makes one per run)")
+        key = read_key_file(key_path)
+        info["bus_key"] = {"path": str(key_path), "fingerprint": key.fingerprint}
         if zenoh_config:
             cfg = config_from_file(zenoh_config)
         elif (bus_mode or scn.firmware.bus_mode) == "router":
@@ -107,7 +127,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         needed = [j for j in range(n) if j != i]
         gcs = GcsLink(i, out / f"gcs_{i}.tlog", base_port=scn.firmware.gcs_base_port,
                       qgc_port=scn.firmware.gcs_stream_port or None)
-        with Bus(i, cfg, needed) as bus, gcs:
+        with Bus(i, cfg, needed, key=key, period_s=fw.dt_nominal * fw.pos_div) as bus, gcs:
             if not bus.wait_peers(peer_timeout_s):
                 raise _StopError(f"peers {needed} not reachable on the bus within "
                             f"{peer_timeout_s:g} s")

@@ -182,12 +182,13 @@ def test_sys_status_health_is_honest(ap):
 def test_param_set_changes_the_law_from_the_next_step(paper_scenario):
     """GIVEN two identical firmware replays WHEN one gets POS_ETA1 = 4 through the autopilot at
     step 100 THEN both agree up to that step and differ from the step after (the law uses it)."""
-    from comms.bus import decode_state, encode_state
+    from comms.busframe import BusKey, decode_state, encode_state
     from flightstack.firmware import VehicleCore
     from flightstack.sim import kernel
     from sitl.core import SitlCore
 
     kern = kernel(True)
+    key = BusKey.generate()
 
     def fly(set_at):
         sitl = SitlCore(paper_scenario, duration_s=0.4, noise=False)
@@ -202,8 +203,9 @@ def test_param_set_changes_the_law_from_the_next_step(paper_scenario):
                     if i == 0 and v.firmware.k == set_at:
                         v.autopilot.handle(wire(mav.MAVLink_param_set_message(
                             1, 1, b"POS_ETA1", 4.0, mav.MAV_PARAM_TYPE_REAL32)), 0.0)
-                    res = v.step(imu, {j: decode_state(b) for j, b in prev.items() if j != i})
-                    new[i] = encode_state(res.publish)
+                    res = v.step(imu, {j: decode_state(b, key).msg for j, b in prev.items()
+                                        if j != i})
+                    new[i] = encode_state(res.publish, key, 1)
                     sitl.take_actuators(i, res.actuator_bytes)
                     if i == 0:
                         u.append(v.firmware.u_ff.copy())
@@ -223,12 +225,13 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
     WHEN vehicle 1 is armed and commanded to take off to 3 m, then to land
     THEN it climbs to 3 m (within 0.3 m after 9 s) while the others stay on the ground with
     their rotors stopped, and after landing it is back on the ground and has disarmed itself."""
-    from comms.bus import decode_state, encode_state
+    from comms.busframe import BusKey, decode_state, encode_state
     from flightstack.firmware import VehicleCore
     from flightstack.sim import kernel
     from sitl.core import SitlCore
 
     kern = kernel(True)
+    key = BusKey.generate()
     sitl = SitlCore(paper_scenario, duration_s=30.0, noise=False, ground=True)
     cores = [VehicleCore(paper_scenario, i, kern, duration_s=30.0, noise=False, wait_gcs=True)
              for i in range(4)]
@@ -254,8 +257,9 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
         new = {}
         for i, v in enumerate(cores):
             for imu in v.feed(outs[i]):
-                res = v.step(imu, {j: decode_state(b) for j, b in prev.items() if j != i})
-                new[i] = encode_state(res.publish)
+                res = v.step(imu, {j: decode_state(b, key).msg for j, b in prev.items()
+                                        if j != i})
+                new[i] = encode_state(res.publish, key, 1)
                 sitl.take_actuators(i, res.actuator_bytes)
         prev = new
         assert sitl.end_step()

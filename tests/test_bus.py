@@ -7,11 +7,9 @@ time. A subprocess test checks that a vehicle process exits by itself (no hang a
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import statistics
-import struct
 import subprocess
 import sys
 import textwrap
@@ -21,29 +19,27 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from hypothesis import given
-from hypothesis import strategies as st
 
 from comms.bus import (
     ALIVE_WILDCARD,
-    STATE_SIZE,
     STATE_WILDCARD,
     Bus,
+    BusKey,
     CodecError,
     Hello,
     NeighbourState,
     alive_key,
     client_config,
     config_from_file,
-    decode_hello,
-    decode_state,
     encode_hello,
     encode_state,
     hello_key,
     loopback_peer_config,
+    read_key_file,
     router_config,
     state_key,
     vehicle_id_from_key,
+    write_key_file,
 )
 from comms.router import run_router
 from flightstack.errors import ConfigError
@@ -51,19 +47,7 @@ from flightstack.errors import ConfigError
 REPO = Path(__file__).resolve().parents[1]
 Z3 = (0.0, 0.0, 0.0)
 
-finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-vec3 = st.tuples(finite, finite, finite)
-states = st.builds(
-    NeighbourState,
-    vehicle_id=st.integers(0, 0xFFFF),
-    seq=st.integers(0, 0xFFFFFFFF),
-    t_s=finite,
-    p_W=vec3,
-    v_W=vec3,
-    r=vec3,
-    a=vec3,
-    flags=st.integers(0, 0xFFFF),
-)
+KEY = BusKey(bytes(range(32)))
 
 
 def _state(vid: int, seq: int, x: float = 0.0) -> NeighbourState:
@@ -90,91 +74,8 @@ def _wait_all(buses, timeout_s: float) -> list[bool]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Codec
+# Codec (frames and sender guard: tests/test_busframe.py)
 # ---------------------------------------------------------------------------------------------
-
-
-@given(states)
-def test_state_round_trip(msg):
-    """GIVEN any in-range state with finite floats WHEN encoded and decoded THEN it is identical.
-
-    Exact equality: float64 on the wire, so there is no quantisation (tolerance 0).
-    """
-    buf = encode_state(msg)
-    assert len(buf) == STATE_SIZE == 116
-    assert decode_state(buf) == msg
-
-
-def test_state_layout_is_the_documented_little_endian_struct():
-    """GIVEN a state WHEN encoded THEN bytes follow magic, ver, kind, id, flags, seq, t, 12 f64."""
-    msg = NeighbourState(258, 0x01020304, 1.5, (1.0, 2.0, 3.0), (4.0, 5.0, 6.0),
-                         (7.0, 8.0, 9.0), (10.0, 11.0, 12.0), 0x0102)
-    buf = encode_state(msg)
-    assert buf[:2] == b"FS" and buf[2] == 1 and buf[3] == 1
-    assert buf[4:6] == b"\x02\x01"  # vehicle_id 258, little-endian u16
-    assert buf[6:8] == b"\x02\x01"  # flags
-    assert buf[8:12] == b"\x04\x03\x02\x01"  # seq u32
-    assert struct.unpack_from("<13d", buf, 12) == (1.5,) + tuple(float(i) for i in range(1, 13))
-
-
-@given(states, st.integers(0, 200).filter(lambda n: n != 116))
-def test_wrong_length_is_rejected(msg, n):
-    """GIVEN a valid frame WHEN truncated or padded to another length THEN CodecError."""
-    buf = encode_state(msg)
-    bad = buf[:n] if n < len(buf) else buf + b"\x00" * (n - len(buf))
-    with pytest.raises(CodecError):
-        decode_state(bad)
-
-
-@pytest.mark.parametrize(
-    ("offset", "value", "what"),
-    [(0, b"XS", "magic"), (2, b"\x02", "version"), (3, b"\x02", "kind")],
-)
-def test_bad_header_is_rejected(offset, value, what):
-    """GIVEN a valid frame WHEN the magic, version or kind byte is changed THEN CodecError."""
-    buf = bytearray(encode_state(_state(1, 1)))
-    buf[offset:offset + len(value)] = value
-    with pytest.raises(CodecError, match=what):
-        decode_state(bytes(buf))
-
-
-@given(states, st.integers(0, 12), st.sampled_from([math.nan, math.inf, -math.inf]))
-def test_non_finite_float_is_rejected(msg, index, bad):
-    """GIVEN a valid frame WHEN any of its 13 floats is made NaN/inf THEN CodecError."""
-    buf = bytearray(encode_state(msg))
-    struct.pack_into("<d", buf, 12 + 8 * index, bad)
-    with pytest.raises(CodecError, match="non-finite"):
-        decode_state(bytes(buf))
-
-
-@pytest.mark.parametrize(
-    "msg",
-    [
-        NeighbourState(-1, 0, 0.0, Z3, Z3, Z3, Z3, 0),
-        NeighbourState(0x10000, 0, 0.0, Z3, Z3, Z3, Z3, 0),
-        NeighbourState(0, 2**32, 0.0, Z3, Z3, Z3, Z3, 0),
-        NeighbourState(0, 0, 0.0, Z3, Z3, Z3, Z3, 0x10000),
-        NeighbourState(0, 0, math.nan, Z3, Z3, Z3, Z3, 0),
-        NeighbourState(0, 0, 0.0, (0.0, math.inf, 0.0), Z3, Z3, Z3, 0),
-        NeighbourState(0, 0, 0.0, (0.0, 0.0), Z3, Z3, Z3, 0),
-    ],
-)
-def test_encode_rejects_what_decode_would_reject(msg):
-    """GIVEN an out-of-range id/seq/flags, a NaN/inf or a 2-vector WHEN encoded THEN CodecError."""
-    with pytest.raises(CodecError):
-        encode_state(msg)
-
-
-@given(st.integers(0, 0xFFFF), st.integers(0, 0xFFFFFFFF),
-       st.frozensets(st.integers(0, 0xFFFF), max_size=40))
-def test_hello_round_trip(vid, seq, heard):
-    """GIVEN any hello WHEN encoded and decoded THEN identical; a state decoder refuses it."""
-    buf = encode_hello(Hello(vid, seq, heard))
-    assert decode_hello(buf) == Hello(vid, seq, heard)
-    with pytest.raises(CodecError):
-        decode_state(buf)
-    with pytest.raises(CodecError):
-        decode_hello(buf + b"\x00")
 
 
 def test_keys():
@@ -245,9 +146,34 @@ def test_config_from_file(tmp_path):
         assert str(path) in str(err.value)
 
 
+def test_key_file(tmp_path):
+    """GIVEN write_key_file WHEN it makes a key THEN the file is 0600 from creation, holds 64 hex
+    digits, reads back as the same key, and is never overwritten; read_key_file refuses a file
+    readable by others, a short key, non-hex text and a missing file, naming the file."""
+    f = tmp_path / "bus.key"
+    key = write_key_file(f)
+    assert (f.stat().st_mode & 0o777) == 0o600
+    assert len(f.read_text().strip()) == 64
+    assert read_key_file(f).fingerprint == key.fingerprint
+    with pytest.raises(FileExistsError):
+        write_key_file(f)
+    f.chmod(0o644)
+    with pytest.raises(ConfigError, match="chmod 600"):
+        read_key_file(f)
+    for name, text in (("short.key", "ab" * 15), ("text.key", "not a key at all, no")):
+        p = tmp_path / name
+        p.write_text(text)
+        p.chmod(0o600)
+        with pytest.raises(ConfigError) as err:
+            read_key_file(p)
+        assert str(p) in str(err.value)
+    with pytest.raises(ConfigError, match="no such file"):
+        read_key_file(tmp_path / "missing.key")
+
+
 def test_constructor_opens_nothing():
     """GIVEN a Bus that was constructed but not entered WHEN used THEN it is closed and refuses."""
-    bus = Bus(0, loopback_peer_config(0, 2, 17498), [1])
+    bus = Bus(0, loopback_peer_config(0, 2, 17498), [1], key=KEY)
     assert not bus.is_open
     with pytest.raises(RuntimeError):
         bus.publish(_state(0, 0))
@@ -265,9 +191,9 @@ def test_three_peers_lockstep_exact_seq():
     """GIVEN three peers on loopback WHEN they run 30 lockstep steps THEN every wait_for(k)
     returns exactly the others' seq-k messages, nothing is lost, stale, malformed or late."""
     base, n, steps = 17450, 3, 30
-    with Bus(0, loopback_peer_config(0, n, base), range(n)) as b0, \
-            Bus(1, loopback_peer_config(1, n, base), range(n)) as b1, \
-            Bus(2, loopback_peer_config(2, n, base), range(n)) as b2:
+    with Bus(0, loopback_peer_config(0, n, base), range(n), key=KEY) as b0, \
+            Bus(1, loopback_peer_config(1, n, base), range(n), key=KEY) as b1, \
+            Bus(2, loopback_peer_config(2, n, base), range(n), key=KEY) as b2:
         buses = [b0, b1, b2]
         assert _wait_all(buses, 5.0) == [True, True, True]
         for k in range(steps):
@@ -296,12 +222,12 @@ def test_peers_started_in_any_order_connect():
     """GIVEN peer 1 already waiting while peer 0's endpoint is not listening yet WHEN peer 0
     starts 0.5 s later THEN both handshakes succeed and a message right after is delivered."""
     base = 17453
-    with Bus(1, loopback_peer_config(1, 2, base), [0]) as b1:
+    with Bus(1, loopback_peer_config(1, 2, base), [0], key=KEY) as b1:
         result = {}
         waiter = threading.Thread(target=lambda: result.setdefault("b1", b1.wait_peers(8.0)))
         waiter.start()
         time.sleep(0.5)  # the point of the test: peer 0 is absent at first
-        with Bus(0, loopback_peer_config(0, 2, base), [1]) as b0:
+        with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY) as b0:
             assert b0.wait_peers(8.0)
             waiter.join(10.0)
             assert result == {"b1": True}
@@ -313,12 +239,14 @@ def test_peers_started_in_any_order_connect():
 
 
 @pytest.mark.zenoh
-def test_lost_stale_and_malformed_are_counted():
-    """GIVEN a receiver and a raw Zenoh session playing vehicle 1 WHEN it skips seqs, repeats
-    old ones, puts garbage and a frame whose id differs from its key THEN lost, stale and
-    malformed count exactly that, and no callback raises (later messages still arrive)."""
-    base = 17455
-    with Bus(0, loopback_peer_config(0, 2, base), [1]) as rx, \
+def test_lost_stale_malformed_forged_and_rejected_are_counted():
+    """GIVEN a receiver and a raw Zenoh session playing vehicle 1 (it holds the key) WHEN it
+    skips seqs, repeats old ones, puts garbage, a frame whose id differs from its key, frames
+    under another key, a 1e300 value, a far-future seq and another epoch THEN each counter counts
+    exactly that, no callback raises (later messages still arrive) and no dropped frame is ever
+    returned by wait_for."""
+    base, epoch = 17455, 77
+    with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY) as rx, \
             zenoh.open(loopback_peer_config(1, 2, base)) as raw:
         # Sync on rx's liveliness token: Bus declares it after its state subscriber, and
         # declarations arrive in order. (`Publisher.matching_status` is True at once here, before
@@ -329,24 +257,42 @@ def test_lost_stale_and_malformed_are_counted():
         pub = raw.declare_publisher(state_key(1))
         try:
             assert seen.wait(5.0)
+            pub.put(encode_state(_state(1, 0), KEY, epoch))   # before any hello: wrong_epoch
+            deadline = time.monotonic() + 5.0
+            while rx.stats()["wrong_epoch"] == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            raw.put(hello_key(1), encode_hello(Hello(1, 1, epoch, {}), KEY))
+            while rx.stats()["hellos"] == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
             for seq in (0, 1, 2, 5, 3, 5, 6):  # gap 3..4 (2 lost), then 3 and 5 again (2 stale)
-                pub.put(encode_state(_state(1, seq)))
+                pub.put(encode_state(_state(1, seq), KEY, epoch))
             assert rx.wait_for(6, 3.0)[1].seq == 6  # in-order link: everything before 6 is in
             s = rx.stats()
-            assert (s["received"], s["lost"], s["stale"], s["malformed"]) == (7, 2, 2, 0)
+            assert (s["received"], s["lost"], s["stale"], s["malformed"]) == (8, 2, 2, 0)
+            assert s["wrong_epoch"] == 1
             assert rx.wait_for(3, 0.0)[1].seq == 6  # 3 came too late: it was dropped as stale
 
             pub.put(b"garbage")
-            pub.put(encode_state(_state(1, 7))[:-1])  # one byte short
-            raw.put(state_key(1), encode_state(_state(2, 8)))  # key says 1, payload says 2
-            pub.put(encode_state(_state(1, 9)))  # valid: the sync point
+            pub.put(encode_state(_state(1, 7), KEY, epoch)[:-1])  # one byte short
+            raw.put(state_key(1), encode_state(_state(2, 8), KEY, epoch))  # key 1, payload 2
+            other = BusKey(bytes(32))
+            pub.put(encode_state(_state(1, 7, x=30.0), other, epoch))   # another key
+            raw.put(hello_key(1), encode_hello(Hello(1, 2, epoch + 1, {}), other))
+            pub.put(encode_state(NeighbourState(1, 7, 0.014, (1e300, 0.0, 0.0), Z3, Z3, Z3, 1),
+                                 KEY, epoch))   # authentic but absurd: rejected
+            pub.put(encode_state(_state(1, 2**32 - 1, x=30.0), KEY, epoch))   # seq poisoning
+            pub.put(encode_state(_state(1, 7), KEY, epoch + 1))   # another session
+            pub.put(encode_state(_state(1, 9), KEY, epoch))  # valid: the sync point
             assert rx.wait_for(9, 3.0)[1].seq == 9
         finally:
             pub.undeclare()
             token_sub.undeclare()
         s = rx.stats()
-        assert s["malformed"] == 3
-        assert (s["received"], s["lost"], s["stale"]) == (8, 4, 2)  # 7, 8 skipped by seq 9
+        assert s["malformed"] == 3 and s["auth_failed"] == 2 and s["rejected"] == 1
+        assert s["seq_jump"] == 1 and s["wrong_epoch"] == 2
+        assert (s["lost"], s["stale"]) == (4, 2)  # 7, 8 skipped by seq 9
+        assert s["last_seq"] == {1: 9}
+        assert rx.wait_for(7, 0.0)[1].seq == 9   # nothing dropped was kept
 
 
 @pytest.mark.zenoh
@@ -355,8 +301,8 @@ def test_timeout_fills_with_latest_and_counts():
     WHEN wait_for(1) times out THEN it returns 1's seq-0 message, omits 2, counts one timeout
     and two missed; wait_peers with the absent peer returns False after its timeout."""
     base = 17458
-    with Bus(0, loopback_peer_config(0, 3, base), [1, 2]) as b0, \
-            Bus(1, loopback_peer_config(1, 3, base), [0]) as b1:
+    with Bus(0, loopback_peer_config(0, 3, base), [1, 2], key=KEY) as b0, \
+            Bus(1, loopback_peer_config(1, 3, base), [0], key=KEY) as b1:
         results = {}
         waiter = threading.Thread(target=lambda: results.setdefault(1, b1.wait_peers(5.0)))
         waiter.start()
@@ -383,7 +329,7 @@ def test_open_fails_loudly_when_port_is_taken():
     raises and leaves the Bus closed."""
     base = 17466
     with zenoh.open(loopback_peer_config(0, 1, base)):
-        bus = Bus(0, loopback_peer_config(0, 1, base), [])
+        bus = Bus(0, loopback_peer_config(0, 1, base), [], key=KEY)
         with pytest.raises(zenoh.ZError):
             bus.__enter__()
         assert not bus.is_open
@@ -392,9 +338,9 @@ def test_open_fails_loudly_when_port_is_taken():
 _ECHO = textwrap.dedent(
     """
     import sys
-    from comms.bus import Bus, NeighbourState, loopback_peer_config
-    base, steps = int(sys.argv[1]), int(sys.argv[2])
-    with Bus(1, loopback_peer_config(1, 2, base), [0]) as bus:
+    from comms.bus import Bus, NeighbourState, loopback_peer_config, read_key_file
+    base, steps, key = int(sys.argv[1]), int(sys.argv[2]), read_key_file(sys.argv[3])
+    with Bus(1, loopback_peer_config(1, 2, base), [0], key=key) as bus:
         if not bus.wait_peers(10.0):
             sys.exit(3)
         for k in range(steps):
@@ -423,13 +369,16 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 @pytest.mark.zenoh
-def test_second_process_lockstep_and_clean_exit():
-    """GIVEN vehicle 1 in another OS process echoing 2*x WHEN 20 lockstep steps run THEN each
-    reply is exactly seq k carrying 2*x_k, and that process exits by itself with status 0."""
+def test_second_process_lockstep_and_clean_exit(tmp_path):
+    """GIVEN vehicle 1 in another OS process (key from a key file) echoing 2*x WHEN 20 lockstep
+    steps run THEN each reply is exactly seq k carrying 2*x_k, and that process exits by itself
+    with status 0."""
     base, steps = 17461, 20
-    proc = _spawn(_ECHO, str(base), str(steps))
+    key_file = tmp_path / "bus.key"
+    key = write_key_file(key_file)
+    proc = _spawn(_ECHO, str(base), str(steps), str(key_file))
     try:
-        with Bus(0, loopback_peer_config(0, 2, base), [1]) as bus:
+        with Bus(0, loopback_peer_config(0, 2, base), [1], key=key) as bus:
             assert bus.wait_peers(8.0)
             for k in range(steps):
                 bus.publish(_state(0, k, x=float(k) + 0.25))
@@ -453,7 +402,8 @@ def test_two_clients_through_router_process():
     ep = "tcp/127.0.0.1:17470"
     router = _spawn(_ROUTER, ep)
     try:
-        with Bus(0, client_config(ep), [1]) as b0, Bus(1, client_config(ep), [0]) as b1:
+        with Bus(0, client_config(ep), [1], key=KEY) as b0, \
+                Bus(1, client_config(ep), [0], key=KEY) as b1:
             assert _wait_all([b0, b1], 8.0) == [True, True]
             for k in range(10):
                 b0.publish(_state(0, k, x=k))
@@ -475,7 +425,8 @@ def test_run_router_returns_when_stop_event_is_set():
     th = threading.Thread(target=run_router, args=(ep, stop))
     th.start()
     try:
-        with Bus(0, client_config(ep), [1]) as b0, Bus(1, client_config(ep), [0]) as b1:
+        with Bus(0, client_config(ep), [1], key=KEY) as b0, \
+                Bus(1, client_config(ep), [0], key=KEY) as b1:
             assert _wait_all([b0, b1], 8.0) == [True, True]
             b0.publish(_state(0, 0))
             assert b1.wait_for(0, 3.0)[0].seq == 0
@@ -491,8 +442,8 @@ def test_round_trip_latency_and_cpu(capsys):
     wait returned on its data, none on its 2 s timeout (a behaviour, not a speed bound); the
     latency figures are printed (run with -s), docs/interfaces.md records them."""
     base, n = 17463, 400
-    with Bus(0, loopback_peer_config(0, 2, base), [1]) as a, \
-            Bus(1, loopback_peer_config(1, 2, base), [0]) as b:
+    with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY) as a, \
+            Bus(1, loopback_peer_config(1, 2, base), [0], key=KEY) as b:
         assert _wait_all([a, b], 5.0) == [True, True]
         rtts = []
         cpu0, wall0 = time.process_time(), time.perf_counter()
