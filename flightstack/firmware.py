@@ -66,6 +66,13 @@ TAKEOFF_SPEED = 1.0
 #: LAND ends (disarm) below this height above z = 0, m.
 LANDED_Z = 0.15
 MOTOR_FRAMES = ("paper", "px4_plus", "ardupilot_plus")
+#: A neighbour whose newest bus message is more than this many bus periods old (the normal
+#: lockstep lag is 1) is **stale**: its last position is extrapolated with its last velocity.
+STALE_PERIODS = 3
+#: Extrapolation bound [s]: a neighbour stale for longer is **lost**: its position is frozen
+#: where the extrapolation ended (velocity 0) for the APF, and the formation term puts it on its
+#: slot behind the leader with its published terms taken as zero (as LAW_SOLO does).
+EXTRAPOLATE_S = 0.5
 
 
 @dataclass
@@ -84,6 +91,8 @@ class LoopCounters:
     steps: int = 0
     neighbour_missing: int = 0
     leader_missing: int = 0
+    neighbour_stale: int = 0    # neighbour-steps flown on extrapolated data
+    neighbour_lost: int = 0     # neighbour-steps flown with the neighbour on its slot
 
 
 class Firmware:
@@ -153,6 +162,9 @@ class Firmware:
         self.obstacle_t = -1.0
         self.gps_pending: GpsMsg | None = None
         self.counters = LoopCounters()
+        #: per neighbour: "fresh" | "stale" | "lost", and the transitions as events
+        self.link_state: dict[int, str] = {}
+        self.link_events: list[dict] = []
         shapes = {"t": (n_log,), "thrust_cmd": (n_log,), "sigma": (n_log,),
                   "omega_cmd": (n_log, 4), "rotor_sat": (n_log, 4), "pwm_us": (n_log, 4),
                   "out_norm": (n_log, 4), "armed": (n_log,), "mode": (n_log,)}
@@ -237,6 +249,28 @@ class Firmware:
                 v[2] = -LAND_SPEED
             p[2] = z
         return p - h, v, np.zeros(3)
+
+    def _degraded(self, j: int, nb: NeighbourState, age: int, lost: list) -> str:
+        """Neighbour j's newest message is ``age`` > `STALE_PERIODS` bus periods old: its last
+        position extrapolated with its last velocity for at most `EXTRAPOLATE_S` (stale), then
+        frozen there with velocity 0 and its terms zero (lost; appended to ``lost``)."""
+        period = self.dt_nominal * self.pos_div
+        bound = int(round(EXTRAPOLATE_S / period))   # in bus periods
+        # the normal use is 1 period behind: extrapolate to that instant, bounded
+        span = min(age - 1, bound) * period
+        self.p_known[j] = np.asarray(nb.p_W) + np.asarray(nb.v_W) * span
+        if age - 1 <= bound:
+            self.v_known[j] = nb.v_W
+            self.r_all[j] = nb.r
+            self.x_all[j] = nb.a
+            self.counters.neighbour_stale += 1
+            return "stale"
+        self.v_known[j] = 0.0
+        self.r_all[j] = 0.0
+        self.x_all[j] = 0.0
+        self.counters.neighbour_lost += 1
+        lost.append(j)
+        return "lost"
 
     def on_message(self, m) -> None:
         """Take a non-IMU message of the HIL link (applied at the next IMU step)."""
@@ -344,11 +378,21 @@ class Firmware:
         #    Eq. (69) without -d_hat (held until the next position step)
         msg = None
         if self.is_position_step:
+            lost = []
             for j, nb in neighbours.items():
-                self.p_known[j] = nb.p_W
-                self.v_known[j] = nb.v_W
-                self.r_all[j] = nb.r
-                self.x_all[j] = nb.a
+                age = self.bus_seq - nb.seq    # bus periods; 1 in lockstep
+                if age <= STALE_PERIODS:
+                    self.p_known[j] = nb.p_W
+                    self.v_known[j] = nb.v_W
+                    self.r_all[j] = nb.r
+                    self.x_all[j] = nb.a
+                    state = "fresh"
+                else:
+                    state = self._degraded(j, nb, age, lost)
+                if self.link_state.get(j, "fresh") != state:
+                    self.link_events.append({"t_s": t, "seq": self.bus_seq, "vehicle": j,
+                                             "state": state, "age_periods": age})
+                self.link_state[j] = state
             missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
             if self.k > 0 and missing > 0:
                 self.counters.neighbour_missing += missing
@@ -360,6 +404,11 @@ class Firmware:
                 e = p_W - p_t - self.vcfg.h[i]
                 self.last_e = math.sqrt(float(e @ e))
                 p_form, v_form, vcfg = self.p_known, self.v_known, self.vcfg
+                if lost:   # lost neighbours sit on their slots for the formation term
+                    p_form, v_form = self.p_known.copy(), self.v_known.copy()
+                    for j in lost:
+                        p_form[j] = p_t + self.vcfg.h[j]
+                        v_form[j] = v_t
             else:
                 # alone behind a virtual leader: the others on their slots (zero errors)
                 p_t, v_t, a_t = self._virtual_leader(t)
