@@ -75,6 +75,18 @@ STALE_PERIODS = 3
 EXTRAPOLATE_S = 0.5
 
 
+def link_state(age_periods: int, period_s: float) -> str:
+    """How the firmware treats a neighbour whose newest message is ``age_periods`` bus periods
+    old (1 = the previous step, the lockstep normal): "fresh" up to `STALE_PERIODS`, then
+    "stale" while the extrapolation span ``(age - 1) * period_s`` is within `EXTRAPOLATE_S`,
+    then "lost"."""
+    if age_periods <= STALE_PERIODS:
+        return "fresh"
+    if age_periods - 1 <= int(round(EXTRAPOLATE_S / period_s)):
+        return "stale"
+    return "lost"
+
+
 @dataclass
 class StepOut:
     """What one firmware step produces."""
@@ -259,7 +271,7 @@ class Firmware:
         # the normal use is 1 period behind: extrapolate to that instant, bounded
         span = min(age - 1, bound) * period
         self.p_known[j] = np.asarray(nb.p_W) + np.asarray(nb.v_W) * span
-        if age - 1 <= bound:
+        if link_state(age, period) == "stale":
             self.v_known[j] = nb.v_W
             self.r_all[j] = nb.r
             self.x_all[j] = nb.a
@@ -381,7 +393,7 @@ class Firmware:
             lost = []
             for j, nb in neighbours.items():
                 age = self.bus_seq - nb.seq    # bus periods; 1 in lockstep
-                if age <= STALE_PERIODS:
+                if link_state(age, self.dt_nominal * self.pos_div) == "fresh":
                     self.p_known[j] = nb.p_W
                     self.v_known[j] = nb.v_W
                     self.r_all[j] = nb.r

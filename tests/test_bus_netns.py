@@ -1,0 +1,170 @@
+"""A real link cut between two network namespaces: stale detection and recovery on the bus.
+
+Vehicle 1 runs in a child process in its own network namespace (``unshare -n``), joined to this
+test's namespace by a veth pair (10.77.0.1 <-> 10.77.0.2); both publish one authenticated
+state per 10 ms bus period. The link is cut with ``ip link set fsA down`` for 1 s, then brought
+up. Vehicle 0 classifies its newest frame of vehicle 1 every period with the firmware's own rule
+(`flightstack.firmware.link_state`): it must see "stale" within 3 bus periods of the last frame
+before the cut (plus scheduling slack on a loaded machine) and "fresh" again after the link
+returns, with no frame accepted out of order.
+
+Needs root and must run in a private network namespace (it creates interfaces): skipped unless
+the test's namespace holds nothing but ``lo``, e.g.
+``unshare -n sh -c 'ip link set lo up && python -m pytest tests/test_bus_netns.py'``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from comms.bus import Bus, config_from_file, write_key_file
+from comms.busframe import NeighbourState
+from flightstack.firmware import STALE_PERIODS, link_state
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[1]
+PERIOD_S = 0.01
+PORT = 17590
+A, B = "10.77.0.1", "10.77.0.2"
+
+
+def _private_netns() -> bool:
+    if os.geteuid() != 0 or not shutil.which("ip") or not shutil.which("unshare") \
+            or not shutil.which("nsenter"):
+        return False
+    out = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True, check=False)
+    names = {ln.split(":")[1].strip().split("@")[0] for ln in out.stdout.splitlines() if ":" in ln}
+    return names <= {"lo", "fsA"}
+
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    from comms.bus import Bus, config_from_file, read_key_file
+    from comms.busframe import NeighbourState
+    cfg, key, period = config_from_file(sys.argv[1]), read_key_file(sys.argv[2]), float(sys.argv[3])
+    Z = (0.0, 0.0, 0.0)
+    with Bus(1, cfg, [0], key=key, period_s=period) as bus:
+        if not bus.wait_peers(20.0):
+            sys.exit(3)
+        t0 = time.monotonic()
+        for k in range(3000):                  # bounded: 30 s at 10 ms
+            bus.publish(NeighbourState(1, k, k * period, (float(k), 0.0, 0.0), Z, Z, Z, 1))
+            if 0 not in bus.alive() and k > 50:
+                break                          # vehicle 0 is gone: the test is over
+            time.sleep(max(0.0, t0 + (k + 1) * period - time.monotonic()))
+    """
+)
+
+
+def _json5(path: Path, listen: str, connect: str) -> Path:
+    path.write_text(
+        "{ mode: \"peer\", scouting: { multicast: { enabled: false }, delay: 0 },\n"
+        f"  listen: {{ endpoints: [\"tcp/{listen}:{PORT}\"] }},\n"
+        f"  connect: {{ endpoints: [\"tcp/{connect}:{PORT}\"], timeout_ms: -1,\n"
+        "    exit_on_failure: false, retry: { period_init_ms: 100, period_max_ms: 500 } } }\n")
+    return path
+
+
+def _ip(*args: str, pid: int | None = None) -> None:
+    cmd = (["nsenter", "-t", str(pid), "-n"] if pid else []) + ["ip", *args]
+    subprocess.run(cmd, check=True, capture_output=True, timeout=10)
+
+
+@pytest.mark.skipif(not _private_netns(), reason="needs root in a private network namespace")
+def test_link_cut_is_detected_within_3_periods_and_recovers(tmp_path, capsys):
+    """GIVEN vehicles 0 and 1 in two namespaces over a veth pair, 10 ms bus period
+    WHEN the link is down for 1 s THEN vehicle 0's newest frame of 1 turns stale within
+    3 periods (+ 4 periods of scheduling slack on a loaded 2-core machine) of the last frame
+    before the cut, and fresh again once the link is back (within 5 s); accepted seqs only
+    ever increase, nothing is dropped as forged or out of window."""
+    key_file = tmp_path / "bus.key"
+    key = write_key_file(key_file)
+    cfg_b = _json5(tmp_path / "b.json5", B, A)
+    cfg_a = _json5(tmp_path / "a.json5", A, B)
+    child_py = tmp_path / "child.py"
+    child_py.write_text("import sys\nsys.stdin.readline()\n" + _CHILD)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    child = subprocess.Popen(["unshare", "-n", sys.executable, str(child_py), str(cfg_b),
+                              str(key_file), str(PERIOD_S)],
+                             stdin=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=REPO)
+    samples: list[tuple[float, int]] = []   # (wall time, newest accepted seq of vehicle 1)
+    cut_at = back_at = None
+    try:
+        # unshare has made the namespace once /proc/<pid>/ns/net differs from ours
+        own = os.readlink("/proc/self/ns/net")
+        deadline = time.monotonic() + 10.0
+        while os.readlink(f"/proc/{child.pid}/ns/net") == own:
+            assert time.monotonic() < deadline, "the child namespace did not appear"
+            time.sleep(0.01)
+        _ip("link", "add", "fsA", "type", "veth", "peer", "name", "fsB", "netns", str(child.pid))
+        _ip("addr", "add", f"{A}/24", "dev", "fsA")
+        _ip("link", "set", "fsA", "up")
+        _ip("link", "set", "lo", "up", pid=child.pid)
+        _ip("addr", "add", f"{B}/24", "dev", "fsB", pid=child.pid)
+        _ip("link", "set", "fsB", "up", pid=child.pid)
+        child.stdin.write(b"go\n")
+        child.stdin.flush()
+        z = (0.0, 0.0, 0.0)
+        with Bus(0, config_from_file(cfg_a), [1], key=key, period_s=PERIOD_S) as bus:
+            assert bus.wait_peers(20.0)
+            t0 = time.monotonic()
+            for k in range(800):                   # bounded: 8 s at 10 ms
+                if child.poll() is not None:
+                    break
+                bus.publish(NeighbourState(0, k, k * PERIOD_S, z, z, z, z, 1))
+                newest = bus.latest().get(1)
+                now = time.monotonic()
+                if newest is not None:
+                    samples.append((now, newest.seq))
+                if k == 100:
+                    _ip("link", "set", "fsA", "down")
+                    cut_at = now
+                elif k == 200:
+                    _ip("link", "set", "fsA", "up")
+                    back_at = now
+                time.sleep(max(0.0, t0 + (k + 1) * PERIOD_S - time.monotonic()))
+            stats = bus.stats()
+    finally:
+        if child.poll() is None:
+            try:
+                child.wait(5.0)
+            except subprocess.TimeoutExpired:
+                os.kill(child.pid, signal.SIGKILL)
+                child.wait(5.0)
+    assert cut_at is not None and back_at is not None, child.stderr.read().decode()
+    # The firmware's rule on ages in bus periods. Vehicle 1 runs its own clock, one frame per
+    # period, so the age of the newest frame at time t is the periods since that frame was first
+    # seen, + 1 (the lockstep normal).
+    first_seen: dict[int, float] = {}
+    for t, seq in samples:
+        first_seen.setdefault(seq, t)
+    states = [(t, link_state(int((t - first_seen[seq]) / PERIOD_S) + 1, PERIOD_S), seq)
+              for t, seq in samples]
+    last_before = max(t for t in first_seen.values() if t <= cut_at)
+    first_stale = next(t for t, st, _ in states if t > cut_at and st != "fresh")
+    detect_periods = (first_stale - last_before) / PERIOD_S
+    seq_at_cut = max(seq for t, seq in samples if t <= cut_at)
+    fresh_again = next((t for t, st, seq in states
+                        if t > back_at and st == "fresh" and seq > seq_at_cut + 50), None)
+    with capsys.disabled():
+        print(f"\nlink cut 1 s: stale {detect_periods:.1f} periods after the last frame before "
+              f"the cut; fresh again "
+              f"{'never' if fresh_again is None else f'{fresh_again - back_at:.2f} s'} after "
+              f"the link came back; bus {stats}")
+    assert detect_periods <= STALE_PERIODS + 1 + 4
+    assert any(st == "stale" for t, st, _ in states if cut_at < t < back_at)
+    assert fresh_again is not None and fresh_again - back_at < 5.0
+    seqs = [seq for _, seq in samples]
+    assert seqs == sorted(seqs)
+    assert stats["auth_failed"] == stats["malformed"] == stats["seq_jump"] == 0
