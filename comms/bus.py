@@ -214,6 +214,15 @@ def config_from_file(path: str | Path) -> zenoh.Config:
 
 #: Handshake re-send period of `Bus.wait_peers` [s].
 HELLO_PERIOD_S = 0.05
+#: Receive modes of `Bus` (``rx=``): Python callbacks on Zenoh's threads, or Zenoh ring
+#: channels drained by the thread that waits (`Bus.wait_for`, `wait_peers`, `latest`, `stats`).
+RX_MODES = ("callback", "ring")
+#: Ring capacity in frames (``rx="ring"``): when full, Zenoh drops the oldest. One lockstep step
+#: brings N-1 frames; 256 covers a swarm of 64 for 4 steps or a burst of forged frames.
+RING_CAPACITY = 256
+#: ``rx="ring"``: the first and the longest sleep between two drains while waiting [s].
+RING_POLL_MIN_S = 20e-6
+RING_POLL_MAX_S = 500e-6
 
 
 class Bus:
@@ -229,7 +238,13 @@ class Bus:
     a publisher on ``state_key(vehicle_id)`` and ``hello_key(vehicle_id)``, and the liveliness
     token ``alive_key(vehicle_id)``. On exit everything is undeclared and the session closed.
 
-    Receiving (Zenoh's threads), per frame, in this order; the first rule that fails drops it:
+    ``rx``: "callback" (default) decodes state frames in a Python callback on Zenoh's threads
+    and wakes `wait_for` through a condition; "ring" has Zenoh queue them in a ring channel
+    (`RING_CAPACITY`, oldest dropped when full) that `wait_for`, `latest` and `stats` drain on
+    the calling thread, hellos before states (no Python code on Zenoh's threads but the
+    liveliness callback). Both apply the same rules; docs/performance.md compares them.
+
+    Receiving, per frame, in this order; the first rule that fails drops it:
     undecodable frames (length, magic, version, kind) and frames whose vehicle id differs from
     their key's: `malformed`; tag does not verify: `auth_failed`; values no vehicle can have
     (non-finite, |p| > 1e6 m, |v| > 1e3 m/s, ...) or stamped far from their step: `rejected`;
@@ -242,12 +257,17 @@ class Bus:
     def __init__(
         self, vehicle_id: int, config: zenoh.Config, needed_ids, *, key: BusKey,
         history: int = 16, period_s: float | None = None, epoch: int | None = None,
+        rx: str = "callback",
     ) -> None:
         _check_u("vehicle_id", vehicle_id, _U16_MAX)
         if history < 1:
             raise ValueError("history must be >= 1")
         if not isinstance(key, BusKey):
             raise TypeError("key must be a BusKey (see read_key_file)")
+        if rx not in RX_MODES:
+            raise ValueError(f"rx = {rx!r}: must be one of {', '.join(RX_MODES)}")
+        self.rx = rx
+        self._ring = self._ring_hello = None
         self.vehicle_id = int(vehicle_id)
         self.needed_ids = tuple(sorted({int(j) for j in needed_ids} - {self.vehicle_id}))
         self.epoch = new_epoch() if epoch is None else int(epoch)
@@ -283,12 +303,24 @@ class Bus:
             remote = zenoh.Locality.REMOTE
             # State subscriber first, hello second: declarations travel in order, so a peer
             # that routes our hello to us also routes our state (see wait_peers).
-            self._entities.append(
-                s.declare_subscriber(STATE_WILDCARD, self._on_state, allowed_origin=remote)
-            )
-            self._entities.append(
-                s.declare_subscriber(HELLO_WILDCARD, self._on_hello, allowed_origin=remote)
-            )
+            if self.rx == "ring":
+                self._ring = s.declare_subscriber(
+                    STATE_WILDCARD, zenoh.handlers.RingChannel(RING_CAPACITY),
+                    allowed_origin=remote)
+                self._entities.append(self._ring)
+            else:
+                self._entities.append(
+                    s.declare_subscriber(STATE_WILDCARD, self._on_state, allowed_origin=remote)
+                )
+            if self.rx == "ring":
+                self._ring_hello = s.declare_subscriber(
+                    HELLO_WILDCARD, zenoh.handlers.RingChannel(RING_CAPACITY),
+                    allowed_origin=remote)
+                self._entities.append(self._ring_hello)
+            else:
+                self._entities.append(
+                    s.declare_subscriber(HELLO_WILDCARD, self._on_hello, allowed_origin=remote)
+                )
             self._entities.append(
                 s.liveliness().declare_subscriber(ALIVE_WILDCARD, self._on_alive, history=True)
             )
@@ -314,7 +346,7 @@ class Bus:
             except zenoh.ZError:
                 pass
         self._entities.clear()
-        self._pub_state = self._pub_hello = None
+        self._pub_state = self._pub_hello = self._ring = self._ring_hello = None
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -362,6 +394,19 @@ class Bus:
             if len(buf) > self._history:
                 del buf[min(buf)]
             self._cond.notify_all()
+
+    def _drain(self) -> None:
+        """``rx="ring"``: take every hello, then every state frame waiting in the rings (no-op
+        in callback mode). Hellos first: a hello that arrived before a state (the sender's
+        epoch) is always applied before it; Zenoh fills both rings in arrival order, but Python
+        callbacks would run out of order with a ring, so hellos use a ring too."""
+        ring, ring_hello = self._ring, self._ring_hello
+        if ring is None:
+            return
+        while (sample := ring_hello.try_recv()) is not None:
+            self._on_hello(sample)
+        while (sample := ring.try_recv()) is not None:
+            self._on_state(sample)
 
     def _on_hello(self, sample) -> None:
         key = str(sample.key_expr)
@@ -456,14 +501,24 @@ class Bus:
         deadline = time.monotonic() + max(0.0, float(timeout_s))
         while True:
             self._send_hello()
-            with self._cond:
-                next_hello = min(deadline, time.monotonic() + HELLO_PERIOD_S)
-                while not self._peers_ready():
+            next_hello = min(deadline, time.monotonic() + HELLO_PERIOD_S)
+            if self._ring is not None:
+                while True:
+                    self._drain()
+                    with self._cond:
+                        ready = self._peers_ready()
                     left = next_hello - time.monotonic()
-                    if left <= 0:
+                    if ready or left <= 0:
                         break
-                    self._cond.wait(left)
-                ready = self._peers_ready()
+                    time.sleep(min(RING_POLL_MAX_S, left))
+            else:
+                with self._cond:
+                    while not self._peers_ready():
+                        left = next_hello - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._cond.wait(left)
+                    ready = self._peers_ready()
             if ready:
                 self._send_hello()
                 return True
@@ -489,14 +544,17 @@ class Bus:
         +1 `timeouts` if the call waited the whole ``timeout_s``.
         """
         deadline = time.monotonic() + max(0.0, float(timeout_s))
+        if self._ring is not None:
+            timed_out = self._wait_ring(seq, deadline)
         with self._cond:
-            timed_out = False
-            while not all(self._resolved(j, seq) for j in self.needed_ids):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    timed_out = True
-                    break
-                self._cond.wait(left)
+            if self._ring is None:
+                timed_out = False
+                while not all(self._resolved(j, seq) for j in self.needed_ids):
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        timed_out = True
+                        break
+                    self._cond.wait(left)
             out: dict[int, NeighbourState] = {}
             for j in self.needed_ids:
                 msg = self._msgs.get(j, {}).get(seq)
@@ -509,8 +567,24 @@ class Bus:
                 self._counts["timeouts"] += 1
             return out
 
+    def _wait_ring(self, seq: int, deadline: float) -> bool:
+        """``rx="ring"``: drain until every needed ``seq`` is resolved, sleeping between drains
+        (from `RING_POLL_MIN_S`, doubling up to `RING_POLL_MAX_S`); True if ``deadline`` passed."""
+        pause = RING_POLL_MIN_S
+        while True:
+            self._drain()
+            with self._cond:
+                if all(self._resolved(j, seq) for j in self.needed_ids):
+                    return False
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return True
+            time.sleep(min(pause, left))
+            pause = min(2.0 * pause, RING_POLL_MAX_S)
+
     def latest(self) -> dict[int, NeighbourState]:
         """The newest message received from every sender so far (no waiting)."""
+        self._drain()
         with self._cond:
             return dict(self._latest)
 
@@ -525,7 +599,9 @@ class Bus:
 
         ``received`` counts authentic, plausible state frames of other vehicles (accepted or
         not by the sender guard); ``last_seq`` maps each sender to its last accepted seq.
+        (``rx="ring"``: frames Zenoh dropped from a full ring are not seen, so not counted.)
         """
+        self._drain()
         with self._cond:
             out: dict = dict(self._counts)
             out["last_seq"] = dict(self._guard.last_seq)

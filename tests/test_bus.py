@@ -22,6 +22,7 @@ import zenoh
 
 from comms.bus import (
     ALIVE_WILDCARD,
+    RX_MODES,
     STATE_WILDCARD,
     Bus,
     BusKey,
@@ -187,13 +188,14 @@ def test_constructor_opens_nothing():
 
 
 @pytest.mark.zenoh
-def test_three_peers_lockstep_exact_seq():
+@pytest.mark.parametrize("rx", RX_MODES)
+def test_three_peers_lockstep_exact_seq(rx):
     """GIVEN three peers on loopback WHEN they run 30 lockstep steps THEN every wait_for(k)
     returns exactly the others' seq-k messages, nothing is lost, stale, malformed or late."""
     base, n, steps = 17450, 3, 30
-    with Bus(0, loopback_peer_config(0, n, base), range(n), key=KEY) as b0, \
-            Bus(1, loopback_peer_config(1, n, base), range(n), key=KEY) as b1, \
-            Bus(2, loopback_peer_config(2, n, base), range(n), key=KEY) as b2:
+    with Bus(0, loopback_peer_config(0, n, base), range(n), key=KEY, rx=rx) as b0, \
+            Bus(1, loopback_peer_config(1, n, base), range(n), key=KEY, rx=rx) as b1, \
+            Bus(2, loopback_peer_config(2, n, base), range(n), key=KEY, rx=rx) as b2:
         buses = [b0, b1, b2]
         assert _wait_all(buses, 5.0) == [True, True, True]
         for k in range(steps):
@@ -239,14 +241,15 @@ def test_peers_started_in_any_order_connect():
 
 
 @pytest.mark.zenoh
-def test_lost_stale_malformed_forged_and_rejected_are_counted():
+@pytest.mark.parametrize("rx_mode", RX_MODES)
+def test_lost_stale_malformed_forged_and_rejected_are_counted(rx_mode):
     """GIVEN a receiver and a raw Zenoh session playing vehicle 1 (it holds the key) WHEN it
     skips seqs, repeats old ones, puts garbage, a frame whose id differs from its key, frames
     under another key, a 1e300 value, a far-future seq and another epoch THEN each counter counts
     exactly that, no callback raises (later messages still arrive) and no dropped frame is ever
     returned by wait_for."""
     base, epoch = 17455, 77
-    with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY) as rx, \
+    with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY, rx=rx_mode) as rx, \
             zenoh.open(loopback_peer_config(1, 2, base)) as raw:
         # Sync on rx's liveliness token: Bus declares it after its state subscriber, and
         # declarations arrive in order. (`Publisher.matching_status` is True at once here, before
@@ -284,11 +287,16 @@ def test_lost_stale_malformed_forged_and_rejected_are_counted():
             pub.put(encode_state(_state(1, 7), KEY, epoch + 1))   # another session
             pub.put(encode_state(_state(1, 9), KEY, epoch))  # valid: the sync point
             assert rx.wait_for(9, 3.0)[1].seq == 9
+            # hellos and states go through different subscribers, whose callbacks zenoh-python
+            # does not order with each other: the forged hello may be judged after seq 9
+            deadline = time.monotonic() + 3.0
+            while rx.stats()["auth_failed"] < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
         finally:
             pub.undeclare()
             token_sub.undeclare()
         s = rx.stats()
-        assert s["malformed"] == 3 and s["auth_failed"] == 2 and s["rejected"] == 1
+        assert s["malformed"] == 3 and s["auth_failed"] == 2 and s["rejected"] == 1, s
         assert s["seq_jump"] == 1 and s["wrong_epoch"] == 2
         assert (s["lost"], s["stale"]) == (4, 2)  # 7, 8 skipped by seq 9
         assert s["last_seq"] == {1: 9}
@@ -296,13 +304,14 @@ def test_lost_stale_malformed_forged_and_rejected_are_counted():
 
 
 @pytest.mark.zenoh
-def test_timeout_fills_with_latest_and_counts():
+@pytest.mark.parametrize("rx", RX_MODES)
+def test_timeout_fills_with_latest_and_counts(rx):
     """GIVEN vehicle 0 needs 1 and 2, vehicle 1 sent only seq 0 and vehicle 2 never runs
     WHEN wait_for(1) times out THEN it returns 1's seq-0 message, omits 2, counts one timeout
     and two missed; wait_peers with the absent peer returns False after its timeout."""
     base = 17458
-    with Bus(0, loopback_peer_config(0, 3, base), [1, 2], key=KEY) as b0, \
-            Bus(1, loopback_peer_config(1, 3, base), [0], key=KEY) as b1:
+    with Bus(0, loopback_peer_config(0, 3, base), [1, 2], key=KEY, rx=rx) as b0, \
+            Bus(1, loopback_peer_config(1, 3, base), [0], key=KEY, rx=rx) as b1:
         results = {}
         waiter = threading.Thread(target=lambda: results.setdefault(1, b1.wait_peers(5.0)))
         waiter.start()
@@ -437,13 +446,14 @@ def test_run_router_returns_when_stop_event_is_set():
 
 
 @pytest.mark.zenoh
-def test_round_trip_latency_and_cpu(capsys):
+@pytest.mark.parametrize("rx", RX_MODES)
+def test_round_trip_latency_and_cpu(capsys, rx):
     """GIVEN two peers in one process WHEN 400 publish -> wait_for round trips run THEN every
     wait returned on its data, none on its 2 s timeout (a behaviour, not a speed bound); the
     latency figures are printed (run with -s), docs/interfaces.md records them."""
     base, n = 17463, 400
-    with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY) as a, \
-            Bus(1, loopback_peer_config(1, 2, base), [0], key=KEY) as b:
+    with Bus(0, loopback_peer_config(0, 2, base), [1], key=KEY, rx=rx) as a, \
+            Bus(1, loopback_peer_config(1, 2, base), [0], key=KEY, rx=rx) as b:
         assert _wait_all([a, b], 5.0) == [True, True]
         rtts = []
         cpu0, wall0 = time.process_time(), time.perf_counter()
@@ -461,6 +471,6 @@ def test_round_trip_latency_and_cpu(capsys):
     # Each round trip = 2 publishes + 2 receptions (callback + wait_for), all in this process.
     per_msg_us = cpu / (2 * n) * 1e6
     with capsys.disabled():
-        print(f"\nbus round trip: median {med * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms; "
+        print(f"\nbus round trip ({rx}): median {med * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms; "
               f"CPU {per_msg_us:.0f} us per publish+receive; wall {wall:.2f} s for {n}")
     assert rtts[-1] < 2.0
