@@ -186,16 +186,6 @@ def _check_u(name: str, value: int, top: int) -> None:
         raise CodecError(f"{name} = {value!r} is not an integer in [0, {top}]")
 
 
-def _vec3(name: str, value) -> tuple[float, float, float]:
-    try:
-        x, y, z = (float(c) for c in value)
-    except (TypeError, ValueError) as exc:
-        raise CodecError(f"{name} = {value!r} is not 3 numbers") from exc
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        raise CodecError(f"{name} = {value!r} is not finite")
-    return (x, y, z)
-
-
 def _check_key(key: BusKey) -> None:
     if not isinstance(key, BusKey):
         raise TypeError(f"key must be a BusKey, not {type(key).__name__}")
@@ -204,21 +194,26 @@ def _check_key(key: BusKey) -> None:
 def encode_state(msg: NeighbourState, key: BusKey, epoch: int) -> bytes:
     """The 140-byte authenticated frame of ``msg`` from session ``epoch``.
 
-    Raises `CodecError` on an out-of-range id/seq/flags/epoch or a non-finite float.
+    Raises `CodecError` on an out-of-range id/seq/flags/epoch, a vector that is not 3 numbers,
+    or a non-finite float.
     """
     _check_key(key)
     _check_u("vehicle_id", msg.vehicle_id, _U16_MAX)
     _check_u("seq", msg.seq, _U32_MAX)
     _check_u("flags", msg.flags, _U16_MAX)
     _check_u("epoch", epoch, _U64_MAX)
-    t_s = float(msg.t_s)
-    if not math.isfinite(t_s):
-        raise CodecError(f"t_s = {msg.t_s!r} is not finite")
-    vecs = (
-        _vec3("p_W", msg.p_W) + _vec3("v_W", msg.v_W) + _vec3("r", msg.r) + _vec3("a", msg.a)
-    )
-    body = _HEADER.pack(MAGIC, WIRE_VERSION, KIND_STATE, msg.vehicle_id, msg.flags, msg.seq,
-                        epoch) + _BODY.pack(t_s, *vecs)
+    try:
+        vals = (float(msg.t_s), *msg.p_W, *msg.v_W, *msg.r, *msg.a)
+        if len(vals) != 13 or len(msg.p_W) != 3 or len(msg.v_W) != 3 or len(msg.r) != 3:
+            raise CodecError(f"{msg!r}: p_W, v_W, r, a must be 3 numbers each")
+        body = _HEADER.pack(MAGIC, WIRE_VERSION, KIND_STATE, msg.vehicle_id, msg.flags,
+                            msg.seq, epoch) + _BODY.pack(*vals)
+    except (TypeError, ValueError, struct.error) as exc:
+        if isinstance(exc, CodecError):
+            raise
+        raise CodecError(f"{msg!r} is not encodable: {exc}") from exc
+    if not all(map(math.isfinite, vals)):
+        raise CodecError(f"{msg!r} holds a non-finite number")
     return body + key.tag(body)
 
 
@@ -243,21 +238,27 @@ def _open(buf: bytes, kind: int, key: BusKey) -> tuple[int, int, int, int]:
     return vehicle_id, flags, seq, epoch
 
 
+def _check_values(v: tuple) -> None:
+    """`check_plausible` on the 13 floats t, p, v, r, a in wire order."""
+    if not all(map(math.isfinite, v)):
+        raise RejectedError("state holds a non-finite number")
+    if not 0.0 <= v[0] <= T_MAX_S:
+        raise RejectedError(f"t_s = {v[0]!r} is outside [0, {T_MAX_S:g}] s")
+    if max(v[1:4]) > P_MAX_M or min(v[1:4]) < -P_MAX_M:
+        raise RejectedError(f"p_W = {v[1:4]!r}: beyond {P_MAX_M:g} m")
+    if max(v[4:7]) > V_MAX_MS or min(v[4:7]) < -V_MAX_MS:
+        raise RejectedError(f"v_W = {v[4:7]!r}: beyond {V_MAX_MS:g} m/s")
+    if max(v[7:13]) > A_MAX_MS2 or min(v[7:13]) < -A_MAX_MS2:
+        raise RejectedError(f"r, a = {v[7:13]!r}: beyond {A_MAX_MS2:g} m/s^2")
+
+
 def check_plausible(msg: NeighbourState) -> None:
     """Raise `RejectedError` if ``msg`` holds a value no vehicle can have.
 
     Non-finite anywhere; t_s outside [0, `T_MAX_S`]; any component of p_W beyond `P_MAX_M`, of
     v_W beyond `V_MAX_MS`, of r or a beyond `A_MAX_MS2`.
     """
-    t = msg.t_s
-    if not (math.isfinite(t) and 0.0 <= t <= T_MAX_S):
-        raise RejectedError(f"t_s = {t!r} is outside [0, {T_MAX_S:g}] s or non-finite")
-    for name, vec, top in (("p_W", msg.p_W, P_MAX_M), ("v_W", msg.v_W, V_MAX_MS),
-                           ("r", msg.r, A_MAX_MS2), ("a", msg.a, A_MAX_MS2)):
-        for c in vec:
-            # `not <=` is also true for NaN
-            if not abs(c) <= top:
-                raise RejectedError(f"{name} = {vec!r}: beyond {top:g} or non-finite")
+    _check_values((float(msg.t_s), *msg.p_W, *msg.v_W, *msg.r, *msg.a))
 
 
 def decode_state(buf: bytes, key: BusKey) -> StateFrame:
@@ -269,10 +270,9 @@ def decode_state(buf: bytes, key: BusKey) -> StateFrame:
     buf = bytes(buf)
     vehicle_id, flags, seq, epoch = _open(buf, KIND_STATE, key)
     v = _BODY.unpack_from(buf, HEADER_SIZE)
-    msg = NeighbourState(vehicle_id=vehicle_id, seq=seq, t_s=v[0], p_W=v[1:4], v_W=v[4:7],
-                         r=v[7:10], a=v[10:13], flags=flags)
-    check_plausible(msg)
-    return StateFrame(msg, epoch)
+    _check_values(v)
+    return StateFrame(NeighbourState(vehicle_id, seq, v[0], v[1:4], v[4:7], v[7:10], v[10:13],
+                                     flags), epoch)
 
 
 def encode_hello(msg: Hello, key: BusKey) -> bytes:
