@@ -474,3 +474,22 @@ def test_round_trip_latency_and_cpu(capsys, rx):
         print(f"\nbus round trip ({rx}): median {med * 1e3:.3f} ms, p99 {p99 * 1e3:.3f} ms; "
               f"CPU {per_msg_us:.0f} us per publish+receive; wall {wall:.2f} s for {n}")
     assert rtts[-1] < 2.0
+
+
+def test_vehicle_refuses_to_fly_without_a_key_and_run_refuses_a_bad_one(tmp_path, capsys):
+    """GIVEN `flightstack vehicle` without --bus-key (and no firmware.bus_key), and `flightstack
+    run --bus-key` with a missing or world-readable file WHEN run THEN exit 2 naming the key,
+    before any bus session or process starts (no run folder records are written by `run`)."""
+    from flightstack import cli
+
+    assert cli.main(["vehicle", "--id", "0", "--out", str(tmp_path / "v")]) == 2
+    assert "bus_key" in capsys.readouterr().err
+    loose = tmp_path / "loose.key"
+    loose.write_text("ab" * 32)
+    loose.chmod(0o644)
+    for key in (tmp_path / "missing.key", loose):
+        assert cli.main(["run", "--out", str(tmp_path / "r"), "--duration", "0.1",
+                         "--no-progress", "--bus-key", str(key)]) == 2
+        err = capsys.readouterr().err
+        assert "error:" in err and str(key) in err and "Traceback" not in err
+        assert not (tmp_path / "r" / "pids.json").exists()
