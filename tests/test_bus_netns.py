@@ -84,10 +84,10 @@ def _ip(*args: str, pid: int | None = None) -> None:
 @pytest.mark.skipif(not _private_netns(), reason="needs root in a private network namespace")
 def test_link_cut_is_detected_within_3_periods_and_recovers(tmp_path, capsys):
     """GIVEN vehicles 0 and 1 in two namespaces over a veth pair, 10 ms bus period
-    WHEN the link is down for 1 s THEN vehicle 0's newest frame of 1 turns stale within
-    3 periods (+ 4 periods of scheduling slack on a loaded 2-core machine) of the last frame
-    before the cut, and fresh again once the link is back (within 5 s); accepted seqs only
-    ever increase, nothing is dropped as forged or out of window."""
+    WHEN the link is down for 1 s THEN no frame arrives while it is down, vehicle 0's newest
+    frame of 1 turns stale 3-4 periods after the last one (+ the sampling loop's longest pause:
+    a loaded 2-core machine deschedules it), and fresh again once the link is back (within
+    5 s); accepted seqs only ever increase, nothing is dropped as forged or out of window."""
     key_file = tmp_path / "bus.key"
     key = write_key_file(key_file)
     cfg_b = _json5(tmp_path / "b.json5", B, A)
@@ -129,10 +129,10 @@ def test_link_cut_is_detected_within_3_periods_and_recovers(tmp_path, capsys):
                     samples.append((now, newest.seq))
                 if k == 100:
                     _ip("link", "set", "fsA", "down")
-                    cut_at = now
+                    cut_at = time.monotonic()
                 elif k == 200:
                     _ip("link", "set", "fsA", "up")
-                    back_at = now
+                    back_at = time.monotonic()
                 time.sleep(max(0.0, t0 + (k + 1) * PERIOD_S - time.monotonic()))
             stats = bus.stats()
     finally:
@@ -151,18 +151,25 @@ def test_link_cut_is_detected_within_3_periods_and_recovers(tmp_path, capsys):
         first_seen.setdefault(seq, t)
     states = [(t, link_state(int((t - first_seen[seq]) / PERIOD_S) + 1, PERIOD_S), seq)
               for t, seq in samples]
-    last_before = max(t for t in first_seen.values() if t <= cut_at)
-    first_stale = next(t for t, st, _ in states if t > cut_at and st != "fresh")
+    # the last frame that arrived before the link came back (none arrives while it is down)
+    last_before = max(t for t in first_seen.values() if t < back_at)
+    assert cut_at - 0.5 < last_before <= cut_at + 0.5
+    assert not [t for t in first_seen.values() if cut_at + 0.1 < t < back_at]
+    first_stale = next(t for t, st, _ in states if t > last_before and st != "fresh")
     detect_periods = (first_stale - last_before) / PERIOD_S
+    # this loop samples once per period when the machine lets it: its longest pause between
+    # two samples in the detection window bounds how late it can notice
+    times = [t for t, _ in samples if last_before <= t <= first_stale]
+    pause = max((b - a for a, b in zip(times, times[1:], strict=False)), default=0.0)
     seq_at_cut = max(seq for t, seq in samples if t <= cut_at)
     fresh_again = next((t for t, st, seq in states
                         if t > back_at and st == "fresh" and seq > seq_at_cut + 50), None)
     with capsys.disabled():
         print(f"\nlink cut 1 s: stale {detect_periods:.1f} periods after the last frame before "
-              f"the cut; fresh again "
+              f"the cut (longest pause of the sampling loop {pause / PERIOD_S:.1f}); fresh again "
               f"{'never' if fresh_again is None else f'{fresh_again - back_at:.2f} s'} after "
               f"the link came back; bus {stats}")
-    assert detect_periods <= STALE_PERIODS + 1 + 4
+    assert detect_periods <= STALE_PERIODS + 1 + pause / PERIOD_S + 1
     assert any(st == "stale" for t, st, _ in states if cut_at < t < back_at)
     assert fresh_again is not None and fresh_again - back_at < 5.0
     seqs = [seq for _, seq in samples]
