@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--instance", type=_instance, default=0, metavar="K",
                    help="move every port by 100 K (HIL, GCS, bus, router) so that runs with "
                         "different instances fly side by side (default 0)")
+    r.add_argument("--bus-key", metavar="FILE",
+                   help="swarm key file (hex, mode 0600) instead of a fresh key per run "
+                        "(default: the scenario's firmware.bus_key, else <out>/bus.key)")
     sensors(r)
 
     s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
@@ -140,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--instance", type=_instance, default=0, metavar="K",
                    help="move every port by 100 K (HIL, GCS, bus, router) so that runs with "
                         "different instances fly side by side (default 0)")
+    v.add_argument("--bus-key", metavar="FILE",
+                   help="swarm key file (hex, mode 0600; default: the scenario's "
+                        "firmware.bus_key; one of them is required)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
@@ -230,7 +236,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
                           wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params,
-                          instance=args.instance)
+                          instance=args.instance, bus_key=args.bus_key)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -286,7 +292,7 @@ def _child(args: argparse.Namespace) -> int:
 
     return vehicle_main(scn, args.id, args.out, duration_s=args.duration, noise=args.noise,
                         zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
-                        params_file=args.params, bus_mode=args.bus)
+                        params_file=args.params, bus_mode=args.bus, bus_key=args.bus_key)
 
 
 def _exit_now(code: int) -> None:

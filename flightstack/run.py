@@ -36,6 +36,8 @@ from flightstack.errors import ConfigError
 from flightstack.record import EXIT_NO_SPACE, PARENT_ENV, is_no_space, load_record, read_record
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ, TRUTH_REC
 
+#: The per-run swarm key `run` draws when none is given (hex, mode 0600; docs/security.md).
+BUS_KEY = "bus.key"
 #: Ctrl-C must leave no child after 5 s: SIGINT, this long to finish and write the records,
 #: then SIGKILL (the remaining second covers the kill and the reaping).
 STOP_GRACE_S = 4.0
@@ -327,8 +329,11 @@ def _draw_in_background(out: Path) -> int | None:
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
         bus_mode: str | None = None, params_file: str | None = None,
-        instance: int = 0) -> tuple[int, dict | None]:
+        instance: int = 0, bus_key: str | None = None) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
+
+    The bus key: ``bus_key`` (a key file), else the scenario's ``firmware.bus_key``, else a
+    fresh random 32-byte key written to ``<out>/bus.key`` (mode 0600) for this run only.
 
     ``instance`` moves every port by ``flightstack.ports.INSTANCE_STRIDE * instance``. Raises
     ConfigError for bad input (exit 2).
@@ -360,9 +365,19 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
               f"flying on these ports? Fly beside it with {hint}, or stop it", file=sys.stderr)
         return EXIT_FAILED, None
     for stale in [out / STATUS_JSON, out / TRUTH_NPZ, out / TRUTH_REC, out / SITL_JSON,
-                  out / "metrics.json", *out.glob("vehicle_*.npz"), *out.glob("vehicle_*.rec"),
-                  *out.glob("vehicle_*.json")]:
+                  out / "metrics.json", out / BUS_KEY, *out.glob("vehicle_*.npz"),
+                  *out.glob("vehicle_*.rec"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
+    from comms.bus import read_key_file, write_key_file
+
+    if bus_key is None and scn.firmware.bus_key:
+        bus_key = str(Path(scn.path).parent / scn.firmware.bus_key)
+    if bus_key is not None:
+        key_file = Path(bus_key).resolve()
+        read_key_file(key_file)   # refuse a bad key file here, before any process starts
+    else:
+        key_file = out / BUS_KEY
+        write_key_file(key_file)
 
     sigs = _Signals().install()
     procs: dict[str, subprocess.Popen] = {}
@@ -386,7 +401,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             env = _child_env()
             sitl_extra = extra + (["--realtime"] if realtime else []) + (
                 ["--ground"] if wait_gcs else [])
-            veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + ["--bus", bus_mode]
+            veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + [
+                "--bus", bus_mode, "--bus-key", str(key_file)]
             if params_file:
                 veh_extra += ["--params", str(Path(params_file).resolve())]
             lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
