@@ -5,7 +5,9 @@ QGroundControl listens); a ground station that sends to 18570+i (MAVProxy
 ``--master=udpout:127.0.0.1:18570``) is answered at its own address from then on. Every packet
 sent or received is appended to a ``.tlog`` (MAVProxy's format: an 8-byte big-endian count of
 microseconds since the Unix epoch, then the raw MAVLink packet), so the run folder keeps what
-the ground station saw. Opened explicitly (``with GcsLink(...) as link``), never in a constructor.
+the ground station saw. At most :data:`MAX_PEERS` ground-station addresses are served: a new
+one beyond that replaces the one heard least recently (counted in ``peers_dropped``). Opened
+explicitly (``with GcsLink(...) as link``), never in a constructor.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
 GCS_BASE_PORT = 18570
 QGC_PORT = 14550
+#: Ground-station addresses served at once (the most recently heard ones).
+MAX_PEERS = 4
 _TLOG_STAMP = struct.Struct(">Q")
 
 
@@ -37,7 +41,8 @@ class GcsLink:
         self.tlog_path = Path(tlog_path) if tlog_path else None
         self.sock: socket.socket | None = None
         self.tlog = None
-        self.peers: list[tuple[str, int]] = []
+        self.peers: list[tuple[str, int]] = []   # least recently heard first
+        self.peers_dropped = 0
         self.parser = mav.MAVLink(None)
         self.parser.robust_parsing = True
         self.bad = 0
@@ -90,8 +95,12 @@ class GcsLink:
                 break
             except ConnectionRefusedError:   # an earlier sendto hit a closed port
                 continue
-            if addr not in self.peers:
-                self.peers.append(addr)
+            if addr in self.peers:
+                self.peers.remove(addr)
+            self.peers.append(addr)
+            if len(self.peers) > MAX_PEERS:
+                self.peers.pop(0)
+                self.peers_dropped += 1
             self._log(data)
             for m in self.parser.parse_buffer(data) or []:
                 if m.get_type() == "BAD_DATA":

@@ -149,6 +149,16 @@ class GpsMsg:
     t_usec: int
     p_W: np.ndarray
     v_W: np.ndarray
+    # the HIL_GPS fields as received (GPS_RAW_INT reports them to ground stations)
+    fix_type: int = 0
+    lat_e7: int = 0
+    lon_e7: int = 0
+    alt_mm: int = 0
+    eph_cm: int = 65535
+    epv_cm: int = 65535
+    vel_cm_s: int = 65535
+    cog_cdeg: int = 65535
+    satellites: int = 255
 
 
 @dataclass
@@ -202,7 +212,8 @@ class HilDecoder:
                 p_W = self.tangent.W_from_geodetic(e7_to_deg(m.lat), e7_to_deg(m.lon),
                                                    mm_to_m(m.alt))
                 v_W = ned_to_enu(np.array([m.vn, m.ve, m.vd]) / 100.0)
-                out.append(GpsMsg(m.time_usec, p_W, v_W))
+                out.append(GpsMsg(m.time_usec, p_W, v_W, m.fix_type, m.lat, m.lon, m.alt,
+                                  m.eph, m.epv, m.vel, m.cog, m.satellites_visible))
             elif t == "HIL_STATE_QUATERNION":
                 p_W = self.tangent.W_from_geodetic(e7_to_deg(m.lat), e7_to_deg(m.lon),
                                                    mm_to_m(m.alt))

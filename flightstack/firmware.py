@@ -40,7 +40,7 @@ from comms.hil import (
     hil_command_from_speed,
     speed_from_hil_command,
 )
-from flightstack.autopilot import Autopilot, Mode, Snapshot
+from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
 from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
@@ -63,8 +63,9 @@ FIRMWARE_FIELDS = ("t", "Theta_d", "u_W", "thrust_cmd", "tau_B", "omega_cmd", "r
 #: Mode speeds: LAND descent and TAKEOFF climb of the virtual leader, m/s.
 LAND_SPEED = 0.5
 TAKEOFF_SPEED = 1.0
-#: LAND ends (disarm) below this height above z = 0, m.
-LANDED_Z = 0.15
+#: LAND ends (disarm) below this height above z = 0 (m) and under this climb rate (m/s).
+LANDED_Z = ON_GROUND_Z_M
+LANDED_VZ = ON_GROUND_VZ_M_S
 MOTOR_FRAMES = ("paper", "px4_plus", "ardupilot_plus")
 
 
@@ -182,6 +183,8 @@ class Firmware:
         self.out_norm = np.zeros(4)
         self.pwm_us = np.full(4, self.pwm_min)
         self.last_gps_s = -1e9
+        self.last_gps: GpsMsg | None = None
+        self.last_missing = 0
         self.last_p = state0.p_W[i].copy()
         self.last_v = np.zeros(3)
         self.last_Theta = state0.Theta[i].copy()
@@ -305,6 +308,7 @@ class Firmware:
             if self.gps_pending is not None:
                 self.kf.update_gps(self.gps_pending.p_W, self.gps_pending.v_W)
                 self.last_gps_s = self.gps_pending.t_usec * 1e-6
+                self.last_gps = self.gps_pending
                 self.gps_pending = None
             p_W, v_W = self.kf.p_W, self.kf.v_W
         # 3. rotor speeds: w_dot = (w_cmd - w) / tau_motor, exact over the period
@@ -316,7 +320,10 @@ class Firmware:
         u_app, _T, _tauB = kern["applied_wrench"](st1, self.plant1)
         tau_p = kern["tau_p_integrand"](st1, self.plant1)
         # 4. observers
-        if first:
+        # on the ground (disarmed, or idling in POSCTL) the observers do not integrate: the
+        # ground's reaction is not a disturbance to carry into the takeoff
+        grounded = not self.armed or self.mode == Mode.POSCTL
+        if first or grounded:
             self.fobs = kern["force_observer_init"](v_W.reshape(1, 3), np.zeros((1, 3)))
             self.tobs = kern["torque_observer_init"](Theta.reshape(1, 3),
                                                      Theta_dot.reshape(1, 3),
@@ -352,15 +359,24 @@ class Firmware:
             missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
             if self.k > 0 and missing > 0:
                 self.counters.neighbour_missing += missing
+            self.last_missing = missing if self.k > 0 else 0
             self.p_known[i] = p_W
             self.v_known[i] = v_W
             p_o = self.obstacle.p_W if self.obstacle is not None else NO_OBSTACLE_W
+            p_apf = self.p_known
             if self.mode == Mode.FORMATION or self.ref_p is None:
                 p_t, v_t, a_t = self._leader_at(t)
                 e = p_W - p_t - self.vcfg.h[i]
                 self.last_e = math.sqrt(float(e @ e))
                 p_form, v_form, vcfg = self.p_known, self.v_known, self.vcfg
             else:
+                # a neighbour resting on the ground is not avoided in the solo modes: its spot
+                # is not this vehicle's, and its field would keep a lander hovering beside it
+                p_apf = self.p_known.copy()
+                for j in range(self.n):
+                    if j != i and self.p_known[j, 2] < LANDED_Z and \
+                            abs(self.v_known[j, 2]) < LANDED_VZ:
+                        p_apf[j] = NO_OBSTACLE_W * (2 + j)
                 # alone behind a virtual leader: the others on their slots (zero errors)
                 p_t, v_t, a_t = self._virtual_leader(t)
                 p_form = p_t[None, :] + self.vcfg.h
@@ -368,7 +384,7 @@ class Firmware:
                 v_form = np.tile(v_t, (self.n, 1))
                 v_form[i] = v_W
                 vcfg = self.vcfg._replace(law=LAW_SOLO)
-            po = kern["vehicle_position_step"](self.p_known, self.v_known, p_form, v_form, p_t,
+            po = kern["vehicle_position_step"](p_apf, self.v_known, p_form, v_form, p_t,
                                                v_t, a_t, p_o, self.in_any, self.in_obs,
                                                self.r_all, self.x_all, vcfg, self.apf,
                                                self.pos_p)
@@ -387,11 +403,14 @@ class Firmware:
                                             dt)
         self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
         # 6. commands as the wire carries them (float32), and the rotor model's input;
-        #    disarmed: zero (the ESCs stop the rotors)
+        #    disarmed: zero (the ESCs stop the rotors); armed in POSCTL: zero too (idle)
         valid = math.isfinite(float(out.omega_cmd.sum()))
-        if self.armed and valid:
+        if self.armed and valid and self.mode != Mode.POSCTL:
             controls = np.float32(hil_command_from_speed(out.omega_cmd, self.omega_min,
                                                         self.omega_max)).astype(float)
+            self.omega_cmd = speed_from_hil_command(controls, self.omega_min, self.omega_max)
+        elif self.armed and valid:
+            controls = np.zeros(4)
             self.omega_cmd = speed_from_hil_command(controls, self.omega_min, self.omega_max)
         else:
             controls = np.zeros(4)
@@ -404,7 +423,7 @@ class Firmware:
         else:
             self.out_norm = reorder(out_norm, self.motor_frame)
             self.pwm_us = reorder(pwm, self.motor_frame)
-        if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < 0.3:
+        if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < LANDED_VZ:
             self.landed = True
         self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, Theta, imu.w_B
         self.last_valid, self.last_sat = valid, bool(out.sat.any())
@@ -453,6 +472,8 @@ class VehicleCore:
         self.autopilot = Autopilot(vehicle_id, self.firmware.params, tangent)
         if armed:
             self.autopilot.set_armed(0.0, True, "scenario")
+        else:   # waits on the ground; arming alone keeps it there (idle) until commanded
+            self.autopilot.mode = Mode.POSCTL
         self.firmware.armed = self.autopilot.armed
 
     @property
@@ -476,12 +497,13 @@ class VehicleCore:
         ap, fw = self.autopilot, self.firmware
         t = imu.t_usec * 1e-6
         if ap.mode != fw.mode:
-            fw.takeoff_alt = getattr(ap, "takeoff_alt_m", fw.takeoff_alt)
+            fw.takeoff_alt = ap.takeoff_alt_m
             fw.set_mode(ap.mode, t)
         fw.armed = ap.armed
         controls, msg = fw.step(imu, neighbours)
         if fw.landed and ap.armed:
             ap.set_armed(t, False, "landed")
+            ap.set_mode(t, Mode.POSCTL)
         data = self.encoder.actuators(imu.t_usec, controls, fw.armed, lockstep=True)
         return StepOut(data, msg, controls)
 
@@ -490,4 +512,5 @@ class VehicleCore:
         fw = self.firmware
         return Snapshot(t_usec, fw.last_Theta, fw.last_w, fw.last_p, fw.last_v, fw.out_norm,
                         fw.pwm_us, (fw.t_prev_usec or 0) * 1e-6, fw.last_gps_s, load,
-                        fw.in_any > 0.5, fw.last_sat, fw.last_e, fw.last_valid)
+                        fw.in_any > 0.5, fw.last_sat, fw.last_e, fw.last_valid, fw.last_gps,
+                        fw.last_missing)

@@ -108,6 +108,9 @@ RANGE_NOTES: dict[str, str] = {
            "500 Hz loop (pi/dt = 1571 rad/s)",
     "timeout": "> 0 (scenario); 10 ms is five periods of the paper's 500 Hz loop, 60 s "
                "catches a timeout typed in ms",
+    "takeoff_alt": "PX4's MIS_TAKEOFF_ALT (MAVSDK's set_takeoff_altitude writes it); the "
+                   "autopilot's NAV_TAKEOFF range: 0.5 m is well above the 0.15 m on-ground band, "
+                   "50 m bounds a software-in-the-loop test field",
     "loop_rate": "read-only: 1 / timing.dt_control_s; 20 Hz is the slowest control period "
                  "flightstack sim accepts (0.05 s), 5000 Hz the 0.2 ms floor PX4 clamps dt to",
     "pwm_min": "800-1400 us, the lower half of the 800-2200 us RC pulse range ESCs accept; "
@@ -233,6 +236,9 @@ _ROWS: tuple[tuple, ...] = (
      "lpf", "low-pass on the disturbance estimates, 0 = off (used with sensor noise on)", {}),
     ("FW_BUS_TIMEOUT", "fw.bus_timeout_s", "firmware.bus_timeout_s", None, 0.01, 60.0,
      "timeout", "lockstep: longest wait for a neighbour's previous bus step", {}),
+    ("MIS_TAKEOFF_ALT", "fw.takeoff_alt_m", 2.5, "m", 0.5, 50.0, "takeoff_alt",
+     "NAV_TAKEOFF altitude above home when the command gives none (NaN), as PX4's",
+     {}),
     ("LOOP_RATE", "loop.rate_hz", "1/timing.dt_control_s", "Hz", 20.0, 5000.0, "loop_rate",
      "control loop rate (observers and laws); set by the scenario", {"read_only": True}),
     # --- mixer and motor outputs

@@ -6,7 +6,9 @@ control step per HIL_SENSOR: bus messages of step k-1 (waited for, bounded), the
 (:class:`flightstack.firmware.VehicleCore`), publish step k, answer HIL_ACTUATOR_CONTROLS.
 Loop timing is recorded per step. Its ground-station link (:class:`comms.gcs.GcsLink`, UDP
 18570+i, sysid i+1) is served between steps by :class:`flightstack.autopilot.Autopilot` and
-logged to ``gcs_<i>.tlog``. On exit for any reason (SITL closed the link, SIGINT/SIGTERM,
+logged to ``gcs_<i>.tlog``; the loop gives it the wall clock that paces the HEARTBEAT (also
+while the SITL is silent), and no error raised by a ground station's message ends the flight
+(caught, counted, logged). On exit for any reason (SITL closed the link, SIGINT/SIGTERM,
 an error) it writes ``vehicle_<i>.npz`` (its telemetry) and ``vehicle_<i>.json`` (counters).
 """
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import sys
@@ -28,9 +31,33 @@ from flightstack.firmware import VehicleCore
 from flightstack.params import load_params
 from flightstack.sim import kernel
 
+#: While no HIL data arrives, the ground-station link is served this often (s, wall clock).
+GCS_IDLE_S = 0.2
+#: At most this many GCS errors are printed to the vehicle's log (all are counted).
+GCS_ERRORS_PRINTED = 20
+
 
 class _StopError(Exception):
     pass
+
+
+def serve_gcs(gcs: GcsLink, ap, t_s: float) -> None:
+    """Answer every message the ground stations sent since the last call.
+
+    A message that makes the autopilot raise (a defect: every field is checked before use) is
+    counted in ``ap.counters["errors"]`` and logged; the flight goes on.
+    """
+    for m in gcs.poll():
+        try:
+            replies = ap.pack(ap.handle(m, t_s, time.monotonic()))
+        except Exception as exc:  # noqa: BLE001 - ground-station input never ends the flight
+            ap.counters["errors"] += 1
+            if ap.counters["errors"] <= GCS_ERRORS_PRINTED:
+                print(f"gcs: {m.get_type()} raised {type(exc).__name__}: {exc}",
+                      file=sys.stderr, flush=True)
+            continue
+        for b in replies:
+            gcs.send(b)
 
 
 def _on_signal(signum, _frame):
@@ -84,6 +111,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     i = vehicle_id
     info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": ""}
     core = None
+    gcs: GcsLink | None = None
     arrive: list[float] = []
     done: list[float] = []
     bus_stats: dict = {}
@@ -115,7 +143,15 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
             sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
             try:
                 sock.sendall(core.heartbeat())
+                t_s = 0.0
                 while True:
+                    if not select.select([sock], [], [], GCS_IDLE_S)[0]:
+                        # the SITL is silent (waiting for another vehicle, or stalled): keep
+                        # the ground-station link alive
+                        serve_gcs(gcs, ap, t_s)
+                        for b in ap.pack(ap.liveness(time.monotonic())):
+                            gcs.send(b)
+                        continue
                     data = sock.recv(65536)
                     t_arr = time.perf_counter()
                     if not data:
@@ -123,9 +159,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         break
                     for imu in core.feed(data):
                         t_s = imu.t_usec * 1e-6
-                        for m in gcs.poll():
-                            for b in ap.pack(ap.handle(m, t_s)):
-                                gcs.send(b)
+                        serve_gcs(gcs, ap, t_s)
                         neigh = {}
                         if fw.is_position_step and fw.bus_seq > 0:
                             neigh = bus.wait_for(fw.bus_seq - 1, fw.bus_timeout_s)
@@ -138,7 +172,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         done.append(t_done)
                         snap = core.snapshot(imu.t_usec, (t_done - t_arr) / fw.dt_nominal)
                         ap.watch(snap)
-                        for b in ap.pack(ap.telemetry(snap)):
+                        for b in ap.pack(ap.telemetry(snap, wall_s=time.monotonic())):
                             gcs.send(b)
             finally:
                 sock.close()
@@ -154,6 +188,9 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
             np.savez(out / f"vehicle_{i}.npz", **fw.firmware_log())
             ap = core.autopilot
             info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
+                        gcs={**ap.counters, "received": gcs.received if gcs else 0,
+                             "bad": gcs.bad if gcs else 0,
+                             "peers_dropped": gcs.peers_dropped if gcs else 0},
                         params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
                                           "apf": fw.apf._asdict(), "fobs": fw.fobs_p._asdict(),
                                           "tobs": fw.tobs_p._asdict()},

@@ -102,6 +102,8 @@ class World:
         st = self.state
         d_W, _tau_d = self._disturbance_now()
         f_W = self.kern["specific_force_W"](st, d_W, self.plant)
+        if self.ground:
+            f_W = self._ground_reaction(st, f_W, self.plant.g)
         world = k % self.world_every == 0
         gps = k % self.gps_every == 0
         p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
@@ -177,6 +179,19 @@ class World:
         self.state = state
         self.k += 1
         return True
+
+    @staticmethod
+    def _ground_reaction(state, f_W, g):
+        """Specific force with the ground's reaction: a vehicle resting on the ground plane
+        (z <= 0) whose thrust and disturbance do not lift it (vertical ``f_W`` below g) is held
+        at rest by the contact (``_ground_contact``), so it measures ``+g`` up, not free fall.
+        Only in contact: airborne vehicles and lifting-off ones keep ``(u + d) / m``."""
+        held = (state.p_W[:, 2] <= 0.0) & (f_W[:, 2] < g)
+        if not np.any(held):
+            return f_W
+        f_W = f_W.copy()
+        f_W[held] = (0.0, 0.0, g)
+        return f_W
 
     @staticmethod
     def _ground_contact(state):

@@ -94,41 +94,55 @@ def test_param_set_validated(ap):
     assert any("POS_ETA1 refused" in t and "outside" in t for t in texts)
 
 
+def on_ground(ap, t_usec=1_000_000, **kw):
+    """The autopilot sees a healthy vehicle at rest on the ground (prearm checks pass)."""
+    kw.setdefault("p_W", np.array([1.0, 2.0, 0.0]))
+    kw.setdefault("gps", None)
+    ap.watch(snap(t_usec, **kw))
+
+
 @pytest.mark.parametrize("target_component", [1, 0])
 def test_arm_disarm_ack_and_heartbeat(ap, target_component):
     """GIVEN COMMAND_LONG arm (to component 1, or 0 = all) THEN COMMAND_ACK ACCEPTED and the
     next HEARTBEAT carries the armed bit; disarm clears it."""
+    on_ground(ap)
     ack = back(ap, ap.handle(wire(mav.MAVLink_command_long_message(
         1, target_component, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)), 0.0))
     assert ack[0].get_type() == "COMMAND_ACK" and ack[0].result == mav.MAV_RESULT_ACCEPTED
-    hb = [m for m in back(ap, ap.telemetry(snap(0))) if m.get_type() == "HEARTBEAT"][0]
+    grounded = dict(p_W=np.array([1.0, 2.0, 0.0]))
+    hb = [m for m in back(ap, ap.telemetry(snap(1_000_000, **grounded)))
+          if m.get_type() == "HEARTBEAT"][0]
     assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.type == mav.MAV_TYPE_QUADROTOR and hb.system_status == mav.MAV_STATE_ACTIVE
     back(ap, ap.handle(wire(mav.MAVLink_command_long_message(
         1, target_component, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)), 1.0))
-    hb = [m for m in back(ap, ap.telemetry(snap(1_000_000))) if m.get_type() == "HEARTBEAT"][0]
+    hb = [m for m in back(ap, ap.telemetry(snap(2_000_000, **grounded)))
+          if m.get_type() == "HEARTBEAT"][0]
     assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
 
 
 def test_modes_takeoff_land_and_unknown_command(ap):
-    """GIVEN set-mode to HOLD, FORMATION, LAND, takeoff and an unknown command
-    THEN the modes are taken (HEARTBEAT custom_mode), takeoff needs arming, and the unknown
-    command is answered MAV_RESULT_UNSUPPORTED."""
+    """GIVEN set-mode (PX4 main/sub modes) to HOLD, an unknown mode, takeoff, land, FORMATION
+    and an unknown command
+    THEN the modes are taken (HEARTBEAT custom_mode, PX4 encoding), takeoff needs arming, and the
+    unknown mode and command are answered MAV_RESULT_UNSUPPORTED."""
+    on_ground(ap)
+
     def cmd(c, *p):
         p = list(p) + [0.0] * (7 - len(p))
         return back(ap, ap.handle(wire(mav.MAVLink_command_long_message(1, 1, c, 0, *p)),
-                                  0.0))[0].result
-    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, Mode.HOLD) == mav.MAV_RESULT_ACCEPTED
+                                  1.0))[0].result
+    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 4, 3) == mav.MAV_RESULT_ACCEPTED
     assert ap.mode == Mode.HOLD
-    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 99) == mav.MAV_RESULT_DENIED
+    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 99) == mav.MAV_RESULT_UNSUPPORTED
     assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_DENIED
     cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
     assert ap.mode == Mode.TAKEOFF and ap.takeoff_alt_m == 3.0
     assert cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED and ap.mode == Mode.LAND
-    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, Mode.FORMATION) == mav.MAV_RESULT_ACCEPTED
+    assert cmd(mav.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mav.MAV_RESULT_ACCEPTED
     hb = [m for m in back(ap, ap.telemetry(snap(0))) if m.get_type() == "HEARTBEAT"][0]
-    assert hb.custom_mode == Mode.FORMATION
+    assert hb.custom_mode == 6 << 16 and ap.mode == Mode.FORMATION
     assert cmd(mav.MAV_CMD_DO_FLIP_HEADING if hasattr(mav, "MAV_CMD_DO_FLIP_HEADING")
                else 31000) == mav.MAV_RESULT_UNSUPPORTED
 
@@ -149,7 +163,7 @@ def test_message_interval_and_streams(ap):
         0, 0, 0, 0, 0)), 2.0))
     assert res[0].result == mav.MAV_RESULT_ACCEPTED
     assert count("ATTITUDE") == 4
-    assert count("HEARTBEAT") == 2
+    assert count("HEARTBEAT") == 2      # no wall clock given: simulated time
     assert set(DEFAULT_INTERVALS_US) >= {mav.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW,
                                          mav.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS}
 
@@ -244,6 +258,12 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
         t = sitl.world.t
         if abs(t - 1.0) < 1e-9:
             assert cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+            assert ap.mode == Mode.POSCTL
+        if abs(t - 2.0) < 1e-9:
+            # armed for 1 s: still on the ground, rotors at idle, not chasing the formation
+            assert sitl.world.state.p_W[0, 2] == 0.0
+            omega_min = cores[0].firmware.omega_min
+            assert np.allclose(sitl.world.state.omega[0], omega_min, rtol=0.05)
             assert cmd(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == mav.MAV_RESULT_ACCEPTED
         if abs(t - 12.0) < 1e-9:
             assert cmd(mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
@@ -257,9 +277,14 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
                 res = v.step(imu, {j: decode_state(b) for j, b in prev.items() if j != i})
                 new[i] = encode_state(res.publish)
                 sitl.take_actuators(i, res.actuator_bytes)
+                v.autopilot.watch(v.snapshot(imu.t_usec, 0.0))   # as the vehicle loop does
         prev = new
         assert sitl.end_step()
     assert abs(z_at[10.0][0] - 3.0) < 0.3 and abs(z_at[11.9][0] - 3.0) < 0.3
     assert np.all(z_at[10.0][1:] == 0.0) and np.all(sitl.world.state.omega[1:] < 1.0)
+    # the accelerometer reads the ground's reaction (+g up): the grounded vehicles' estimates
+    # stay on the ground (free fall read as specific force sank them ~25 m)
+    for v in cores[1:]:
+        assert abs(v.firmware.last_p[2]) < 0.2 and abs(v.firmware.last_v[2]) < 0.2
     assert z_at[29.9][0] == 0.0
     assert not ap.armed and any("disarmed (landed)" in e[1] for e in ap.events)
