@@ -11,6 +11,8 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
@@ -288,3 +290,214 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
         assert abs(v.firmware.last_p[2]) < 0.2 and abs(v.firmware.last_v[2]) < 0.2
     assert z_at[29.9][0] == 0.0
     assert not ap.armed and any("disarmed (landed)" in e[1] for e in ap.events)
+
+
+# --- conformance and hardening (issues 9, 10) -------------------------------------------------
+def long_cmd(ap, c, *p, conf=0, tc=1, t_s=1.0, wall_s=None, src=GCS):
+    """A COMMAND_LONG from ``src`` through the wire; the replies through the wire."""
+    p = list(p) + [0.0] * (7 - len(p))
+    rx = mav.MAVLink(None)
+    m = rx.parse_buffer(mav.MAVLink_command_long_message(1, tc, c, conf, *p).pack(src))[0]
+    return back(ap, ap.handle(m, t_s, wall_s))
+
+
+def test_ack_goes_to_the_sender_for_long_and_int(ap):
+    """GIVEN COMMAND_LONG and COMMAND_INT from MAVSDK's identity (245/190)
+    THEN each COMMAND_ACK targets 245/190 (not the vehicle's own 1/1)."""
+    on_ground(ap)
+    sdk = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    ack = long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, src=sdk)[0]
+    assert (ack.target_system, ack.target_component) == (245, 190)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    rx = mav.MAVLink(None)
+    m = rx.parse_buffer(mav.MAVLink_command_int_message(
+        1, 1, mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0,
+        0, 0, 4.0).pack(sdk))[0]
+    ack = back(ap, ap.handle(m, 1.0))[0]
+    assert (ack.target_system, ack.target_component, ack.command) == (
+        245, 190, mav.MAV_CMD_NAV_TAKEOFF)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED and ap.mode == Mode.TAKEOFF
+    assert ap.takeoff_alt_m == 4.0
+
+
+def test_retransmission_is_acked_not_executed_again(ap):
+    """GIVEN REQUEST_MESSAGE(AUTOPILOT_VERSION) sent, then retransmitted (confirmation 1, 2)
+    within the retry window THEN every copy is ACKed ACCEPTED but the message is sent once;
+    after the window, or with other params, a retransmission is executed."""
+    on_ground(ap)
+    c, av = mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+
+    def versions():
+        return sum(m.get_type() == "AUTOPILOT_VERSION" for m in back(ap, ap.telemetry(snap(0))))
+    for conf in (0, 1, 2):
+        assert long_cmd(ap, c, av, conf=conf, wall_s=10.0 + conf * 0.5)[0].result == 0
+    assert versions() == 1 and ap.counters["retries"] == 2
+    assert long_cmd(ap, c, av, conf=3, wall_s=20.0)[0].result == 0      # window passed
+    assert versions() == 1
+    assert long_cmd(ap, c, mav.MAVLINK_MSG_ID_HEARTBEAT, conf=1, wall_s=20.1)[0].result == 0
+    assert any(m.get_type() == "HEARTBEAT" for m in back(ap, ap.telemetry(snap(0))))
+
+
+def test_px4_modes_are_named_by_pymavlink(ap):
+    """GIVEN each mode THEN pymavlink's mode_string_v10 names the HEARTBEAT as PX4's; MAVSDK's
+    hold (DO_SET_MODE 4/3) is HOLD and its return_to_launch (4/5) is refused UNSUPPORTED."""
+    from pymavlink import mavutil
+    on_ground(ap)
+    names = {}
+    for mode in Mode:
+        ap.mode = mode
+        hb = [m for m in back(ap, ap.telemetry(snap(0))) if m.get_type() == "HEARTBEAT"][0]
+        ap.next_due_us.clear()
+        assert hb.autopilot == mav.MAV_AUTOPILOT_PX4
+        names[mode] = mavutil.mode_string_v10(hb)
+    assert names == {Mode.POSCTL: "POSCTL", Mode.HOLD: "LOITER", Mode.TAKEOFF: "TAKEOFF",
+                     Mode.LAND: "LAND", Mode.FORMATION: "OFFBOARD"}
+    ap.mode = Mode.FORMATION
+    base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert long_cmd(ap, mav.MAV_CMD_DO_SET_MODE, base, 4, 3)[0].result == 0
+    assert ap.mode == Mode.HOLD
+    assert long_cmd(ap, mav.MAV_CMD_DO_SET_MODE, base, 4, 5)[0].result == \
+        mav.MAV_RESULT_UNSUPPORTED
+    assert ap.mode == Mode.HOLD
+
+
+def test_disarm_in_air_needs_force_and_arming_needs_prearm(ap):
+    """GIVEN a vehicle flying at 3 m THEN disarm is DENIED, forced (21196) ACCEPTED.
+    GIVEN no GPS yet, or a bus peer missing THEN arming is TEMPORARILY_REJECTED with a
+    STATUSTEXT reason and SYS_STATUS's prearm bit is unhealthy; healthy -> set."""
+    prearm = mav.MAV_SYS_STATUS_PREARM_CHECK
+
+    def sys_status(s):
+        ap.next_due_us.clear()
+        return [m for m in back(ap, ap.telemetry(s)) if m.get_type() == "SYS_STATUS"][0]
+    ss = sys_status(snap(5_000_000, p_W=np.array([0.0, 0.0, 0.0]), last_gps_s=-1e9))
+    assert ss.onboard_control_sensors_present & prearm
+    assert not ss.onboard_control_sensors_health & prearm
+    r = long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result
+    assert r == mav.MAV_RESULT_TEMPORARILY_REJECTED and not ap.armed
+    texts = [m.text for m in back(ap, ap.telemetry(snap(5_000_000)))
+             if m.get_type() == "STATUSTEXT"]
+    assert any("no GPS fix" in t for t in texts)
+    ap.watch(snap(6_000_000, p_W=np.array([0.0, 0.0, 0.0]), peers_missing=2))
+    assert long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == \
+        mav.MAV_RESULT_TEMPORARILY_REJECTED
+    ss = sys_status(snap(7_000_000, p_W=np.array([0.0, 0.0, 0.0])))
+    assert ss.onboard_control_sensors_health & prearm
+    assert long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)[0].result == 0 and ap.armed
+    ap.watch(snap(8_000_000))                       # p_W z = 3 m: in the air
+    assert long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)[0].result == \
+        mav.MAV_RESULT_DENIED
+    assert ap.armed
+    assert long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196)[0].result == 0
+    assert not ap.armed
+
+
+INF, NAN = float("inf"), float("nan")
+BAD_COMMANDS = [
+    ("DO_SET_MODE main inf", mav.MAV_CMD_DO_SET_MODE, (1, INF, 0)),
+    ("DO_SET_MODE main NaN", mav.MAV_CMD_DO_SET_MODE, (1, NAN, 3)),
+    ("DO_SET_MODE main 1e30", mav.MAV_CMD_DO_SET_MODE, (1, 1e30, 3)),
+    ("DO_SET_MODE main 4.5", mav.MAV_CMD_DO_SET_MODE, (1, 4.5, 3)),
+    ("DO_SET_MODE sub -inf", mav.MAV_CMD_DO_SET_MODE, (1, 4, -INF)),
+    ("DO_SET_MODE base NaN", mav.MAV_CMD_DO_SET_MODE, (NAN, 4, 3)),
+    ("DO_SET_MODE no custom bit", mav.MAV_CMD_DO_SET_MODE, (0, 4, 3)),
+    ("SET_MESSAGE_INTERVAL NaN", mav.MAV_CMD_SET_MESSAGE_INTERVAL, (30, NAN)),
+    ("SET_MESSAGE_INTERVAL id inf", mav.MAV_CMD_SET_MESSAGE_INTERVAL, (INF, 1000)),
+    ("SET_MESSAGE_INTERVAL -5", mav.MAV_CMD_SET_MESSAGE_INTERVAL, (30, -5)),
+    ("SET_MESSAGE_INTERVAL 1e12", mav.MAV_CMD_SET_MESSAGE_INTERVAL, (30, 1e12)),
+    ("REQUEST_MESSAGE NaN", mav.MAV_CMD_REQUEST_MESSAGE, (NAN,)),
+    ("ARM_DISARM NaN", mav.MAV_CMD_COMPONENT_ARM_DISARM, (NAN,)),
+    ("ARM_DISARM 0.5", mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.5,)),
+    ("NAV_TAKEOFF inf", mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, INF)),
+    ("NAV_TAKEOFF -3", mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, -3.0)),
+    ("NAV_TAKEOFF 1e6", mav.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 1e6)),
+]
+
+
+@pytest.mark.parametrize("name,command,params", BAD_COMMANDS, ids=[b[0] for b in BAD_COMMANDS])
+def test_bad_fields_are_refused_not_obeyed(ap, name, command, params):
+    """GIVEN an armed vehicle flying FORMATION at 3 m WHEN a command carries a non-finite or
+    out-of-range field THEN it is ACKed DENIED to the sender, counted, raises nothing, and
+    changes nothing (still armed, same mode, same stream intervals)."""
+    on_ground(ap)
+    long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    ap.watch(snap(2_000_000))                       # in the air
+    ap.mode = Mode.FORMATION
+    intervals = dict(ap.intervals_us)
+    ack = long_cmd(ap, command, *params)
+    assert len(ack) == 1 and ack[0].result == mav.MAV_RESULT_DENIED
+    assert (ack[0].target_system, ack[0].target_component) == (255, 190)
+    assert ap.counters["refused"] == 1
+    assert ap.armed and ap.mode == Mode.FORMATION and ap.intervals_us == intervals
+
+
+def test_other_component_is_ignored(ap):
+    """GIVEN a COMMAND_LONG for component 5 (not the autopilot, not broadcast) THEN no reply
+    and no effect; it is counted as ignored."""
+    on_ground(ap)
+    assert long_cmd(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, tc=5) == []
+    assert not ap.armed and ap.counters["ignored"] == 1
+
+
+def test_ping_mission_gps_landed_state_and_version(ap):
+    """PING is answered with its seq to the sender; MISSION_REQUEST_LIST -> MISSION_COUNT 0;
+    an upload (MISSION_COUNT) -> MISSION_ACK UNSUPPORTED; GPS_RAW_INT carries the HIL_GPS fields;
+    EXTENDED_SYS_STATE says on ground / in air; AUTOPILOT_VERSION advertises what is done."""
+    from comms.hil import GpsMsg
+    on_ground(ap)
+    rep = back(ap, ap.handle(wire(mav.MAVLink_ping_message(123, 7, 0, 0)), 1.0))[0]
+    assert (rep.get_type(), rep.seq, rep.time_usec, rep.target_system,
+            rep.target_component) == ("PING", 7, 123, 255, 190)
+    rep = back(ap, ap.handle(wire(mav.MAVLink_mission_request_list_message(1, 1, 0)), 1.0))[0]
+    assert rep.get_type() == "MISSION_COUNT" and rep.count == 0 and rep.target_system == 255
+    rep = back(ap, ap.handle(wire(mav.MAVLink_mission_count_message(1, 1, 3, 0)), 1.0))[0]
+    assert rep.get_type() == "MISSION_ACK" and rep.type == mav.MAV_MISSION_UNSUPPORTED
+    fix = GpsMsg(900_000, np.zeros(3), np.zeros(3), 3, 473977420, 85455940, 488000, 30, 50,
+                 12, 9000, 16)
+    got = {m.get_type(): m for m in back(ap, ap.telemetry(snap(1_000_000, gps=fix,
+                                                              p_W=np.zeros(3))))}
+    g = got["GPS_RAW_INT"]
+    assert (g.fix_type, g.lat, g.eph, g.epv, g.satellites_visible) == (3, 473977420, 30, 50, 16)
+    assert got["EXTENDED_SYS_STATE"].landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+    assert got["EXTENDED_SYS_STATE"].vtol_state == mav.MAV_VTOL_STATE_MC
+    ss = got["SYS_STATUS"]
+    assert (ss.voltage_battery, ss.current_battery, ss.battery_remaining) == (65535, -1, -1)
+    ap.next_due_us.clear()
+    got = {m.get_type(): m for m in back(ap, ap.telemetry(snap(2_000_000)))}
+    assert got["EXTENDED_SYS_STATE"].landed_state == mav.MAV_LANDED_STATE_IN_AIR
+    long_cmd(ap, mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    v = [m for m in back(ap, ap.telemetry(snap(2_000_000)))
+         if m.get_type() == "AUTOPILOT_VERSION"][0]
+    caps = v.capabilities
+    assert caps & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 and caps & \
+        mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT and caps & mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    assert not caps & (mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                       | mav.MAV_PROTOCOL_CAPABILITY_FTP)
+
+
+def test_heartbeat_paced_by_the_wall_clock(ap):
+    """GIVEN a flight ten times slower than real time (2 ms simulated per 20 ms of wall clock)
+    THEN over 3 s of wall clock the HEARTBEAT comes at 1 Hz of wall clock (3 or 4), while a
+    simulated-time stream (SYS_STATUS, 1 Hz) sends none after its first in 0.3 s simulated."""
+    n = {"HEARTBEAT": 0, "SYS_STATUS": 0}
+    for k in range(150):
+        for m in back(ap, ap.telemetry(snap(k * 2000), wall_s=100.0 + k * 0.02)):
+            if m.get_type() in n:
+                n[m.get_type()] += 1
+    assert n["HEARTBEAT"] == 3 and n["SYS_STATUS"] == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(command=st.sampled_from([400, 176, 22, 21, 511, 510, 512, 520, 0, 65535]),
+       params=st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=7,
+                       max_size=7), conf=st.integers(0, 255))
+def test_any_command_long_gets_exactly_one_ack(paper_scenario, command, params, conf):
+    """GIVEN any COMMAND_LONG of the handled commands (and two unknown ones) with any float32
+    params THEN handling raises nothing and exactly one COMMAND_ACK goes to the sender."""
+    a = Autopilot(0, ParamTable(param_specs(paper_scenario)),
+                  LocalTangent(47.397742, 8.545594, 488.0))
+    on_ground(a)
+    out = long_cmd(a, command, *params, conf=conf)
+    assert len(out) == 1 and out[0].get_type() == "COMMAND_ACK"
+    assert out[0].target_system == 255 and out[0].command == command
+    back(a, a.telemetry(snap(2_000_000)))

@@ -114,7 +114,8 @@ def test_mavproxy_drives_a_vehicle(swarm):
     THEN the vehicle is detected; the parameter count matches the table; the gain reads back and
     the law uses it; the bad value is refused and the old one kept; arming is ACCEPTED and shown
     armed by HEARTBEAT; the outputs idle above MOT_PWM_MIN while armed; disarming is ACCEPTED;
-    and MAVProxy's tlog decodes with pymavlink's mavlogdump."""
+    the modes are named by MAVProxy (POSCTL on the ground, LOITER once set; RTL refused
+    UNSUPPORTED); and MAVProxy's tlog decodes with pymavlink's mavlogdump."""
     tmp_path, out = swarm
     scn = load_scenario(tmp_path / "paper.toml")
     n_params = ParamTable(param_specs(scn)).count
@@ -129,6 +130,7 @@ def test_mavproxy_drives_a_vehicle(swarm):
     con = Console(proc)
     try:
         con.expect(r"Detected vehicle 1:1", 60)
+        con.expect(r"Mode POSCTL", 30)            # PX4 custom mode, named by pymavlink
         con.send("param fetch")
         got = int(con.expect(r"Received (\d+) parameters", 60).group(1))
         assert got == n_params
@@ -153,6 +155,11 @@ def test_mavproxy_drives_a_vehicle(swarm):
         con.send("disarm")
         con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
         con.expect(r"DISARMED")
+        con.send("mode LOITER")                   # PX4 AUTO.LOITER = this vehicle's HOLD
+        con.expect(r"DO_SET_MODE: ACCEPTED")
+        con.expect(r"Mode LOITER")
+        con.send("mode RTL")                      # a PX4 mode this vehicle does not have
+        con.expect(r"DO_SET_MODE: UNSUPPORTED")
         con.send("exit")
         proc.stdin.close()        # MAVProxy leaves its input loop at end of input
         proc.wait(timeout=30)
@@ -179,5 +186,6 @@ def test_mavproxy_drives_a_vehicle(swarm):
     assert info["params_in_effect"]["pos"]["eta1"] == pytest.approx(2.5)
     assert info["params_changed"] == {"POS_ETA1": pytest.approx(2.5)}
     texts = [e[1] for e in info["events"]]
+    assert "mode HOLD" in texts
     assert any(t.startswith("armed (ground station)") for t in texts)
     assert any(t.startswith("disarmed (ground station)") for t in texts)
