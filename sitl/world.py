@@ -59,6 +59,8 @@ class World:
         sp = scn.sitl
         self.noise = sp.noise if noise is None else bool(noise)
         self.ground = sp.ground if ground is None else bool(ground)
+        #: velocity the ground took away at the last contact (touchdown), m/s, world
+        self._contact_dv_W = np.zeros((self.state.p_W.shape[0], 3))
         model = load_sensors(scn.vehicle_file)
         self.sensor_model = model
         self.suites = [SensorSuite(model, sp.seed, i, self.noise, sp.home_alt_m)
@@ -104,6 +106,9 @@ class World:
         f_W = self.kern["specific_force_W"](st, d_W, self.plant)
         if self.ground:
             f_W = self._ground_reaction(st, f_W, self.plant.g)
+            # the touchdown's impulse, spread over the step that absorbed it (an accelerometer
+            # integrates it; without it the estimate keeps the touchdown speed)
+            f_W = f_W + self._contact_dv_W / self.dt
         world = k % self.world_every == 0
         gps = k % self.gps_every == 0
         p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
@@ -175,7 +180,12 @@ class World:
         if not np.all(np.isfinite(state.p_W)):
             return False
         if self.ground:
+            v_before = state.v_W
             state = self._ground_contact(state)
+            # touchdown: airborne at t_k, stopped by the ground during the step (a vehicle
+            # already resting reads the reaction instead, _ground_reaction)
+            landed = self.state.p_W[:, 2] > 0.0
+            self._contact_dv_W = np.where(landed[:, None], state.v_W - v_before, 0.0)
         self.state = state
         self.k += 1
         return True
