@@ -124,7 +124,7 @@ def test_mavproxy_drives_a_vehicle(swarm):
     tlog = mp_dir / "gcs.tlog"
     proc = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpout:127.0.0.1:{GCS_PORT}",
                              "--logfile", str(tlog), "--state-basedir", str(mp_dir),
-                             "--default-modules=param,arm,log"],
+                             "--default-modules=param,arm,log,cmdlong"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, cwd=mp_dir)
     con = Console(proc)
@@ -155,10 +155,12 @@ def test_mavproxy_drives_a_vehicle(swarm):
         con.send("disarm")
         con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
         con.expect(r"DISARMED")
-        con.send("mode LOITER")                   # PX4 AUTO.LOITER = this vehicle's HOLD
+        # PX4 AUTO (4) / LOITER (3) = this vehicle's HOLD. (MAVProxy 1.8.75's `mode LOITER`
+        # passes px4_map's tuple to pymavlink's set_mode and fails for any PX4 vehicle.)
+        con.send("long DO_SET_MODE 1 4 3")
         con.expect(r"DO_SET_MODE: ACCEPTED")
         con.expect(r"Mode LOITER")
-        con.send("mode RTL")                      # a PX4 mode this vehicle does not have
+        con.send("long DO_SET_MODE 1 4 5")        # AUTO.RTL: a mode this vehicle does not have
         con.expect(r"DO_SET_MODE: UNSUPPORTED")
         con.send("exit")
         proc.stdin.close()        # MAVProxy leaves its input loop at end of input
