@@ -326,15 +326,18 @@ class Autopilot:
             except KeyError:
                 self.counters["refused"] += 1
                 self.say(t_s, f"PARAM_SET {name}: unknown parameter", mav.MAV_SEVERITY_WARNING)
-                return []
+                return [self._param_error(m, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)]
             ok, reason = self.params.set(name, float(m.param_value))
             if ok:
                 self.say(t_s, f"{name} = {self.params.get(name):g}")
-            else:
-                self.counters["refused"] += 1
-                why = reason[len(name) + 2:] if reason.startswith(name + ": ") else reason
-                self.say(t_s, f"{name} refused: {why}", mav.MAV_SEVERITY_WARNING)
-            return [self._param_value(idx)]   # the value in force (old one when refused)
+                return [self._param_value(idx)]
+            self.counters["refused"] += 1
+            why = reason[len(name) + 2:] if reason.startswith(name + ": ") else reason
+            self.say(t_s, f"{name} refused: {why}", mav.MAV_SEVERITY_WARNING)
+            err = (mav.MAV_PARAM_ERROR_READ_ONLY if self.params.spec(name).read_only
+                   else mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
+            # PARAM_ERROR (development.xml) to the sender, then the value in force (the old one)
+            return [self._param_error(m, name, idx, err), self._param_value(idx)]
         if typ in ("COMMAND_LONG", "COMMAND_INT"):
             if typ == "COMMAND_LONG":
                 c = _Cmd(m.command, (m.param1, m.param2, m.param3, m.param4, m.param5,
@@ -512,6 +515,10 @@ class Autopilot:
             raise RefusedError(mav.MAV_RESULT_DENIED, f"takeoff alt outside "
                                f"[{TAKEOFF_ALT_MIN_M:g}, {TAKEOFF_ALT_MAX_M:g}] m")
         return alt_m
+
+    def _param_error(self, m, name: str, idx: int, error: int):
+        return mav.MAVLink_param_error_message(m.get_srcSystem(), m.get_srcComponent(),
+                                               name.encode()[:16], idx, error)
 
     def _param_value(self, idx: int):
         name, value = self.params.by_index(idx)

@@ -83,14 +83,18 @@ def test_param_read_by_index_and_by_id(ap):
 
 def test_param_set_validated(ap):
     """GIVEN a valid and an out-of-range PARAM_SET
-    THEN the valid one is echoed with the new value; the bad one echoes the old value and a
-    STATUSTEXT says why."""
+    THEN the valid one is echoed with the new value; the bad one gets PARAM_ERROR
+    (VALUE_OUT_OF_RANGE, to the sender), the old value echoed, and a STATUSTEXT saying why."""
     ok = back(ap, ap.handle(wire(mav.MAVLink_param_set_message(
         1, 1, b"POS_ETA1", 2.5, mav.MAV_PARAM_TYPE_REAL32)), 1.0))
     assert ok[0].param_value == pytest.approx(2.5)
     bad = back(ap, ap.handle(wire(mav.MAVLink_param_set_message(
         1, 1, b"POS_ETA1", 1e9, mav.MAV_PARAM_TYPE_REAL32)), 2.0))
-    assert bad[0].param_value == pytest.approx(2.5)
+    by_type = {m.get_type(): m for m in bad}
+    assert by_type["PARAM_VALUE"].param_value == pytest.approx(2.5)
+    err = by_type["PARAM_ERROR"]
+    assert (err.param_id, err.error, err.target_system) == (
+        "POS_ETA1", mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE, 255)
     texts = [m.text for m in back(ap, ap.telemetry(snap(2_000_000)))
              if m.get_type() == "STATUSTEXT"]
     assert any("POS_ETA1 refused" in t and "outside" in t for t in texts)

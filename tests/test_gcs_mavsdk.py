@@ -149,17 +149,19 @@ def test_mavsdk_flies_a_vehicle(realtime_swarm):
     WHEN MAVSDK connects to vehicle 0, reads every parameter, sets one, tries an out-of-range
     value, arms, takes off to 3 m, holds, tries to disarm in the air, lands and disarms
     THEN the link never drops; the parameter count is the table's; the value reads back and the
-    bad one is refused (old value kept); every action succeeds (an ActionError, TIMEOUT included,
-    fails the test) except the disarm in the air, refused COMMAND_DENIED while the vehicle stays
-    armed; the modes are named POSCTL, TAKEOFF, HOLD, LAND; GPS shows a 3D fix; and the vehicle
-    counted no retransmitted command and no handling error."""
+    bad one is refused VALUE_OUT_OF_RANGE at once (old value kept); every action succeeds (an
+    ActionError, TIMEOUT included, fails the test) except the disarm in the air, refused
+    COMMAND_DENIED while the vehicle stays armed; the modes are named POSCTL, TAKEOFF, HOLD,
+    LAND; GPS shows a 3D fix; and the vehicle counted no retransmitted command and no handling
+    error."""
     tmp_path, out = realtime_swarm
     n_params = ParamTable(param_specs(load_scenario(tmp_path / "paper.toml"))).count
     seen = asyncio.run(asyncio.wait_for(_fly(n_params), 600))
     assert seen["losses"] == []
     assert seen["n_params"] == n_params
     assert seen["eta1_set"] == pytest.approx(2.5)
-    assert seen["bad_set"] != "accepted" and seen["eta1_after_bad"] == pytest.approx(2.5)
+    assert seen["bad_set"] == "VALUE_OUT_OF_RANGE"       # PARAM_ERROR, not a TIMEOUT
+    assert seen["eta1_after_bad"] == pytest.approx(2.5)
     assert seen["mode_ground"] == FlightMode.POSCTL
     assert seen["mode_takeoff"] == FlightMode.TAKEOFF and seen["alt_m"] > 2.7
     assert seen["in_air"] and seen["mode_hold"] == FlightMode.HOLD
