@@ -119,3 +119,30 @@ def test_peer_list_is_bounded_most_recent_kept(vehicle):
     finally:
         for s in socks:
             s.close()
+
+
+def test_an_error_in_handling_is_counted_not_fatal(paper_scenario):
+    """GIVEN an autopilot with an injected defect (its PING handling raises: fault injection,
+    since no GCS field is known to make the real one raise) WHEN a ground station sends PING
+    then a valid COMMAND_LONG over UDP THEN serve_gcs counts the error, keeps serving, and the
+    command is still ACKed."""
+    class Faulty(Autopilot):
+        def handle(self, m, t_s, wall_s=None):
+            if m.get_type() == "PING":
+                raise ValueError("injected")
+            return super().handle(m, t_s, wall_s)
+
+    ap = Faulty(0, ParamTable(param_specs(paper_scenario)),
+                LocalTangent(47.397742, 8.545594, 488.0))
+    with GcsLink(0, None, base_port=PORT, qgc_port=None) as link:
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{PORT}", source_system=245,
+                                         source_component=190, dialect="ardupilotmega")
+        try:
+            gcs.mav.ping_send(1, 1, 0, 0)
+            gcs.mav.command_long_send(1, 1, mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1,
+                                      0, 0, 0, 0, 0, 0)
+            a = _ack(gcs, ap, link)
+            assert a is not None and a.result == 0 and a.target_system == 245
+            assert ap.counters["errors"] == 1
+        finally:
+            gcs.close()
