@@ -50,6 +50,8 @@ def serve_gcs(gcs: GcsLink, ap, t_s: float) -> None:
     for m in gcs.poll():
         try:
             replies = ap.pack(ap.handle(m, t_s, time.monotonic()))
+        except _StopError:      # SIGINT / SIGTERM arrived while handling: stop as asked
+            raise
         except Exception as exc:  # noqa: BLE001 - ground-station input never ends the flight
             ap.counters["errors"] += 1
             if ap.counters["errors"] <= GCS_ERRORS_PRINTED:
