@@ -114,7 +114,8 @@ def test_mavproxy_drives_a_vehicle(swarm):
     THEN the vehicle is detected; the parameter count matches the table; the gain reads back and
     the law uses it; the bad value is refused and the old one kept; arming is ACCEPTED and shown
     armed by HEARTBEAT; the outputs idle above MOT_PWM_MIN while armed; disarming is ACCEPTED;
-    and MAVProxy's tlog decodes with pymavlink's mavlogdump."""
+    the modes are named by MAVProxy (POSCTL on the ground, LOITER once set; RTL refused
+    UNSUPPORTED); and MAVProxy's tlog decodes with pymavlink's mavlogdump."""
     tmp_path, out = swarm
     scn = load_scenario(tmp_path / "paper.toml")
     n_params = ParamTable(param_specs(scn)).count
@@ -123,12 +124,13 @@ def test_mavproxy_drives_a_vehicle(swarm):
     tlog = mp_dir / "gcs.tlog"
     proc = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpout:127.0.0.1:{GCS_PORT}",
                              "--logfile", str(tlog), "--state-basedir", str(mp_dir),
-                             "--default-modules=param,arm,log"],
+                             "--default-modules=param,arm,log,cmdlong"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, cwd=mp_dir)
     con = Console(proc)
     try:
         con.expect(r"Detected vehicle 1:1", 60)
+        con.expect(r"Mode POSCTL", 30)            # PX4 custom mode, named by pymavlink
         con.send("param fetch")
         got = int(con.expect(r"Received (\d+) parameters", 60).group(1))
         assert got == n_params
@@ -153,6 +155,13 @@ def test_mavproxy_drives_a_vehicle(swarm):
         con.send("disarm")
         con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
         con.expect(r"DISARMED")
+        # PX4 AUTO (4) / LOITER (3) = this vehicle's HOLD. (MAVProxy 1.8.75's `mode LOITER`
+        # passes px4_map's tuple to pymavlink's set_mode and fails for any PX4 vehicle.)
+        con.send("long DO_SET_MODE 1 4 3")
+        con.expect(r"DO_SET_MODE: ACCEPTED")
+        con.expect(r"Mode LOITER")
+        con.send("long DO_SET_MODE 1 4 5")        # AUTO.RTL: a mode this vehicle does not have
+        con.expect(r"DO_SET_MODE: UNSUPPORTED")
         con.send("exit")
         proc.stdin.close()        # MAVProxy leaves its input loop at end of input
         proc.wait(timeout=30)
@@ -179,5 +188,6 @@ def test_mavproxy_drives_a_vehicle(swarm):
     assert info["params_in_effect"]["pos"]["eta1"] == pytest.approx(2.5)
     assert info["params_changed"] == {"POS_ETA1": pytest.approx(2.5)}
     texts = [e[1] for e in info["events"]]
+    assert "mode HOLD" in texts
     assert any(t.startswith("armed (ground station)") for t in texts)
     assert any(t.startswith("disarmed (ground station)") for t in texts)
