@@ -19,6 +19,17 @@ Definitions (the keys tools rely on are fixed by DESIGN.md, "Run folder"):
 - ``peak_force_N`` / ``peak_torque_Nm``: largest Euclidean norm over samples and vehicles of
   ``u_applied_W`` / ``tau_applied_B``.
 - ``observer_rms``: ``sqrt(mean_{k: t_k > 5 s, i} ||d_hat - d||^2)``, same for torque.
+- ``peak_command_force_N`` / ``peak_command_torque_Nm``: the same norms of the commanded
+  ``u_W`` / ``tau_B`` (before saturation); null when the series is not recorded.
+- ``stuck_time_s``: a vehicle is *stuck* at sample k when ``e_form[k, i] > 0.5 m`` and
+  ``||v_W[k, i] - v_t[k]|| < 0.2 m/s`` (far from its slot and not moving relative to it). Each
+  sample stands for the interval to the next one (the last sample for the one before it); the
+  longest contiguous stuck run of any vehicle, in seconds. Every sample counts, the first ones
+  too: a vehicle that starts at rest far from a hovering leader's slot is stuck until it
+  reaches 0.2 m/s. ``stuck_total_s``: the sum over vehicles of every stuck sample's interval.
+  Both null without ``v_W`` / ``v_t``.
+- ``peak_excursion_m``: ``max_{k, i} (e_form[k, i] - e_form[0, i])``, floored at 0: how far a
+  vehicle is thrown beyond its initial slot error.
 """
 
 from __future__ import annotations
@@ -39,6 +50,10 @@ FORMATION_THRESHOLDS_M = (0.1, 0.05, 0.01)
 OBSERVER_RMS_AFTER_S = 5.0
 REQUIRED = ("t", "dist_uav", "dist_leader", "dist_obstacle", "u_applied_W", "tau_applied_B",
             "d_W", "d_hat_W", "tau_d", "tau_d_hat")
+#: ``stuck_time_s``: a vehicle farther than this from its slot, m ...
+STUCK_ERROR_M = 0.5
+#: ... and slower than this relative to it (the leader's velocity), m/s, is stuck.
+STUCK_SPEED_MPS = 0.2
 RADII = ("danger_uav", "sensing_uav", "danger_leader", "sensing_leader", "danger_obstacle",
          "sensing_obstacle")
 
@@ -106,6 +121,54 @@ def _rms_norm(err: np.ndarray) -> float | None:
     return _float(np.sqrt(np.mean(np.sum(err * err, axis=-1))))
 
 
+def sample_intervals(t: np.ndarray) -> np.ndarray:
+    """The interval each sample stands for: ``t[k+1] - t[k]``; the last sample repeats the one
+    before it (0 for a single sample)."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.shape[0] < 2:
+        return np.zeros(t.shape)
+    d = np.diff(t)
+    return np.append(d, d[-1])
+
+
+def stuck_times(t: np.ndarray, e_form: np.ndarray, v_W: np.ndarray, v_t: np.ndarray,
+                error_m: float = STUCK_ERROR_M,
+                speed_mps: float = STUCK_SPEED_MPS) -> tuple[float, float]:
+    """``(longest contiguous stuck interval over vehicles, total stuck time summed over
+    vehicles)``, seconds; a vehicle is stuck at a sample when ``e_form > error_m`` and
+    ``||v_W - v_t|| < speed_mps`` (module docstring). NaN counts as not stuck."""
+    t = np.asarray(t, dtype=np.float64)
+    e = np.asarray(e_form, dtype=np.float64).reshape(t.shape[0], -1)
+    rel = np.linalg.norm(np.asarray(v_W, np.float64) - np.asarray(v_t, np.float64)[:, None, :],
+                         axis=-1)
+    stuck = (e > error_m) & (rel < speed_mps)
+    w = sample_intervals(t)
+    total = float(np.sum(w[:, None] * stuck))
+    longest = 0.0
+    for i in range(stuck.shape[1]):
+        run = 0.0
+        for k in np.flatnonzero(stuck[:, i]):
+            # contiguous with the previous stuck sample?
+            run = run + w[k] if k > 0 and stuck[k - 1, i] else w[k]
+            longest = max(longest, run)
+    return longest, total
+
+
+def peak_excursion(e_form: np.ndarray) -> float | None:
+    """``max_{k,i} (e_form[k, i] - e_form[0, i])`` floored at 0; None without samples."""
+    e = np.asarray(e_form, dtype=np.float64)
+    if e.shape[0] == 0:
+        return None
+    x = _nanmax(e - e[:1])
+    return None if x is None else max(0.0, x)
+
+
+def _peak_norm(tel: Mapping[str, np.ndarray], key: str) -> float | None:
+    if key not in tel:
+        return None
+    return _nanmax(np.linalg.norm(np.asarray(tel[key], float), axis=-1))
+
+
 def compute_metrics(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> dict:
     """The ``metrics.json`` dict (schema 1) of one run; see the module docstring.
 
@@ -164,11 +227,19 @@ def compute_metrics(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -
         "peak_force_N": _nanmax(np.linalg.norm(np.asarray(tel["u_applied_W"], float), axis=-1)),
         "peak_torque_Nm": _nanmax(
             np.linalg.norm(np.asarray(tel["tau_applied_B"], float), axis=-1)),
+        "peak_command_force_N": _peak_norm(tel, "u_W"),
+        "peak_command_torque_Nm": _peak_norm(tel, "tau_B"),
+        "peak_excursion_m": peak_excursion(e_form),
+        "stuck_time_s": None,
+        "stuck_total_s": None,
         "observer_rms": {"force_N": _rms_norm(d_err), "torque_Nm": _rms_norm(tau_err)},
         "n_samples": int(t.shape[0]),
         "all_finite": bool(all(np.all(np.isfinite(np.asarray(a, float)))
                                for a in tel.values())),
     }
+    if "v_W" in tel and "v_t" in tel:
+        longest, total = stuck_times(t, e_form, tel["v_W"], tel["v_t"])
+        m["stuck_time_s"], m["stuck_total_s"] = longest, total
     if "e_psi" in tel:
         e_psi = np.asarray(tel["e_psi"], dtype=np.float64)
         m["final_yaw_error_rad"] = _nanmax(np.abs(e_psi[-1]))

@@ -333,3 +333,83 @@ def test_write_metrics_strict_json(tmp_path):
     assert back["peak_force_N"] is None and back["extra"] is None
     assert back["all_finite"] is False
     assert back["formation_time_s"].keys() == {"0.1", "0.05", "0.01"}
+
+
+def test_stuck_time_counts_far_and_still_relative_to_the_slot():
+    """GIVEN a leader moving at 1 m/s and three vehicles: UAV 1 far from its slot and moving
+    with the leader (still relative to its slot) over [2, 5) s and [8, 9) s, UAV 2 far and at
+    rest in the world (moving 1 m/s relative to its slot) throughout, UAV 3 still relative to its
+    slot but only 0.5 m from it (not more) WHEN metrics are computed THEN only UAV 1 is stuck:
+    longest run 3 s, total 4 s."""
+    tel, meta = synthetic(n=3, duration=12.0)
+    t = tel["t"]
+    v_lead = np.array([1.0, 0.0, 0.0])
+    tel["v_t"][:] = v_lead
+    tel["v_W"][:] = v_lead  # every vehicle still relative to its slot ...
+    tel["v_W"][:, 1] = 0.0  # ... except UAV 2, 1 m/s relative to its slot
+    tel["e_form"][:] = 0.1
+    tel["e_form"][:, 1] = 5.0
+    tel["e_form"][:, 2] = 0.5  # exactly at the bound: not beyond it
+    run1 = (t >= 2.0 - 1e-9) & (t < 5.0 - 1e-9)
+    run2 = (t >= 8.0 - 1e-9) & (t < 9.0 - 1e-9)
+    tel["e_form"][run1 | run2, 0] = 0.8
+    # Inside the first run, a relative speed of 0.25 m/s would break it; 0.15 m/s does not.
+    tel["v_W"][run1, 0] = v_lead + [0.0, 0.15, 0.0]
+    m = compute_metrics(tel, meta)
+    assert m["stuck_time_s"] == pytest.approx(3.0, abs=1e-9)
+    assert m["stuck_total_s"] == pytest.approx(4.0, abs=1e-9)
+    # A sample in the middle moving at 0.25 m/s relative splits the 3 s run into 1.5 + 1.49.
+    mid = int(np.flatnonzero(np.isclose(t, 3.5))[0])
+    tel["v_W"][mid, 0] = v_lead + [0.0, 0.25, 0.0]
+    m = compute_metrics(tel, meta)
+    assert m["stuck_time_s"] == pytest.approx(1.5, abs=1e-9)
+    assert m["stuck_total_s"] == pytest.approx(4.0 - DT, abs=1e-9)
+
+
+def test_stuck_time_longest_run_is_per_vehicle_and_reaches_the_last_sample():
+    """GIVEN two vehicles each stuck 2 s at the same time (total 4 s, longest 2 s, not 4 s),
+    then UAV 2 stuck again over the last 1.5 s of the flight WHEN metrics are computed THEN the
+    longest run is 2 s and the total 5.5 s (the last sample stands for one interval)."""
+    tel, meta = synthetic(n=2, duration=10.0)
+    t = tel["t"]
+    tel["e_form"][:] = 0.0
+    both = (t >= 1.0 - 1e-9) & (t < 3.0 - 1e-9)
+    tel["e_form"][both, :] = 2.0
+    tail = t >= 8.5 - 1e-9
+    tel["e_form"][tail, 1] = 2.0
+    m = compute_metrics(tel, meta)
+    assert m["stuck_time_s"] == pytest.approx(2.0, abs=1e-9)
+    assert m["stuck_total_s"] == pytest.approx(5.5 + DT, abs=1e-9)
+    del tel["v_W"]
+    m = compute_metrics(tel, meta)
+    assert m["stuck_time_s"] is None and m["stuck_total_s"] is None
+
+
+def test_peak_excursion_is_beyond_each_vehicles_initial_error():
+    """GIVEN UAV 1 starting 10 m from its slot and decaying, UAV 2 starting 0.2 m away and
+    thrown to 1.7 m once WHEN metrics are computed THEN the excursion is 1.5 m (UAV 2's, not UAV
+    1's 10 m initial error); GIVEN errors only decaying THEN it is 0."""
+    tel, meta = synthetic(n=2, duration=5.0)
+    k = tel["t"].shape[0]
+    tel["e_form"][:, 0] = np.linspace(10.0, 0.0, k)
+    tel["e_form"][:, 1] = 0.2
+    tel["e_form"][k // 2, 1] = 1.7
+    assert compute_metrics(tel, meta)["peak_excursion_m"] == pytest.approx(1.5, abs=1e-12)
+    tel["e_form"][k // 2, 1] = 0.2
+    tel["e_form"][:, 1] = np.linspace(0.2, 0.1, k)
+    assert compute_metrics(tel, meta)["peak_excursion_m"] == 0.0
+
+
+def test_peak_command_force_and_torque_are_the_commanded_ones():
+    """GIVEN a commanded force of norm 26 N saturated to the applied 13 N, and a commanded
+    torque of norm 2 N m applied as 1 N m WHEN metrics are computed THEN the command peaks are
+    26 N and 2 N m beside the applied 13 N and 1 N m."""
+    tel, meta = synthetic()
+    k, n = tel["t"].shape[0], 3
+    tel["u_W"][k // 3, n - 1] = [6.0, 8.0, 24.0]
+    tel["tau_B"][k // 2, 0] = [0.0, 1.2, 1.6]
+    m = compute_metrics(tel, meta)
+    assert m["peak_command_force_N"] == pytest.approx(26.0, rel=1e-12)
+    assert m["peak_command_torque_Nm"] == pytest.approx(2.0, rel=1e-12)
+    assert m["peak_force_N"] == pytest.approx(13.0, rel=1e-12)
+    assert m["peak_torque_Nm"] == pytest.approx(1.0, rel=1e-12)
