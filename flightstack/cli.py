@@ -94,6 +94,25 @@ def build_parser() -> argparse.ArgumentParser:
                         "MAVLink and bus codecs, in memory): the oracle of `run`")
     sensors(s)
 
+    b = sub.add_parser("battery", help="generate a seeded scenario battery, fly it, summarise")
+    b.add_argument("--count", type=_nonneg_int, default=200, metavar="N",
+                   help="number of scenarios (default: 200)")
+    b.add_argument("--seed", type=_nonneg_int, default=1, metavar="S",
+                   help="generator seed (default: 1)")
+    b.add_argument("--out", type=Path, metavar="DIR",
+                   help="output folder (default: runs/battery-s<seed>-<UTC timestamp>)")
+    b.add_argument("--duration", type=_positive_float, metavar="S",
+                   help="every flight lasts S seconds (encounters at the same fractions)")
+    b.add_argument("--firmware", type=_nonneg_int, default=0, metavar="K",
+                   help="also fly the first K scenarios through the firmware path, noise on")
+    b.add_argument("--write-only", action="store_true", help="only write the scenario files")
+    b.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a Dask scheduler (e.g. tcp://127.0.0.1:8786) instead of local processes")
+    b.add_argument("--workers", type=_nonneg_int, metavar="W",
+                   help="local worker processes (default: os.cpu_count())")
+    b.add_argument("--no-plots", action="store_true",
+                   help="do not re-fly the worst cases with plots")
+
     rep = sub.add_parser("report", help="draw the plots of a run folder")
     rep.add_argument("dir", type=Path, metavar="DIR")
 
@@ -218,6 +237,39 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return status
 
 
+def _cmd_battery(args: argparse.Namespace) -> int:
+    from flightstack.battery import check_scheduler_address, run_battery
+
+    if args.count < 1:
+        raise ConfigError("--count", "count", args.count, "must be >= 1")
+    if args.firmware > args.count:
+        raise ConfigError("--firmware", "firmware", args.firmware,
+                          f"must not exceed --count = {args.count}")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("--workers", "workers", args.workers, "must be >= 1")
+    if args.scheduler is not None:
+        check_scheduler_address(args.scheduler)
+        if args.workers is not None:
+            raise ConfigError("--workers", "workers", args.workers,
+                              "the Dask cluster decides the workers (no --workers with "
+                              "--scheduler)")
+    if args.out is None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        args.out = Path("runs") / f"battery-s{args.seed}-{stamp}"
+    command = " ".join(["flightstack battery", *sys.argv[2:]]) if sys.argv[1:2] == \
+        ["battery"] else "flightstack battery"
+    s = run_battery(args.out, count=args.count, seed=args.seed, duration_s=args.duration,
+                    firmware=args.firmware, write_only=args.write_only,
+                    scheduler=args.scheduler, workers=args.workers, plots=not args.no_plots,
+                    command=command, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    print(f"flightstack battery: {args.out}")
+    if s.get("written_only"):
+        print(f"  wrote {s['scenarios']} scenario files to {args.out / 'scenarios'}")
+        return 0
+    print((args.out / "summary.md").read_text())
+    return 0
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     if not args.dir.is_dir():
         print(f"error: {args.dir}: not a run folder (no such directory)", file=sys.stderr)
@@ -252,6 +304,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 duration_s=args.duration, noise=args.noise,
                                 zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
                                 params_file=args.params, bus_mode=args.bus)
+        if args.command == "battery":
+            return _cmd_battery(args)
         if args.command == "router":
             from comms.router import run_router
 
