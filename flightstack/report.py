@@ -49,8 +49,62 @@ def _label(i: int) -> str:
     return f"UAV {i + 1}"
 
 
-def _legend(ax: object, n_entries: int) -> None:
-    ax.legend(fontsize="small", ncol=max(1, (n_entries + 7) // 8), loc="best")
+#: A legend with more entries than this goes outside the axes (right), so it covers no curve.
+LEGEND_INSIDE_MAX = 8
+#: Above this many curves in a distance panel, the curves are drawn light and unlabelled, with
+#: their minimum envelope and the closest pair's curve on top.
+DIST_CURVES_MAX = 10
+
+
+def _legend(ax: object, n_entries: int, outside: bool = False) -> None:
+    if n_entries <= LEGEND_INSIDE_MAX and not outside:
+        ax.legend(fontsize="small", loc="best")
+        return
+    ax.legend(fontsize="small", ncol=max(1, (n_entries + 17) // 18), loc="upper left",
+              bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
+def obstacles_of(tel: Mapping[str, np.ndarray],
+                 meta: Mapping[str, object]) -> list[tuple[np.ndarray, float | None]]:
+    """The obstacles of a run as ``[(centres (K, 3), radius or None), ...]``.
+
+    ``p_o`` is (K, 3) (one obstacle) or (K, M, 3) (M obstacles, M may be 0); radii come from
+    meta ``obstacle_radii_m`` (a list), else ``obstacle_radius_m`` (one radius for all).
+    """
+    if "p_o" not in tel:
+        return []
+    p_o = np.asarray(tel["p_o"], dtype=np.float64)
+    centres = [p_o] if p_o.ndim == 2 else [p_o[:, m, :] for m in range(p_o.shape[1])]
+    radii = meta.get("obstacle_radii_m")
+    if not isinstance(radii, (list, tuple)) or len(radii) != len(centres):
+        r = meta.get("obstacle_radius_m")
+        radii = [r] * len(centres)
+    return [(c, None if r is None else float(r)) for c, r in zip(centres, radii, strict=True)]
+
+
+def _swarm_limits(tel: Mapping[str, np.ndarray], pad: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper corners of the box holding the UAVs and the leader, padded."""
+    pts = [np.asarray(tel["p_W"], float).reshape(-1, 3)]
+    if "p_t" in tel:
+        pts.append(np.asarray(tel["p_t"], float).reshape(-1, 3))
+    allp = np.vstack(pts)
+    allp = allp[np.all(np.isfinite(allp), axis=1)]
+    if allp.size == 0:
+        return np.full(3, -1.0), np.full(3, 1.0)
+    return allp.min(axis=0) - pad, allp.max(axis=0) + pad
+
+
+def _snapshot_indices(tel: Mapping[str, np.ndarray], centres: np.ndarray,
+                      n_snap: int = 8) -> np.ndarray:
+    """Sample indices at which an obstacle is drawn: evenly spaced in time, plus its closest
+    approach to the swarm."""
+    k = centres.shape[0]
+    idx = set(np.linspace(0, k - 1, n_snap).round().astype(int).tolist())
+    p = np.asarray(tel["p_W"], float)
+    d = np.linalg.norm(p - centres[:, None, :], axis=-1).min(axis=1)
+    if np.any(np.isfinite(d)):
+        idx.add(int(np.nanargmin(d)))
+    return np.array(sorted(idx))
 
 
 def _title(meta: Mapping[str, object], what: str) -> str:
@@ -60,7 +114,7 @@ def _title(meta: Mapping[str, object], what: str) -> str:
 
 
 def _draw_paths(ax: object, tel: Mapping[str, np.ndarray], cols: tuple[int, ...]) -> None:
-    """UAV paths, leader (black dashed) and obstacle centre (grey dots) on the given columns."""
+    """UAV paths (start = dot) and the leader (black dashed) on the given columns."""
     p = tel["p_W"]
     for i in range(p.shape[1]):
         xs = [p[:, i, c] for c in cols]
@@ -68,45 +122,105 @@ def _draw_paths(ax: object, tel: Mapping[str, np.ndarray], cols: tuple[int, ...]
         ax.plot(*[x[:1] for x in xs], "o", color=_colour(i), ms=4)
     if "p_t" in tel:
         ax.plot(*[tel["p_t"][:, c] for c in cols], "k--", label="leader")
-    if "p_o" in tel:
-        ax.plot(*[tel["p_o"][:, c] for c in cols], ".", color="0.5", ms=2, label="obstacle centre")
+
+
+def _inside(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray, cols: tuple[int, ...]) -> np.ndarray:
+    c = list(cols)
+    return np.all((pts[:, c] >= lo[c]) & (pts[:, c] <= hi[c]), axis=1)
 
 
 def trajectories_3d(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
-    """Fig. 3: 3-D paths of the UAVs, the leader and the obstacle centre (start = dot)."""
-    fig = Figure(figsize=(8.0, 7.0), dpi=DPI, layout="constrained")
+    """Fig. 3: 3-D paths of the UAVs and the leader (start = dot), each obstacle's centre path
+    and its sphere at closest approach to the swarm; equal aspect (box scaled to the data)."""
+    return _save(trajectories_3d_figure(tel, meta), out)
+
+
+def trajectories_3d_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> Figure:
+    """The figure of :func:`trajectories_3d`."""
+    fig = Figure(figsize=(9.0, 7.0), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
     _draw_paths(ax, tel, (0, 1, 2))
-    radius = meta.get("obstacle_radius_m")
-    if radius is not None and "p_o" in tel and "dist_obstacle" in tel:
-        # The obstacle sphere where it came closest to the swarm.
-        k = int(np.nanargmin(np.min(tel["dist_obstacle"], axis=1)))
-        u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, np.pi, 12))
-        c = tel["p_o"][k]
-        r = float(radius)
-        ax.plot_wireframe(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
-                          c[2] + r * np.cos(v), color="0.6", lw=0.5,
-                          label=f"obstacle at t = {tel['t'][k]:.1f} s")
+    obstacles = obstacles_of(tel, meta)
+    rmax = max([r for _, r in obstacles if r is not None] or [0.0])
+    lo, hi = _swarm_limits(tel, 1.0 + rmax)
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, np.pi, 12))
+    n_extra = 1
+    for m, (c, r) in enumerate(obstacles):
+        # Only what lies in the swarm's box (a parked obstacle far away would flatten the view).
+        keep = _inside(c, lo, hi, (0, 1, 2)) & np.all(np.isfinite(c), axis=1)
+        if not np.any(keep):
+            continue
+        name = "obstacle" if len(obstacles) == 1 else f"obstacle {m + 1}"
+        ax.plot(c[keep, 0], c[keep, 1], c[keep, 2], ".", color="0.5", ms=2,
+                label=f"{name} centre")
+        n_extra += 1
+        if r is not None and "p_W" in tel:
+            d = np.linalg.norm(tel["p_W"] - c[:, None, :], axis=-1).min(axis=1)
+            d[~keep] = np.inf
+            k = int(np.argmin(d))
+            ax.plot_wireframe(c[k, 0] + r * np.cos(u) * np.sin(v),
+                              c[k, 1] + r * np.sin(u) * np.sin(v), c[k, 2] + r * np.cos(v),
+                              color="0.6", lw=0.5, label=f"{name} at t = {tel['t'][k]:.1f} s")
+            n_extra += 1
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(float(x) for x in np.maximum(hi - lo, 1e-6)))
     ax.set_xlabel("x (east), m")
     ax.set_ylabel("y (north), m")
     ax.set_zlabel("z (up), m")
-    ax.set_title(_title(meta, "Trajectories"))
-    _legend(ax, tel["p_W"].shape[1] + 3)
-    return _save(fig, out)
+    ax.set_title(_title(meta, "Trajectories (equal axes)"))
+    _legend(ax, tel["p_W"].shape[1] + n_extra)
+    return fig
 
 
 def _profile(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path,
              c0: int, name: str) -> Path:
+    return _save(profile_figure(tel, meta, c0, name), out)
+
+
+def profile_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], c0: int,
+                   name: str) -> Figure:
+    """Paths projected on the (c0, z) plane; each obstacle's centre path and circles of its
+    radius at evenly spaced times and at its closest approach (labelled with the time)."""
+    from matplotlib.patches import Circle
+
     fig, axs = _fig(1, 1, (8.0, 6.0))
     ax = axs[0, 0]
     _draw_paths(ax, tel, (c0, 2))
+    obstacles = obstacles_of(tel, meta)
+    rmax = max([r for _, r in obstacles if r is not None] or [0.0])
+    lo, hi = _swarm_limits(tel, 1.0 + rmax)
+    cols = (c0, 2)
+    n_extra = 1
+    for m, (c, r) in enumerate(obstacles):
+        keep = _inside(c, lo, hi, cols) & np.all(np.isfinite(c), axis=1)
+        if not np.any(keep):
+            continue
+        label = "obstacle" if len(obstacles) == 1 else f"obstacle {m + 1}"
+        ax.plot(c[keep, c0], c[keep, 2], ".", color="0.5", ms=2, label=f"{label} centre")
+        n_extra += 1
+        if r is None:
+            continue
+        idx = [k for k in _snapshot_indices(tel, c) if keep[k]]
+        for q, k in enumerate(idx):
+            ax.add_patch(Circle((c[k, c0], c[k, 2]), r, fill=False, color="0.45", lw=0.8,
+                                alpha=0.7,
+                                label=f"{label}, r = {r:g} m, at the times marked" if q == 0
+                                else None))
+            ax.annotate(f"{tel['t'][k]:.0f} s", (c[k, c0], c[k, 2]), fontsize="x-small",
+                        color="0.35", ha="center", va="center")
+        n_extra += 1
+    ax.set_xlim(lo[c0], hi[c0])
+    ax.set_ylim(lo[2], hi[2])
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel(f"{AXES[c0]}, m")
     ax.set_ylabel("z (up), m")
     ax.set_title(_title(meta, f"Trajectories, {name} profile"))
     ax.grid(True, alpha=0.3)
-    _legend(ax, tel["p_W"].shape[1] + 2)
-    return _save(fig, out)
+    _legend(ax, tel["p_W"].shape[1] + n_extra)
+    return fig
 
 
 def profile_xz(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
@@ -212,7 +326,16 @@ def rotor_speeds(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out:
 
 
 def distances(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
-    """Fig. 9: UAV-UAV, UAV-leader, UAV-obstacle-surface distances with sensing/danger radii."""
+    """Fig. 9: UAV-UAV, UAV-leader, UAV-obstacle-surface distances with sensing/danger radii.
+
+    A panel with more than DIST_CURVES_MAX curves (e.g. 28+ pairs) draws them light and
+    unlabelled, the minimum over them bold, and the curve reaching that minimum in colour,
+    named in the legend (outside the axes when long)."""
+    return _save(distances_figure(tel, meta), out)
+
+
+def distances_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> Figure:
+    """The figure of :func:`distances`."""
     t = tel["t"]
     radii = meta.get("radii") or {}
     n = tel["dist_leader"].shape[1]
@@ -222,13 +345,32 @@ def distances(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Pa
         ("dist_leader", "UAV-leader", "leader", [_label(i) for i in range(n)]),
         ("dist_obstacle", "UAV-obstacle surface", "obstacle", [_label(i) for i in range(n)]),
     )
-    fig, axs = _fig(3, 1, (9.0, 9.0), sharex=True)
+    fig, axs = _fig(3, 1, (10.0, 9.0), sharex=True)
     for ax, (key, what, kind, labels) in zip(axs[:, 0], panels, strict=True):
-        d = tel[key]
-        for c in range(d.shape[1]):
-            ax.plot(t, d[:, c], color=_colour(c), lw=1.0, label=labels[c])
-        if d.shape[1] == 0:
-            ax.text(0.5, 0.5, "no pairs (one vehicle)", transform=ax.transAxes, ha="center")
+        d = np.asarray(tel[key], dtype=np.float64).reshape(t.shape[0], -1)
+        if d.shape[1] != len(labels):  # e.g. one column per (vehicle, obstacle)
+            labels = [f"{what} {c + 1}" for c in range(d.shape[1])]
+        finite = np.isfinite(d)
+        n_entries = 2
+        envelope = False
+        if d.shape[1] == 0 or not finite.any():
+            note = "no pairs (one vehicle)" if kind == "uav" else "none"
+            ax.text(0.5, 0.5, note, transform=ax.transAxes, ha="center")
+        elif d.shape[1] <= DIST_CURVES_MAX:
+            for c in range(d.shape[1]):
+                ax.plot(t, d[:, c], color=_colour(c), lw=1.0, label=labels[c])
+            n_entries += d.shape[1]
+        else:
+            ax.plot(t, d, color="0.75", lw=0.5, alpha=0.6)
+            ax.plot([], [], color="0.75", lw=0.5, label=f"each of {d.shape[1]}")
+            env = np.min(np.where(finite, d, np.inf), axis=1)
+            env[~np.isfinite(env)] = np.nan
+            ax.plot(t, env, color="k", lw=1.6, label="minimum")
+            k, c = np.unravel_index(np.nanargmin(np.where(finite, d, np.nan)), d.shape)
+            ax.plot(t, d[:, c], color="C3", lw=1.0,
+                    label=f"closest: {labels[c]} ({d[k, c]:.2f} m at {t[k]:.1f} s)")
+            n_entries += 3
+            envelope = True
         for name, style in (("sensing", "--"), ("danger", ":")):
             r = radii.get(f"{name}_{kind}")
             if r is not None:
@@ -236,10 +378,10 @@ def distances(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Pa
         ax.set_ylabel(f"{what}, m")
         ax.set_title(what, fontsize="medium")
         ax.grid(True, alpha=0.3)
-        _legend(ax, d.shape[1] + 2)
+        _legend(ax, n_entries, outside=envelope)
     axs[2, 0].set_xlabel("t, s")
     fig.suptitle(_title(meta, "Distances (dashed: sensing radius, dotted: danger radius)"))
-    return _save(fig, out)
+    return fig
 
 
 def observer_errors(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],

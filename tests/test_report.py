@@ -83,3 +83,87 @@ def test_module_main_exit_codes(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main([str(tmp_path / "empty")]) == 2
     assert "telemetry.npz" in capsys.readouterr().err
+
+
+def _bbox(fig, artist):
+    fig.canvas.draw()
+    return artist.get_window_extent(fig.canvas.get_renderer())
+
+
+def test_distances_at_16_uavs_keep_the_legend_off_the_curves():
+    """GIVEN 16 UAVs (120 pairs) WHEN the distances figure is drawn THEN the UAV-UAV panel has
+    a short legend (each pair light, the minimum envelope, the closest pair named with its
+    minimum) outside the axes, and the envelope is the minimum over the pairs; GIVEN 3 UAVs
+    THEN every pair has its own legend entry."""
+    from flightstack.report import distances_figure
+
+    tel, meta = random_telemetry(16, 50)
+    tel["dist_uav"][:] = 5.0
+    tel["dist_uav"][20, 37] = 1.25  # pair 37 is the closest, at t = 0.2 s
+    fig = distances_figure(tel, meta)
+    ax = fig.axes[0]
+    leg = ax.get_legend()
+    texts = [x.get_text() for x in leg.get_texts()]
+    assert len(texts) == 5, texts
+    assert texts[0] == "each of 120" and texts[1] == "minimum"
+    i, j = [(i, j) for i in range(16) for j in range(i + 1, 16)][37]
+    assert texts[2] == f"closest: UAV {i + 1}-{j + 1} (1.25 m at 0.2 s)"
+    lb, ab = _bbox(fig, leg), _bbox(fig, ax)
+    assert lb.x0 >= ab.x1, "legend overlaps the axes"
+    env = [ln for ln in ax.get_lines() if ln.get_label() == "minimum"][0]
+    np.testing.assert_allclose(env.get_ydata(), tel["dist_uav"].min(axis=1))
+    fig = distances_figure(*random_telemetry(3, 50))
+    texts = [x.get_text() for x in fig.axes[0].get_legend().get_texts()]
+    assert texts[:3] == ["UAV 1-2", "UAV 1-3", "UAV 2-3"]
+
+
+def test_obstacles_accept_one_or_several_and_radii_from_meta():
+    """GIVEN p_o as (K, 3) with obstacle_radius_m, (K, 2, 3) with obstacle_radii_m, (K, 2, 3)
+    with only obstacle_radius_m, and (K, 0, 3) WHEN the obstacles are read THEN they come back
+    with their radii (the list when it matches, else the single radius), none for M = 0."""
+    from flightstack.report import obstacles_of
+
+    k = 10
+    one = obstacles_of({"p_o": np.ones((k, 3))}, {"obstacle_radius_m": 2.2})
+    assert len(one) == 1 and one[0][1] == 2.2 and one[0][0].shape == (k, 3)
+    p2 = np.stack([np.zeros((k, 3)), np.ones((k, 3))], axis=1)
+    two = obstacles_of({"p_o": p2}, {"obstacle_radii_m": [0.5, 1.5], "obstacle_radius_m": 9.0})
+    assert [r for _, r in two] == [0.5, 1.5]
+    np.testing.assert_array_equal(two[1][0], np.ones((k, 3)))
+    assert [r for _, r in obstacles_of({"p_o": p2}, {"obstacle_radius_m": 1.0})] == [1.0, 1.0]
+    assert obstacles_of({"p_o": np.zeros((k, 0, 3))}, {"obstacle_radii_m": []}) == []
+
+
+def test_profile_draws_obstacle_circles_and_3d_has_equal_aspect():
+    """GIVEN a swarm climbing 40 m over 10 m of x, a 2 m obstacle crossing it and one parked
+    1000 m away WHEN the x-z profile and the 3-D view are drawn THEN the profile holds circles of
+    radius 2 m only (the far obstacle is outside the swarm's box and not drawn), and the 3-D
+    box aspect is proportional to the data ranges."""
+    from matplotlib.patches import Circle
+
+    from flightstack.report import profile_figure, trajectories_3d_figure
+
+    tel, meta = random_telemetry(4, 200)
+    t = tel["t"]
+    tel["p_W"] = np.zeros((200, 4, 3))
+    tel["p_W"][:, :, 0] = np.linspace(0.0, 10.0, 200)[:, None] + np.arange(4) * 3.0
+    tel["p_W"][:, :, 2] = np.linspace(0.0, 40.0, 200)[:, None]
+    tel["p_t"] = tel["p_W"][:, 0, :] - [3.0, 0.0, 0.0]
+    crossing = np.column_stack([np.linspace(-5, 20, 200), np.zeros(200), np.full(200, 20.0)])
+    far = np.full((200, 3), 1000.0)
+    tel["p_o"] = np.stack([crossing, far], axis=1)
+    meta["obstacle_radii_m"] = [2.0, 1.0]
+    fig = profile_figure(tel, meta, 0, "x-z")
+    circles = [p for p in fig.axes[0].patches if isinstance(p, Circle)]
+    assert circles and all(c.get_radius() == 2.0 for c in circles)
+    # the closest approach of the crossing obstacle to the swarm is among the circles
+    d = np.linalg.norm(tel["p_W"] - crossing[:, None, :], axis=-1).min(axis=1)
+    k = int(np.argmin(d))
+    assert any(np.allclose(c.center, (crossing[k, 0], crossing[k, 2])) for c in circles)
+    assert t.shape[0] == 200
+    fig3 = trajectories_3d_figure(tel, meta)
+    ax = fig3.axes[0]
+    ranges = np.array([np.ptp(ax.get_xlim()), np.ptp(ax.get_ylim()), np.ptp(ax.get_zlim())])
+    aspect = np.asarray(ax.get_box_aspect(), float)
+    np.testing.assert_allclose(aspect / aspect.max(), ranges / ranges.max(), rtol=1e-6)
+    assert ax.get_xlim()[1] < 100.0  # the far obstacle did not stretch the view
