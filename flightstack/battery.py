@@ -22,10 +22,9 @@ import math
 import os
 import re
 import shutil
-import sys
 import time
 import tomllib
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 
@@ -923,9 +922,3 @@ def check_scheduler_address(address: str) -> str:
         raise ConfigError("--scheduler", "scheduler", address,
                           "not a Dask scheduler address (e.g. tcp://127.0.0.1:8786)")
     return address
-
-
-def main_entry(argv: Iterable[str] | None = None) -> int:  # pragma: no cover - bench script
-    from flightstack.cli import main
-
-    return main(["battery", *(argv if argv is not None else sys.argv[1:])])
