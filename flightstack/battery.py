@@ -417,12 +417,11 @@ def _block_choice(values: Sequence, seed: int, dim: int, j: int):
     return values[int(perm[j % m])]
 
 
-def generate_spec(seed: int, j: int, duration_s: float | None = None) -> dict:
+def generate_spec(seed: int, j: int) -> dict:
     """Scenario ``j`` of seed ``seed`` as a plain dict (dimensions, arrays, expressions).
 
-    With ``duration_s`` the flight lasts exactly that long and the encounters are placed at
-    the same fractions of it; otherwise the duration is drawn in DURATION_S and extended (up
-    to DURATION_MAX_S) so that RECOVERY_S follow the last encounter.
+    The duration is drawn in DURATION_S and extended (up to DURATION_MAX_S) so that RECOVERY_S
+    follow the last encounter. (A shorter flight, ``--duration``, cuts the same scenario.)
     """
     paper = _paper_doc()
     dims = {
@@ -452,8 +451,7 @@ def generate_spec(seed: int, j: int, duration_s: float | None = None) -> dict:
             break
     if x0 is None:
         raise RuntimeError(f"scenario {j}: no valid start for {dims}")
-    fixed = duration_s is not None
-    duration = float(duration_s) if fixed else float(round(rng.uniform(*DURATION_S)))
+    duration = float(round(rng.uniform(*DURATION_S)))
     obstacles: list[dict] = []
     window: tuple = (None, None)
     placement = None
@@ -473,12 +471,12 @@ def generate_spec(seed: int, j: int, duration_s: float | None = None) -> dict:
                    for k, f in zip(kinds, fracs, strict=True)]
             d_try = duration
             first, last, clear = encounter_window(obs, lc1, h, x0, d_try)
-            if not fixed and last is not None and last + RECOVERY_S > d_try:
+            if last is not None and last + RECOVERY_S > d_try:
                 d_try = float(min(DURATION_MAX_S, math.ceil(last + RECOVERY_S)))
                 first, last, clear = encounter_window(obs, lc1, h, x0, d_try)
             checks = (clear >= CLEAR_START_M,
                       first is None or first >= FIRST_ENCOUNTER_FRAC * d_try,
-                      fixed or last is None or last + RECOVERY_S <= d_try)
+                      last is None or last + RECOVERY_S <= d_try)
             score = (sum(checks), clear)
             if best is None or score > best[0]:
                 best = (score, obs, d_try, (first, last), checks)
@@ -606,8 +604,7 @@ def scenario_toml(spec: Mapping, fmt: str) -> tuple[str, int]:
     return "\n".join(lines).rstrip() + "\n", written
 
 
-def write_battery(out: Path, count: int, seed: int, duration_s: float | None = None,
-                  fmt: str | None = None) -> list[dict]:
+def write_battery(out: Path, count: int, seed: int, fmt: str | None = None) -> list[dict]:
     """Write ``count`` scenario files into ``out/scenarios/`` (with the vehicle file and
     ``index.json``); return the specs with their ``file``."""
     fmt = fmt or loader_obstacle_format()
@@ -617,7 +614,7 @@ def write_battery(out: Path, count: int, seed: int, duration_s: float | None = N
     shutil.copyfile(veh, sdir / VEHICLE_FILE)
     specs = []
     for j in range(count):
-        spec = generate_spec(seed, j, duration_s)
+        spec = generate_spec(seed, j)
         text, written = scenario_toml(spec, fmt)
         path = sdir / f"{spec['name']}.toml"
         path.write_text(text)
@@ -630,7 +627,7 @@ def write_battery(out: Path, count: int, seed: int, duration_s: float | None = N
         "obstacles": [{k: o[k] for k in ("kind", "radius_m", "chi_mps", "t_encounter_s")}
                       for o in s["obstacles"]]} for s in specs]
     (sdir / "index.json").write_text(json.dumps(
-        {"seed": seed, "count": count, "duration_s": duration_s, "obstacle_format": fmt,
+        {"seed": seed, "count": count, "obstacle_format": fmt,
          "scenarios": index}, indent=1) + "\n")
     return specs
 
@@ -879,7 +876,7 @@ def run_battery(out: Path, *, count: int, seed: int, duration_s: float | None = 
     say = log or (lambda _msg: None)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    specs = write_battery(out, count, seed, duration_s)
+    specs = write_battery(out, count, seed)
     say(f"wrote {len(specs)} scenario files to {out / 'scenarios'}")
     if write_only:
         return {"scenarios": len(specs), "written_only": True}

@@ -102,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", type=Path, metavar="DIR",
                    help="output folder (default: runs/battery-s<seed>-<UTC timestamp>)")
     b.add_argument("--duration", type=_positive_float, metavar="S",
-                   help="every flight lasts S seconds (encounters at the same fractions)")
+                   help="fly every scenario S seconds (cut short like `sim --duration`; "
+                        "the files keep their own duration)")
     b.add_argument("--firmware", type=_nonneg_int, default=0, metavar="K",
                    help="also fly the first K scenarios through the firmware path, noise on")
     b.add_argument("--write-only", action="store_true", help="only write the scenario files")

@@ -177,7 +177,7 @@ def test_dask_cluster_gives_the_local_results(tmp_path):
     process THEN the metrics are identical (the flight is deterministic)."""
     from dask.distributed import LocalCluster
 
-    specs = bat.write_battery(tmp_path, 2, SEED, duration_s=0.3)
+    specs = bat.write_battery(tmp_path, 2, SEED)
     jobs = [(s["file"], 0.3, False) for s in specs]
     local = [bat.fly_one(*j) for j in jobs]
     with LocalCluster(host="127.0.0.1", dashboard_address=None, n_workers=2,
@@ -198,9 +198,10 @@ SLICE_S = 8.0
 
 @pytest.mark.slow
 def test_battery_slice_keeps_every_danger_radius(tmp_path):
-    """GIVEN the first 10 scenarios of seed 1 flown 8 s each (every graph, obstacle kind,
-    start and disturbance; the encounters at the same fractions of the flight) WHEN flown on
-    the local cores THEN every one completes and no distance falls below its danger radius."""
+    """GIVEN the first 10 scenarios of seed 1 (every graph, obstacle kind, start and
+    disturbance) flown their first 8 s (the start transient: close pairs, far starts crossing
+    each other; the obstacle encounters come later) WHEN flown on the local cores THEN every one
+    completes and no distance falls below its danger radius."""
     s = bat.run_battery(tmp_path, count=SLICE, seed=SEED, duration_s=SLICE_S, plots=False)
     rows = json.loads((tmp_path / "battery.json").read_text())
     assert len(rows) == SLICE and not s["errors"]
