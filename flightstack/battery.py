@@ -884,13 +884,22 @@ def run_battery(out: Path, *, count: int, seed: int, duration_s: float | None = 
     jobs += [(s["file"], duration_s, True) for s in specs[:firmware]]
     spec_of = {s["file"]: s for s in specs}
 
+    partial = open(out / "battery.partial.jsonl", "w")  # closed below
+
     def progress(i: int, total: int, m: dict) -> None:
+        # Each flight as it ends, so an interrupted battery keeps what it flew.
+        row = result_row(spec_of[m["file"]], m)
+        partial.write(json.dumps({k: _clean(row.get(k)) for k in COLUMNS}) + "\n")
+        partial.flush()
         tag = "VIOLATION " if m.get("collision") else ""
         err = f" error {m['error']}" if m.get("error") else ""
         say(f"[{i}/{total}] {Path(m['file']).stem} ({m['mode']}) {tag}"
             f"margin {_f(m.get('danger_margin_m'))} m{err}")
 
-    results = run_jobs(jobs, scheduler=scheduler, workers=workers, progress=progress)
+    try:
+        results = run_jobs(jobs, scheduler=scheduler, workers=workers, progress=progress)
+    finally:
+        partial.close()
     rows = [result_row(spec_of[m["file"]], m) for m in results]
     write_results(out, rows)
     s = summarise(rows)
