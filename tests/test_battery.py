@@ -208,3 +208,32 @@ def test_battery_slice_keeps_every_danger_radius(tmp_path):
     bad = [(r["name"], r["danger_margin_m"]) for r in rows if r["danger_violation"]]
     assert not bad, f"danger radius violated (name, min distance - danger radius): {bad}"
     assert all(r["completed"] for r in rows)
+
+
+@pytest.mark.slow
+def test_run_battery_writes_table_summary_and_worst_case_plots(tmp_path):
+    """GIVEN 3 scenarios flown 0.3 s, the first also through the firmware path WHEN the
+    battery runs on 2 local processes THEN battery.csv/.json hold 4 rows with every column
+    (the firmware one marked), summary.md the counts, and each worst case a run folder with
+    the standard plots."""
+    import csv
+
+    s = bat.run_battery(tmp_path, count=3, seed=SEED, duration_s=0.3, firmware=1, workers=2)
+    rows = json.loads((tmp_path / "battery.json").read_text())
+    assert [r["mode"] for r in rows] == ["sim", "sim", "sim", "sim-firmware"]
+    assert all(r["error"] is None and r["completed"] for r in rows), rows
+    assert all(set(r) == set(bat.COLUMNS) for r in rows)
+    with open(tmp_path / "battery.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 4 and tuple(table[0]) == bat.COLUMNS
+    assert table[0]["name"] == rows[0]["name"] == "battery-s1-000"
+    assert len((tmp_path / "battery.partial.jsonl").read_text().splitlines()) == 4
+    md = (tmp_path / "summary.md").read_text()
+    assert f"- danger-radius violations: {s['danger_violations']}" in md
+    assert "firmware path (sensor noise on): 1 flown" in md
+    worst = {r["name"] for key in ("worst_margin", "worst_stuck", "worst_excursion")
+             for r in s[key][:1]}
+    assert worst and {p.name for p in (tmp_path / "worst").iterdir()} == worst
+    for name in worst:
+        assert (tmp_path / "worst" / name / "distances.png").stat().st_size > 1000
+        assert (tmp_path / "worst" / name / "metrics.json").is_file()
