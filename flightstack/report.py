@@ -94,6 +94,24 @@ def _swarm_limits(tel: Mapping[str, np.ndarray], pad: float) -> tuple[np.ndarray
     return allp.min(axis=0) - pad, allp.max(axis=0) + pad
 
 
+#: Profiles: the shorter axis range is at least this fraction of the longer one.
+PROFILE_MIN_RATIO = 0.5
+
+
+def _widened(a: tuple[float, float], b: tuple[float, float],
+             ratio: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The ranges ``a`` and ``b``, the shorter widened about its centre to ``ratio`` x the
+    longer."""
+    la, lb = a[1] - a[0], b[1] - b[0]
+    if lb < ratio * la:
+        c, half = (b[0] + b[1]) / 2, ratio * la / 2
+        b = (c - half, c + half)
+    elif la < ratio * lb:
+        c, half = (a[0] + a[1]) / 2, ratio * lb / 2
+        a = (c - half, c + half)
+    return a, b
+
+
 def _snapshot_indices(tel: Mapping[str, np.ndarray], centres: np.ndarray,
                       n_snap: int = 8) -> np.ndarray:
     """Sample indices at which an obstacle is drawn: evenly spaced in time, plus its closest
@@ -212,8 +230,11 @@ def profile_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], c0
             ax.annotate(f"{tel['t'][k]:.0f} s", (c[k, c0], c[k, 2]), fontsize="x-small",
                         color="0.35", ha="center", va="center")
         n_extra += 1
-    ax.set_xlim(lo[c0], hi[c0])
-    ax.set_ylim(lo[2], hi[2])
+    # Equal axes; the shorter range is widened (centred) to at least PROFILE_MIN_RATIO of the
+    # longer one, so that a flat or a tall swarm still fills the axes.
+    (x0, x1), (z0, z1) = _widened((lo[c0], hi[c0]), (lo[2], hi[2]), PROFILE_MIN_RATIO)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(z0, z1)
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel(f"{AXES[c0]}, m")
     ax.set_ylabel("z (up), m")
@@ -235,7 +256,9 @@ def profile_yz(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: P
 
 def _settle_line(ax: object, meta: Mapping[str, object]) -> None:
     s = meta.get("settle_window_s")
-    if s is not None:
+    t_end = meta.get("duration_s")
+    # (a flight cut short of its scenario's window: no line beyond the data)
+    if s is not None and (t_end is None or float(s) <= float(t_end)):
         ax.axvline(float(s), color="0.4", ls=":", lw=1)
 
 
