@@ -778,6 +778,28 @@ def _worst(rows: Sequence[Mapping], key: str, largest: bool, k: int) -> list[Map
     return sorted(have, key=lambda r: r[key], reverse=largest)[:k]
 
 
+#: Dimensions broken down in the summary.
+SUMMARY_DIMENSIONS = ("obstacle", "start", "graph", "shape", "leader", "disturbance", "n")
+
+
+def _by_dimension(flown: Sequence[Mapping]) -> dict:
+    """``{dimension: {value: {"flown", "violations", "formed"}}}`` over the flown rows."""
+    out: dict = {}
+    for dim in SUMMARY_DIMENSIONS:
+        table: dict = {}
+        for r in flown:
+            if dim not in r:
+                continue
+            c = table.setdefault(str(r[dim]), {"flown": 0, "violations": 0, "formed": 0})
+            c["flown"] += 1
+            c["violations"] += int(bool(r.get("danger_violation")))
+            c["formed"] += int(r.get("formation_time_0.1_s") is not None)
+        if table:
+            keys = sorted(table, key=lambda v: (len(v), v)) if dim == "n" else sorted(table)
+            out[dim] = {v: table[v] for v in keys}
+    return out
+
+
 def summarise(rows: Sequence[Mapping], k: int = 3) -> dict:
     """Counts and the worst cases of the ``sim`` rows (firmware rows are counted apart)."""
     sim = [r for r in rows if r.get("mode") == "sim"]
@@ -801,6 +823,7 @@ def summarise(rows: Sequence[Mapping], k: int = 3) -> dict:
         "worst_margin": _worst(flown, "danger_margin_m", False, k),
         "worst_stuck": _worst(flown, "stuck_time_s", True, k),
         "worst_excursion": _worst(flown, "peak_excursion_m", True, k),
+        "by_dimension": _by_dimension(flown),
         "firmware": {"flown": len(fw),
                      "danger_violations": sum(1 for r in fw if r.get("danger_violation")),
                      "violating": [r["name"] for r in fw if r.get("danger_violation")]},
@@ -844,6 +867,13 @@ def summary_markdown(s: Mapping, meta: Mapping) -> str:
                   "|" + "---|" * len(cols)]
         for r in s[key]:
             lines.append("| " + " | ".join(_f(r.get(c)) for c in cols) + " |")
+    if s["by_dimension"]:
+        lines += ["", "## By dimension (flown / danger-radius violations / formed within 0.1 m)",
+                  ""]
+        for dim, table in s["by_dimension"].items():
+            cells = [f"{v}: {c['flown']} / {c['violations']} / {c['formed']}"
+                     for v, c in table.items()]
+            lines.append(f"- {dim}: " + "; ".join(cells))
     if s["violating"]:
         lines += ["", "## Violating the danger radius", "", ", ".join(s["violating"])]
     return "\n".join(lines) + "\n"

@@ -119,13 +119,16 @@ def test_summary_counts_and_worst_cases():
     """GIVEN hand-made result rows WHEN summarised THEN violations, the formed percentage and
     the worst cases by margin, stuck time and excursion are the constructed ones."""
     rows = [
-        {"name": "a", "mode": "sim", "danger_violation": False, "danger_margin_m": 1.0,
+        {"name": "a", "mode": "sim", "obstacle": "none",
+         "danger_violation": False, "danger_margin_m": 1.0,
          "formation_time_0.1_s": 9.0, "stuck_time_s": 0.0, "peak_excursion_m": 0.5,
          "completed": True, "error": None},
-        {"name": "b", "mode": "sim", "danger_violation": True, "danger_margin_m": -0.3,
+        {"name": "b", "mode": "sim", "obstacle": "static",
+         "danger_violation": True, "danger_margin_m": -0.3,
          "formation_time_0.1_s": None, "stuck_time_s": 7.0, "peak_excursion_m": 0.1,
          "completed": True, "error": None},
-        {"name": "c", "mode": "sim", "danger_violation": False, "danger_margin_m": 0.2,
+        {"name": "c", "mode": "sim", "obstacle": "none",
+         "danger_violation": False, "danger_margin_m": 0.2,
          "formation_time_0.1_s": 12.0, "stuck_time_s": 1.0, "peak_excursion_m": 4.0,
          "completed": False, "error": None},
         {"name": "d", "mode": "sim", "error": "RuntimeError: x", "completed": False},
@@ -141,6 +144,11 @@ def test_summary_counts_and_worst_cases():
     assert [r["name"] for r in s["worst_stuck"]] == ["b", "c", "a"]
     assert [r["name"] for r in s["worst_excursion"]] == ["c", "a", "b"]
     assert s["firmware"] == {"flown": 1, "danger_violations": 1, "violating": ["a"]}
+    assert s["by_dimension"]["obstacle"] == {
+        "none": {"flown": 2, "violations": 0, "formed": 2},
+        "static": {"flown": 1, "violations": 1, "formed": 0}}
+    md = bat.summary_markdown(s, {"seed": 1, "command": "x", "wall_s": 1.0, "runner": "y"})
+    assert "- obstacle: none: 2 / 0 / 2; static: 1 / 1 / 0" in md
 
 
 @pytest.mark.parametrize(("args", "key"), [
