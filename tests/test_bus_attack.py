@@ -196,6 +196,11 @@ def test_forged_frames_without_the_key_change_nothing(tmp_path, repo_root):
     for name, arr in tel_clean.items():
         np.testing.assert_array_equal(arr, tel_att[name], err_msg=name)
 
+    print(f"\nattack: put {counts}; vehicle 0..3 counted "
+          + "; ".join(f"auth_failed {b['auth_failed']}, malformed {b['malformed']}, "
+                      f"stale {b['stale']}" for b in bus_att)
+          + f"; final formation error {m_att['final_formation_error_m']!r} m (clean "
+          f"{m_clean['final_formation_error_m']!r} m)")
     for i in range(N):
         assert (bus_clean[i]["auth_failed"], bus_clean[i]["malformed"]) == (0, 0)
         b = bus_att[i]

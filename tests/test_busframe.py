@@ -325,3 +325,18 @@ def test_guard_sim_time_against_the_step():
     assert g.check_state(_frame(3, t_s=0.006 + 0.0101)) == (Verdict.TIME, 0)
     assert g.check_state(_frame(3, t_s=30.0)) == (Verdict.TIME, 0)
     assert g.last_seq[0] == 2
+
+
+def test_codec_is_pure():
+    """GIVEN a fresh interpreter WHEN comms.busframe is imported THEN neither zenoh nor any
+    socket-level module of the transport is loaded (the codec stays testable without Zenoh)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys, comms.busframe; "
+            "bad = [m for m in ('zenoh', 'comms.bus', 'socket') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
