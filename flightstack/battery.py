@@ -477,12 +477,16 @@ def generate_spec(seed: int, j: int) -> dict:
             checks = (clear >= CLEAR_START_M,
                       first is None or first >= FIRST_ENCOUNTER_FRAC * d_try,
                       last is None or last + RECOVERY_S <= d_try)
-            score = (sum(checks), clear)
+            # The start clearance first (the loader refuses a start within a danger radius).
+            score = (checks[0], sum(checks), clear)
             if best is None or score > best[0]:
                 best = (score, obs, d_try, (first, last), checks)
             if all(checks):
                 break
         _, obstacles, duration, window, checks = best
+        if not checks[0]:
+            raise RuntimeError(f"scenario {j}: no obstacle placement clear of the start for "
+                               f"{dims}")
         placement = "ok" if all(checks) else "relaxed: " + ", ".join(
             name for name, ok in zip(("start clearance", "first encounter", "recovery"),
                                      checks, strict=True) if not ok)
