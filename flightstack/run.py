@@ -440,6 +440,12 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                     time.sleep(0.05)
                 break
             time.sleep(0.1)
+        # the SITL may notice a dead vehicle (its link resets) before this loop polls it: name
+        # a vehicle killed by a signal, not only the SITL's reason
+        for name, p in procs.items():
+            code = p.poll()
+            if name != "sitl" and name not in failed_first and code is not None and code < 0:
+                failed_first[name] = _log_tail(out / f"{name}.log")
         if progress:
             line = _progress(out, duration, t_start)
             print((line or "") + "\n", end="", file=sys.stderr)
