@@ -37,7 +37,7 @@ from flightstack.distributed import (
     vehicle_attitude_step,
     vehicle_position_step,
 )
-from flightstack.euler import body_torque_from_euler, coriolis_terms, euler_torque_from_body_trig
+from flightstack.euler import body_torque_from_euler
 from flightstack.observers import (
     force_observer_init,
     force_observer_step,
@@ -45,8 +45,14 @@ from flightstack.observers import (
     torque_observer_step,
 )
 from flightstack.position_law import PositionOutput, field_membership, position_law
-from mixers.allocation import speeds_from_wrench, wrench_tuple_from_speeds
-from sitl.dynamics import PlantState, applied_wrench, plant_rk4_step, specific_force_W
+from mixers.airframe import (  # noqa: F401 (initial_state, tau_p_integrand re-exported)
+    PlantState,
+    applied_wrench,
+    initial_state,
+    tau_p_integrand,
+)
+from mixers.allocation import speeds_from_wrench
+from sitl.dynamics import plant_rk4_step, specific_force_W
 
 
 class ChainConfig(NamedTuple):
@@ -120,34 +126,6 @@ class Telemetry(NamedTuple):
     dist_leader: np.ndarray
     dist_obstacle: np.ndarray
     sigma: np.ndarray
-
-
-def tau_p_integrand(state, params):
-    """``tau_Theta - p`` of every vehicle (Eq. (32)'s known part), from the actual rotor speeds.
-
-    Scalar per vehicle (no small-array temporaries); same operations and order as
-    ``euler_torque_from_body(Theta, tau_B) - coriolis_p_term(Theta, Theta_dot, I)`` with
-    ``tau_B`` from :func:`sitl.dynamics.applied_wrench`, so bit-identical to that composition.
-    """
-    n = state.p_W.shape[0]
-    out = np.empty((n, 3))
-    for i in range(n):
-        # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
-        _thrust, tau1, tau2, tau3 = wrench_tuple_from_speeds(state.omega[i], params.kf,
-                                                             params.ktau, params.arm_l)
-        c_phi = np.cos(state.Theta[i, 0])
-        s_phi = np.sin(state.Theta[i, 0])
-        c_th = np.cos(state.Theta[i, 1])
-        s_th = np.sin(state.Theta[i, 1])
-        # tau_Theta = W^T tau_B
-        t0, t1, t2 = euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th, (tau1, tau2, tau3))
-        # p = (C - J_dot) Theta_dot   (Eqs. (5), (32))
-        _c, p = coriolis_terms(c_phi, s_phi, c_th, s_th, state.Theta_dot[i], params.inertia[i])
-        # integrand = tau_Theta - p
-        out[i, 0] = t0 - p[0]
-        out[i, 1] = t1 - p[1]
-        out[i, 2] = t2 - p[2]
-    return out
 
 
 def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf, ktau, arm_l,
@@ -364,9 +342,3 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
             int_tau_p = int_tau_p + 0.5 * hp * (f_prev + f_next)
             f_prev = f_next
     return state, n_log, ok
-
-
-def initial_state(p0, omega_hover, n):
-    """Plant state at rest at ``p0`` (N, 3), level, rotors spinning at ``omega_hover``."""
-    return PlantState(p0.copy(), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)),
-                      np.full((n, 4), omega_hover))

@@ -45,10 +45,10 @@ from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleL
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
 from flightstack.params import ParamTable, param_specs
-from flightstack.sim import build
+from flightstack.setup import vehicle_setup
+from mixers.airframe import PlantParams, PlantState
 from mixers.output import OutputParams, initial_output_state, output_step, reorder
-from sitl.dynamics import PlantParams, PlantState
-from sitl.sensors import MAG_FIELD_W, load_sensors
+from mixers.vehicle import MAG_FIELD_W, load_sensors
 
 #: dt clamp from sensor timestamps, s (PX4 clamps its controllers' dt to 0.2-20 ms).
 DT_MIN_S = 0.0002
@@ -111,11 +111,12 @@ class LoopCounters:
 class Firmware:
     """Controller state of vehicle ``vehicle_id`` and its step (see the module docstring)."""
 
-    def __init__(self, scn, vehicle_id: int, kern: dict, *, duration_s: float | None = None,
-                 noise: bool | None = None) -> None:
-        built = build(scn, duration_s=duration_s)
-        state0, cfg, plant, apf, afr, n_log = (built.state0, built.cfg, built.plant, built.apf,
-                                               built.airframe, built.n_log)
+    def __init__(self, scn, vehicle_id: int, kern: dict, *, noise: bool,
+                 duration_s: float | None = None) -> None:
+        built = vehicle_setup(scn, duration_s=duration_s)
+        cfg = built   # the vehicle and grid fields (mass, inertia, g, dt_control, ...)
+        state0, plant, apf, afr, n_log = (built.state0, built.plant, built.apf, built.airframe,
+                                          built.n_log)
         fobs_p, tobs_p, pos_p, att_p = built.fobs, built.tobs, built.pos, built.att
         self.saf_p = built.saf
         if built.info["variant"] != "engineered":
@@ -128,7 +129,8 @@ class Firmware:
             raise ConfigError("--id", "id", i, f"must be in 0..{n - 1} for this scenario")
         fw = scn.firmware
         self.i, self.n, self.kern = i, n, kern
-        self.noise = scn.sitl.noise if noise is None else bool(noise)
+        # noisy sensors (the caller knows what feeds this vehicle): observers low-passed
+        self.noise = bool(noise)
         self.fw = fw
         self.g = cfg.g
         self.g_W = np.array([0.0, 0.0, cfg.g])   # gravity, world (z up)
@@ -548,8 +550,8 @@ class Firmware:
 class VehicleCore:
     """The firmware behind its HIL codec and its autopilot: bytes in, bytes and bus messages out."""
 
-    def __init__(self, scn, vehicle_id: int, kern: dict, *, duration_s: float | None = None,
-                 noise: bool | None = None, wait_gcs: bool = False) -> None:
+    def __init__(self, scn, vehicle_id: int, kern: dict, *, noise: bool,
+                 duration_s: float | None = None, wait_gcs: bool = False) -> None:
         sp = scn.sitl
         tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
         self.firmware = Firmware(scn, vehicle_id, kern, duration_s=duration_s, noise=noise)

@@ -13,7 +13,7 @@ import time
 
 from comms.busframe import BusKey, CodecError, decode_state, encode_state, new_epoch
 from flightstack.firmware import VehicleCore
-from flightstack.sim import kernel
+from flightstack.kernels import firmware_kernel, kernel
 from sitl.core import SitlCore
 
 
@@ -23,9 +23,10 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
 
     Returns ``(sitl_core, vehicle_cores, info)``; ``progress(t_s)`` is called now and then.
     """
-    kern = kernel(True)
+    kern = firmware_kernel(True)   # what each vehicle process compiles (no plant, no chain)
     sitl = SitlCore(scn, duration_s=duration_s, noise=noise)
-    vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise)
+    # the vehicles' sensors are as noisy as the SITL makes them
+    vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=sitl.world.noise)
                 for i in range(sitl.n)]
     key = BusKey.generate()
     epochs = [new_epoch() for _ in range(sitl.n)]
@@ -95,7 +96,8 @@ def run_replay(scn, out_dir, *, duration_s: float | None = None, noise: bool | N
     def show(t_s: float) -> None:
         print(f"\r  t = {t_s:6.2f} s", end="", file=sys.stderr, flush=True)
 
-    kernel(True)  # compile (or load the cache) before timing
+    kernel(True)  # compile (or load the cache) before timing: the SITL's kernels
+    firmware_kernel(True)  # and the vehicles'
     sitl, vehicles, info = replay(scn, duration_s=duration_s, noise=noise,
                                   progress=show if progress else None)
     if progress:

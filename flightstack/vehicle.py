@@ -35,6 +35,7 @@ from comms.bus import (
 from comms.gcs import GcsLink
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
+from flightstack.kernels import firmware_kernel
 from flightstack.params import load_params
 from flightstack.record import (
     EXIT_NO_SPACE,
@@ -45,7 +46,6 @@ from flightstack.record import (
     is_no_space,
     record_to_npz,
 )
-from flightstack.sim import kernel
 
 #: While no HIL data arrives, the ground-station link is served this often (s, wall clock).
 GCS_IDLE_S = 0.2
@@ -134,8 +134,10 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     bus_stats: dict = {}
     t_start = time.perf_counter()
     try:
-        kern = kernel(True)
-        core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noise, wait_gcs=wait_gcs)
+        kern = firmware_kernel(True)
+        # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
+        noisy = scn.sitl.noise if noise is None else bool(noise)
+        core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noisy, wait_gcs=wait_gcs)
         fw = core.firmware
         ap = core.autopilot
         rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})

@@ -5,7 +5,8 @@ One vehicle file feeds both the mixer (Eq. (6), ``mixers.allocation``) and the p
 none of these values; ``scenarios/quad_1200g.toml`` documents the chosen ones and their sources.
 
 File layout: an ``[airframe]`` table holding exactly the keys of :data:`AIRFRAME_KEYS`, and an
-optional ``[sensors]`` table read by :func:`sitl.sensors.load_sensors` (noise, biases, rates).
+optional ``[sensors]`` table read by :func:`load_sensors` into :class:`SensorModel` (noise,
+biases), which the SITL's sensors draw from and the firmware's filters are tuned to.
 Every mistake raises :class:`flightstack.errors.ConfigError` naming file, key, value, reason.
 
 Symbol table (paper -> code): k_if -> ``kf``, k_itau -> ``ktau``, l_i -> ``arm_l``; rotor
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flightstack.errors import ConfigError
+from flightstack.scenario import param, parse_section
 
 #: Keys of the ``[airframe]`` table: name -> (unit, description).
 AIRFRAME_KEYS: dict[str, tuple[str, str]] = {
@@ -137,3 +139,37 @@ def load_vehicle(path: str | Path) -> Airframe:
         raise ConfigError(file, "airframe.pwm_min_us", table["pwm_min_us"],
                           f"must be < pwm_max_us = {values['pwm_max_us']}")
     return Airframe(source=file, **values)
+
+
+#: Earth's magnetic field at the default home (Zurich, WMM 2025: ~0.216 G north, ~0.424 G
+#: down, declination ~3 deg, neglected), world ENU, gauss.
+MAG_FIELD_W = (0.0, 0.216, -0.424)
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """The ``[sensors]`` table of a vehicle file (discrete-time standard deviations)."""
+
+    accel_noise_std: float = param(
+        default=0.0416, unit="m/s^2", ge=0.0,
+        doc="white noise per sample; PX4 SITL's 0.00186 m/s^2/sqrt(Hz) at 500 Hz")
+    accel_bias_std: float = param(default=0.01, unit="m/s^2", ge=0.0, doc="turn-on bias")
+    gyro_noise_std: float = param(
+        default=0.0042, unit="rad/s", ge=0.0,
+        doc="white noise per sample; PX4 SITL's 0.000187 rad/s/sqrt(Hz) at 500 Hz")
+    gyro_bias_std: float = param(default=0.001, unit="rad/s", ge=0.0, doc="turn-on bias")
+    mag_noise_std: float = param(default=0.002, unit="gauss", ge=0.0, doc="white noise")
+    baro_noise_std: float = param(default=0.05, unit="m", ge=0.0,
+                                  doc="white noise of the pressure altitude")
+    gps_pos_std: float = param(default=0.02, unit="m", ge=0.0,
+                               doc="horizontal position noise (RTK-class receiver)")
+    gps_alt_std: float = param(default=0.03, unit="m", ge=0.0, doc="vertical position noise")
+    gps_vel_std: float = param(default=0.02, unit="m/s", ge=0.0, doc="velocity noise")
+
+
+def load_sensors(vehicle_file: str | Path) -> SensorModel:
+    """The ``[sensors]`` table of ``vehicle_file`` (defaults when absent); ConfigError if wrong."""
+    file = str(vehicle_file)
+    with open(vehicle_file, "rb") as fh:
+        doc = tomllib.load(fh)
+    return parse_section(SensorModel, doc.get("sensors", {}), file, "sensors", {})

@@ -34,8 +34,6 @@ d_i, tau_di             ``d_W`` (N, 3) N, ``tau_d`` (N, 3) N m (Euler coordinate
 ======================  ====================================================
 """
 
-from typing import NamedTuple
-
 import numpy as np
 
 from flightstack.euler import (
@@ -43,73 +41,13 @@ from flightstack.euler import (
     euler_torque_from_body_trig,
     solve3_scalar,
 )
+from mixers.airframe import (  # noqa: F401 (re-exported: the plant's names)
+    PlantParams,
+    PlantState,
+    applied_wrench,
+    thrust_direction_W,
+)
 from mixers.allocation import wrench_tuple_from_speeds
-
-
-class PlantParams(NamedTuple):
-    """Physical parameters of N vehicles sharing one airframe (SI)."""
-
-    mass: np.ndarray  # (N,) kg
-    inertia: np.ndarray  # (N, 3) kg m^2, diagonal of the body inertia I
-    g: float  # m/s^2
-    kf: float  # N/(rad/s)^2
-    ktau: float  # N m/(rad/s)^2
-    arm_l: float  # m
-    tau_motor: float  # s
-    omega_min: float  # rad/s
-    omega_max: float  # rad/s
-
-
-class PlantState(NamedTuple):
-    """State of N vehicles (or, returned by :func:`plant_derivative`, its time derivative)."""
-
-    p_W: np.ndarray  # (N, 3) m, world ENU  # noqa: N815 - frame suffix
-    v_W: np.ndarray  # (N, 3) m/s, world ENU  # noqa: N815
-    Theta: np.ndarray  # (N, 3) rad, [phi, theta, psi] ZYX  # noqa: N815 - paper symbol
-    Theta_dot: np.ndarray  # (N, 3) rad/s  # noqa: N815
-    omega: np.ndarray  # (N, 4) rad/s, rotor speeds
-
-
-def applied_wrench(state, params):
-    """Eqs. (6), (7): ``u_W = R_WB [0, 0, T]``, ``T``, ``tau_B`` from the actual rotor speeds.
-
-    Returns ``(u_W (N, 3), thrust (N,), tau_B (N, 3))``.
-    """
-    n = state.p_W.shape[0]
-    u_W = np.zeros((n, 3))  # noqa: N806
-    thrust = np.zeros(n)
-    tau_B = np.zeros((n, 3))  # noqa: N806
-    for i in range(n):
-        # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
-        T, tau1, tau2, tau3 = wrench_tuple_from_speeds(  # noqa: N806 - paper symbol
-            state.omega[i], params.kf, params.ktau, params.arm_l)
-        r02, r12, r22 = thrust_direction_W(state.Theta[i])
-        thrust[i] = T
-        # u = R_WB [0, 0, T]   (Eq. (7))
-        u_W[i, 0] = r02 * T
-        u_W[i, 1] = r12 * T
-        u_W[i, 2] = r22 * T
-        tau_B[i, 0] = tau1
-        tau_B[i, 1] = tau2
-        tau_B[i, 2] = tau3
-    return u_W, thrust, tau_B
-
-
-def thrust_direction_W(Theta):  # noqa: N802 N803 - frame suffix, paper symbol
-    """Third column of Eq. (1)'s ``R_WB`` (the body z axis in the world), as a 3-tuple.
-
-    Same expressions as :func:`flightstack.euler.rotation_matrix` (``r13, r23, r33``).
-    """
-    c_phi = np.cos(Theta[0])
-    s_phi = np.sin(Theta[0])
-    c_th = np.cos(Theta[1])
-    s_th = np.sin(Theta[1])
-    c_psi = np.cos(Theta[2])
-    s_psi = np.sin(Theta[2])
-    # r13 = C psi S theta C phi + S psi S phi, r23 = S psi S theta C phi - C psi S phi,
-    # r33 = C theta C phi
-    return (c_psi * s_th * c_phi + s_psi * s_phi, s_psi * s_th * c_phi - c_psi * s_phi,
-            c_th * c_phi)
 
 
 def specific_force_W(state, d_W, params):  # noqa: N802 N803 - frame suffix

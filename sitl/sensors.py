@@ -1,7 +1,8 @@
 """Sensor models of the SITL: IMU, magnetometer, barometer and GPS, seeded.
 
 The values live in the vehicle file's ``[sensors]`` table (``scenarios/quad_1200g.toml`` cites
-their sources); every key has a default. Noise is white Gaussian per sample, biases are drawn
+their sources), read by :func:`mixers.vehicle.load_sensors` (the firmware's filters read the
+same table); every key has a default. Noise is white Gaussian per sample, biases are drawn
 once per vehicle at start (turn-on bias). One ``numpy.random.Generator`` per vehicle, seeded with
 ``(seed, vehicle_id)``, draws in a fixed order, so a run is reproducible sample for sample.
 
@@ -12,46 +13,11 @@ to MAVLink's NED/FRD is :mod:`comms.frames`' job (at the HIL encoder), nowhere h
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from flightstack.scenario import param, parse_section
-
-#: Earth's magnetic field at the default home (Zurich, WMM 2025: ~0.216 G north, ~0.424 G
-#: down, declination ~3 deg, neglected), world ENU, gauss.
-MAG_FIELD_W = (0.0, 0.216, -0.424)
-
-
-@dataclass(frozen=True)
-class SensorModel:
-    """The ``[sensors]`` table of a vehicle file (discrete-time standard deviations)."""
-
-    accel_noise_std: float = param(
-        default=0.0416, unit="m/s^2", ge=0.0,
-        doc="white noise per sample; PX4 SITL's 0.00186 m/s^2/sqrt(Hz) at 500 Hz")
-    accel_bias_std: float = param(default=0.01, unit="m/s^2", ge=0.0, doc="turn-on bias")
-    gyro_noise_std: float = param(
-        default=0.0042, unit="rad/s", ge=0.0,
-        doc="white noise per sample; PX4 SITL's 0.000187 rad/s/sqrt(Hz) at 500 Hz")
-    gyro_bias_std: float = param(default=0.001, unit="rad/s", ge=0.0, doc="turn-on bias")
-    mag_noise_std: float = param(default=0.002, unit="gauss", ge=0.0, doc="white noise")
-    baro_noise_std: float = param(default=0.05, unit="m", ge=0.0,
-                                  doc="white noise of the pressure altitude")
-    gps_pos_std: float = param(default=0.02, unit="m", ge=0.0,
-                               doc="horizontal position noise (RTK-class receiver)")
-    gps_alt_std: float = param(default=0.03, unit="m", ge=0.0, doc="vertical position noise")
-    gps_vel_std: float = param(default=0.02, unit="m/s", ge=0.0, doc="velocity noise")
-
-
-def load_sensors(vehicle_file: str | Path) -> SensorModel:
-    """The ``[sensors]`` table of ``vehicle_file`` (defaults when absent); ConfigError if wrong."""
-    file = str(vehicle_file)
-    with open(vehicle_file, "rb") as fh:
-        doc = tomllib.load(fh)
-    return parse_section(SensorModel, doc.get("sensors", {}), file, "sensors", {})
+from mixers.vehicle import MAG_FIELD_W, SensorModel, load_sensors  # noqa: F401 (re-exported)
 
 
 def pressure_hpa(alt_amsl_m: float) -> float:

@@ -9,7 +9,7 @@ Owns simulated time. One lockstep step ``k`` (period ``dt``, the scenario's cont
    plant step, exactly as :func:`flightstack.chain.fly` does).
 
 No I/O: :mod:`sitl.server` carries the samples over MAVLink, :mod:`flightstack.replay` in
-memory. The plant, world signals and grids come from :func:`flightstack.sim.build`, so
+memory. The plant, world signals and grids come from :func:`flightstack.chainsetup.build`, so
 ``sim``, the replay and ``run`` fly one definition of the scenario.
 """
 
@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.sim import build, kernel
+from flightstack.chainsetup import build
+from flightstack.kernels import kernel
 from sitl.sensors import GpsSample, ImuSample, SensorSuite, load_sensors
 
 #: Ground-truth channels the world records at every telemetry sample.
