@@ -13,7 +13,6 @@ from hypothesis import strategies as st
 from flightstack.observers import (
     ForceObserverParams,
     ForceObserverState,
-    TorqueObserverParams,
     force_observer_init,
     force_observer_step,
     force_params_paper,
@@ -436,4 +435,10 @@ def test_compiled_observers_equal_plain():
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
         for a, b in zip(ts_c, ts_p, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
-    assert isinstance(tp, TorqueObserverParams)
+    # the twins were really compiled (numba dispatchers with a signature each, not the plain
+    # functions handed back), and the observers moved off their start (the comparison is of
+    # something): both estimates are nonzero after the steps
+    for name in ("force_observer_step", "torque_observer_step"):
+        assert cf[name] is not globals()[name]
+        assert len(cf[name].signatures) == 1, name
+    assert np.all(np.abs(d_p) > 1e-6) and np.all(np.abs(t_p) > 1e-9)
