@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from flightstack.metrics import compute_metrics, formation_time
+from flightstack.metrics import formation_time
 from flightstack.scenario import load_scenario
 from flightstack.sim import fly_scenario, run_sim
 
@@ -64,12 +64,22 @@ def test_engineered_attitude_tracks_and_thrust_stays_within_limits(engineered_16
 
 def test_literal_variant_is_not_what_flies():
     """GIVEN the paper's law and gains as printed through the same coupled chain WHEN flown for
-    3 s THEN it fails the issue's bar (it tumbles: PAPER-NOTES.md predicts divergence), which is
-    why the engineered variant exists. The comparison is recorded in docs/results.md."""
-    tel, info = fly_scenario(PAPER, duration_s=3.0, variant="literal")
-    tilt = np.degrees(np.abs(tel["Theta"][..., :2])).max()
-    worst = np.nanmax(tel["e_form"][-1])
-    assert (not info["ok"]) or tilt > 90.0 or worst > 5.0
+    3 s THEN the chain runs to the end with finite states, and the vehicles tumble (roll or
+    pitch past 180 deg) and scatter, while the engineered variant over the same 3 s stays under
+    its tilt limit with a several times smaller formation error: the literal law, not a broken
+    chain, is what fails (measured: 793 deg and 88.5 m vs 31.6 deg and 12.5 m). Why the
+    engineered variant exists; the comparison is recorded in docs/results.md."""
+    def fly(variant):
+        tel, info = fly_scenario(PAPER, duration_s=3.0, variant=variant)
+        assert info["ok"] and info["n_logged"] == 301 and tel["t"][-1] == pytest.approx(3.0)
+        assert np.isfinite(tel["p_W"]).all() and np.isfinite(tel["Theta"]).all()
+        return (np.degrees(np.abs(tel["Theta"][..., :2])).max(), np.nanmax(tel["e_form"][-1]))
+
+    tilt_lit, worst_lit = fly("literal")
+    tilt_eng, worst_eng = fly("engineered")
+    assert tilt_lit > 180.0
+    assert tilt_eng < PAPER.engineered.tilt_max_deg + 10.0
+    assert worst_lit > 3.0 * worst_eng
 
 
 def test_compiled_chain_equals_plain_python():
@@ -98,9 +108,16 @@ def test_run_sim_writes_the_run_folder(tmp_path):
     assert on_disk["final_formation_error_m"] == pytest.approx(metrics["final_formation_error_m"])
     tel = np.load(tmp_path / "telemetry.npz")
     assert on_disk["min_distance_m"]["uav_uav"] == pytest.approx(float(tel["dist_uav"].min()))
-    meta = json.loads((tmp_path / "meta.json").read_text())
-    again = compute_metrics({k: tel[k] for k in tel.files}, meta)
-    assert again["collision"] == on_disk["collision"]
+    # the metrics from the telemetry by hand (not by compute_metrics again)
+    e_last = tel["e_form"][-1]
+    assert on_disk["final_formation_error_m"] == pytest.approx(float(e_last.max()), abs=1e-12)
+    assert on_disk["min_distance_m"]["uav_leader"] == pytest.approx(float(tel["dist_leader"].min()))
+    assert on_disk["min_distance_m"]["uav_obstacle"] == pytest.approx(
+        float(tel["dist_obstacle"].min()))
+    ap = PAPER.apf
+    hit = (tel["dist_uav"].min() < ap.danger_uav_m or tel["dist_leader"].min() < ap.danger_leader_m
+           or tel["dist_obstacle"].min() < ap.danger_obstacle_m)
+    assert on_disk["collision"] is bool(hit)
     for png in ("trajectories_3d.png", "formation_errors.png", "distances.png",
                 "rotor_speeds.png", "observer_errors.png"):
         assert (tmp_path / png).stat().st_size > 1000, png
