@@ -18,11 +18,12 @@ from pathlib import Path
 
 import pytest
 
-from flightstack.sim import KERNEL_MODULES
+from flightstack.kernels import KERNEL_MODULES
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: Every module the sim compiles is a math module: the list is defined once, in flightstack.sim.
+#: Every module the sim compiles is a math module: the list is defined once, in
+#: flightstack.kernels.
 MATH_MODULES = list(KERNEL_MODULES)
 
 #: Top-level modules a math module must not cause to be imported.
@@ -33,7 +34,8 @@ FORBIDDEN = {
     "filterpy", "scipy", "comms",
 }
 #: Modules (by full name) of this project that are not math modules.
-FORBIDDEN_OWN = {"flightstack.accel", "flightstack.sim", "flightstack.scenario",
+FORBIDDEN_OWN = {"flightstack.accel", "flightstack.kernels", "flightstack.setup",
+                 "flightstack.chainsetup", "flightstack.sim", "flightstack.scenario",
                  "flightstack.expr", "flightstack.cli", "flightstack.report",
                  "flightstack.metrics", "flightstack.telemetry", "mixers.vehicle"}
 
