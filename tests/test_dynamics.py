@@ -330,7 +330,8 @@ def test_compiled_plant_equals_python():
     only the order of floating-point operations may differ)."""
     from flightstack.accel import compile_modules
 
-    fns = compile_modules(["flightstack.euler", "mixers.allocation", "sitl.dynamics"])
+    fns = compile_modules(["flightstack.euler", "mixers.allocation", "mixers.airframe",
+                           "sitl.dynamics"])
     s0, cmd, d_fn, td_fn = forced_case(n=3, seed=2)
     prm = params(n=3)
     args = (s0, cmd, d_fn(0.0), d_fn(0.001), d_fn(0.002), td_fn(0.0), td_fn(0.001),

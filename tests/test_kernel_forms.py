@@ -76,12 +76,12 @@ def test_plant_derivative_and_tau_p_bit_identical_compiled():
     WHEN plant_derivative and tau_p_integrand run in CPython and compiled
     THEN v_dot and Theta_ddot equal the array-form composition exactly, and the compiled
     results equal the CPython ones exactly."""
-    from flightstack.chain import tau_p_integrand
+    from mixers.airframe import tau_p_integrand
 
     k = accel.compile_modules(["flightstack.mathutil", "flightstack.euler", "mixers.allocation",
-                               "sitl.dynamics", "flightstack.apf", "flightstack.observers",
-                               "flightstack.position_law", "flightstack.attitude_law",
-                               "flightstack.chain"])
+                               "mixers.airframe", "sitl.dynamics", "flightstack.apf",
+                               "flightstack.observers", "flightstack.position_law",
+                               "flightstack.attitude_law", "flightstack.chain"])
     rng = np.random.default_rng(7)
     n = 4
     params = dyn.PlantParams(np.full(n, 1.2), np.tile([0.01, 0.012, 0.02], (n, 1)), 9.81,
