@@ -9,9 +9,10 @@ by :meth:`ParamTable.set`), copies it into the frozen NamedTuples the math kerne
 
 The control law is Huang et al. 2020, "Finite-time formation tracking control with collision
 avoidance for quadrotor UAVs", J. Franklin Inst., doi:10.1016/j.jfranklin.2020.01.014. The
-defaults are what :func:`flightstack.sim.build` gives the engineered variant of a scenario; the
-units and ranges reuse the scenario's ``param(...)`` metadata (``flightstack.scenario``), and
-the reason for every range bound the metadata does not give is in :data:`RANGE_NOTES`.
+defaults are what :func:`flightstack.setup.vehicle_setup` gives the engineered variant of a
+scenario; the units and ranges reuse the scenario's ``param(...)`` metadata
+(``flightstack.scenario``), and the reason for every range bound the metadata does not give is
+in :data:`RANGE_NOTES`.
 
 Symbol table (paper -> parameter -> NamedTuple field):
 ``beta1, a, k, zeta, eta1, eta2, alpha1`` (Eq. (41)-(45)) -> ``POS_BETA1, POS_A, POS_K,
@@ -326,7 +327,8 @@ def _source_value(scn, source: str | float) -> float:
 def param_specs(scn) -> tuple[ParamSpec, ...]:
     """The parameter table of scenario ``scn``, ordered by group, then name.
 
-    Defaults are the engineered variant's values (what :func:`flightstack.sim.build` gives it).
+    Defaults are the engineered variant's values (what
+    :func:`flightstack.setup.vehicle_setup` gives it).
     Raises :class:`ConfigError` when a scenario value lies outside its parameter's range.
     """
     specs = []
