@@ -135,3 +135,13 @@ def test_firmware_builds_without_sitl():
                          cwd=REPO, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "loaded: []" in res.stdout
+
+
+def test_architecture_doc_has_the_current_import_graph():
+    """GIVEN docs/architecture.md WHEN the import graph is generated again THEN the doc holds
+    it verbatim (text and Mermaid), so the diagram cannot go stale silently."""
+    import import_graph
+
+    doc = (REPO / "docs" / "architecture.md").read_text()
+    assert import_graph.text() in doc
+    assert import_graph.mermaid() in doc
