@@ -69,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--noise", dest="noise", action="store_true",
                        help="sensor noise on (default: the scenario's sitl.noise)")
 
+    def outputs(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--csv", action="store_true",
+                        help="also write telemetry.csv (a spreadsheet view of telemetry.npz)")
+        sp.add_argument("--no-plots", action="store_true",
+                        help="do not draw the plots (`flightstack report DIR` draws them)")
+
     r = sub.add_parser("run", help="the main job: SITL + one process per vehicle + Zenoh bus")
     r.add_argument("--scenario", default="paper", help=scen_help)
     r.add_argument("--out", type=Path, metavar="DIR",
@@ -91,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--bus-key", metavar="FILE",
                    help="swarm key file (hex, mode 0600) instead of a fresh key per run "
                         "(default: the scenario's firmware.bus_key, else <out>/bus.key)")
+    outputs(r)
     sensors(r)
 
     s = sub.add_parser("sim", help="the scenario in one process (deterministic reference)")
@@ -109,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--firmware", action="store_true",
                    help="replay the firmware path in one process (SITL + vehicle cores, "
                         "MAVLink and bus codecs, in memory): the oracle of `run`")
+    outputs(s)
     sensors(s)
 
     b = sub.add_parser("battery", help="generate a seeded scenario battery, fly it, summarise")
@@ -230,14 +238,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                               "the firmware path flies the scenario's timing and the "
                               "engineered variant (no --dt / --variant literal)")
         metrics = run_replay(scenario, out, duration_s=args.duration, noise=args.noise,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, csv=args.csv,
+                             plots=not args.no_plots)
     else:
         if args.noise is not None:
             raise ConfigError("--noise/--ideal", "noise", args.noise,
                               "sim has ideal sensors; sensor models need --firmware or run")
         metrics = run_sim(scenario, out, duration_s=args.duration, dt_control_s=args.dt,
                           variant=args.variant, ideal_force=args.ideal_force,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, csv=args.csv,
+                          plots=not args.no_plots)
     print(f"flightstack sim: scenario {scenario.name}, run folder {out}")
     print(format_summary(metrics))
     if metrics.get("completed") is False:
@@ -256,7 +266,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
                           wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params,
-                          instance=args.instance, bus_key=args.bus_key)
+                          instance=args.instance, bus_key=args.bus_key, csv=args.csv,
+                          plots=not args.no_plots)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))

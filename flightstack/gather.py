@@ -88,14 +88,15 @@ def assemble(truth: Mapping[str, np.ndarray], fw_logs: Sequence[Mapping[str, np.
 
 def write_run_folder(out: Path, tel: Mapping[str, np.ndarray], meta: dict,
                      extra_metrics: Mapping[str, object] | None = None, *,
-                     draw: bool = True) -> dict:
-    """Write telemetry, metrics and (``draw``) the plots into ``out``; return the metrics."""
+                     draw: bool = True, csv: bool = False) -> dict:
+    """Write telemetry (``csv``: also ``telemetry.csv``), metrics and (``draw``) the plots into
+    ``out``; return the metrics."""
     from flightstack.metrics import compute_metrics, write_metrics
     from flightstack.report import draw_report
     from flightstack.telemetry import save_telemetry
 
     out.mkdir(parents=True, exist_ok=True)
-    save_telemetry(out, tel, meta)
+    save_telemetry(out, tel, meta, csv=csv)
     metrics = compute_metrics(tel, meta)
     metrics["completed"] = bool(meta.get("ok"))
     if extra_metrics:

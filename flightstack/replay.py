@@ -85,7 +85,7 @@ def collect(scn, sitl: SitlCore, vehicles, info: dict, mode: str, wall_s: float)
 
 
 def run_replay(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, csv: bool = False, plots: bool = True) -> dict:
     """``flightstack sim --firmware``: replay the firmware path and write the run folder."""
     import sys
     from pathlib import Path
@@ -101,4 +101,4 @@ def run_replay(scn, out_dir, *, duration_s: float | None = None, noise: bool | N
     if progress:
         print(file=sys.stderr)
     tel, meta = collect(scn, sitl, vehicles, info, "sim-firmware", info["wall_s"])
-    return write_run_folder(Path(out_dir), tel, meta)
+    return write_run_folder(Path(out_dir), tel, meta, draw=plots, csv=csv)

@@ -470,25 +470,69 @@ FIGURES: dict[str, tuple[Plot, tuple[str, ...]]] = {
 }
 
 
+#: Worker processes that draw the figures (one figure per task); 1 draws them in this process.
+REPORT_WORKERS = 2
+
+_WORKER_DATA: tuple[Mapping[str, np.ndarray], Mapping[str, object], Path] | None = None
+
+
+def _worker_init(arrays: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                 out_dir: Path) -> None:
+    global _WORKER_DATA
+    _WORKER_DATA = (arrays, meta, out_dir)
+
+
+def _worker_draw(name: str) -> Path:
+    assert _WORKER_DATA is not None
+    arrays, meta, out_dir = _WORKER_DATA
+    return FIGURES[name][0](arrays, meta, out_dir / name)
+
+
+def _draw_parallel(names: list[str], arrays: Mapping[str, np.ndarray],
+                   meta: Mapping[str, object], out_dir: Path, workers: int) -> list[Path]:
+    """Draw ``names`` in ``workers`` forked processes (they inherit the arrays, nothing is
+    pickled but the names and paths); in FIGURES order."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    ctx = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                             initargs=(arrays, meta, out_dir)) as pool:
+        return list(pool.map(_worker_draw, names))
+
+
 def draw_figures(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
-                 out_dir: str | Path) -> list[Path]:
-    """Draw every figure of :data:`FIGURES` whose series are present; return the files written."""
+                 out_dir: str | Path, workers: int | None = None) -> list[Path]:
+    """Draw every figure of :data:`FIGURES` whose series are present; return the files written.
+
+    ``workers`` (default :data:`REPORT_WORKERS`, at most ``os.cpu_count()``) processes draw one
+    figure each at a time; 1, a platform without ``fork`` or a daemonic process draws them here
+    one by one. The files are the same either way.
+    """
+    import multiprocessing
+    import os
+
     out_dir = Path(out_dir)
     if np.asarray(tel["t"]).shape[0] < 2:
         raise ConfigError(str(out_dir), "t", np.asarray(tel["t"]).shape,
                           "a report needs at least 2 samples")
     arrays = {k: np.asarray(v, dtype=np.float64) for k, v in tel.items()}
-    written = []
-    for name, (draw, needs) in FIGURES.items():
-        if all(k in arrays for k in needs):
-            written.append(draw(arrays, meta, out_dir / name))
-    return written
+    names = [name for name, (_, needs) in FIGURES.items() if all(k in arrays for k in needs)]
+    if workers is None:
+        workers = min(REPORT_WORKERS, os.cpu_count() or 1)
+    workers = min(workers, len(names))
+    # a daemonic process (a multiprocessing.Pool or Dask worker) may not start children
+    if (workers > 1 and "fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon):
+        return _draw_parallel(names, arrays, meta, out_dir, workers)
+    return [FIGURES[name][0](arrays, meta, out_dir / name) for name in names]
 
 
-def draw_report(run_dir: str | Path) -> list[Path]:
-    """Load the telemetry of ``run_dir`` and write the report PNGs there; return their paths."""
+def draw_report(run_dir: str | Path, workers: int | None = None) -> list[Path]:
+    """Load the telemetry of ``run_dir`` and write the report PNGs there; return their paths
+    (``workers``: see :func:`draw_figures`)."""
     tel, meta = load_telemetry(run_dir)
-    return draw_figures(tel, meta, run_dir)
+    return draw_figures(tel, meta, run_dir, workers=workers)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -230,7 +230,8 @@ def _read_json(path: Path) -> dict:
     return obj if isinstance(obj, dict) else {}
 
 
-def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True) -> dict:
+def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True,
+           csv: bool = False) -> dict:
     """Merge the processes' records in ``out`` into the run folder; return the metrics.
 
     A record that only survives as its incremental ``.rec`` (a process killed before it could
@@ -294,7 +295,8 @@ def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True) -> d
             "neighbour_missing": [v.get("counters", {}).get("neighbour_missing") for v in vinfo],
             "realtime": bool(sitl_info.get("realtime"))}
     meta["loop"] = loop
-    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")}, draw=draw)
+    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")}, draw=draw,
+                            csv=csv)
 
 
 def _params_check(scn, params_file: str) -> None:
@@ -329,8 +331,12 @@ def _draw_in_background(out: Path) -> int | None:
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
         bus_mode: str | None = None, params_file: str | None = None,
-        instance: int = 0, bus_key: str | None = None) -> tuple[int, dict | None]:
+        instance: int = 0, bus_key: str | None = None, csv: bool = False,
+        plots: bool = True) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
+
+    ``csv``: also write ``telemetry.csv``; ``plots``: draw the report (else ``flightstack report
+    DIR`` draws it later).
 
     The bus key: ``bus_key`` (a key file), else the scenario's ``firmware.bus_key``, else a
     fresh random 32-byte key written to ``<out>/bus.key`` (mode 0600) for this run only.
@@ -479,7 +485,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     metrics = None
     if procs:
         try:
-            metrics = gather(scn, out, n, draw=False)
+            metrics = gather(scn, out, n, draw=False, csv=csv)
         except RuntimeError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = EXIT_FAILED if stopped_by is None else status
@@ -487,7 +493,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             why = "no space left" if is_no_space(exc) else str(exc)
             print(f"error: cannot write the run folder {out}: {why}", file=sys.stderr)
             status = EXIT_FAILED if stopped_by is None else status
-    if metrics is not None:
+    if metrics is not None and plots:
         if stopped_by is None and not sigs.received:
             from flightstack.report import draw_report
 

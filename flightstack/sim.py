@@ -244,8 +244,12 @@ def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compi
 
 
 def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=None,
-            ideal_force=False, progress=True) -> dict:
-    """Fly ``scenario`` (a Scenario) and write the run folder ``out_dir``; return the metrics."""
+            ideal_force=False, progress=True, csv=False, plots=True) -> dict:
+    """Fly ``scenario`` (a Scenario) and write the run folder ``out_dir``; return the metrics.
+
+    ``csv``: also write ``telemetry.csv``; ``plots``: draw the report (else ``flightstack report
+    DIR`` draws it later).
+    """
     from flightstack.gather import run_meta
     from flightstack.metrics import compute_metrics, write_metrics
     from flightstack.report import draw_report
@@ -268,10 +272,11 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     compile_and_fly = time.perf_counter() - t0
     meta = run_meta(scenario, {**info, "compile_s": compile_s,
                                "wall_with_compile_s": compile_and_fly}, "sim")
-    save_telemetry(out, tel, meta)
+    save_telemetry(out, tel, meta, csv=csv)
     metrics = compute_metrics(tel, meta)
     metrics["completed"] = info["ok"]
     write_metrics(out, metrics)
-    draw_report(out)
+    if plots:
+        draw_report(out)
     (out / "sim.log").write_text(json.dumps(info, indent=2) + "\n")
     return metrics

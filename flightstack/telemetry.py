@@ -171,9 +171,11 @@ def _check(tel: Mapping[str, object], where: str) -> dict[str, np.ndarray]:
 
 
 def save_telemetry(run_dir: str | Path, tel: Mapping[str, np.ndarray],
-                   meta: Mapping[str, object], csv: bool = True) -> Path:
-    """Write ``telemetry.npz`` (compressed), ``meta.json`` and ``telemetry.csv`` into ``run_dir``.
+                   meta: Mapping[str, object], csv: bool = False) -> Path:
+    """Write ``telemetry.npz`` (compressed), ``meta.json`` and, with ``csv``, ``telemetry.csv``.
 
+    Every reader (metrics, report) uses the npz; the CSV is a spreadsheet view written only on
+    request (``--csv``: ~50 MB and a few seconds for the 90 s paper flight).
     Every array's first axis is the K samples of ``tel['t']``. The CSV has one row per sample
     and one column per scalar series (``t``, ``p_W[2].x``, ``omega[0][3]``, ``dist_uav[0-1]``,
     ``Theta[1].psi``); bool series are written as 0/1. Returns the path of ``telemetry.npz``.

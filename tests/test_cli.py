@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+# flightstack.run is imported before the fakes of flightstack.sim below: `sim` imports run ->
+# sitl.world, which needs the real sim.build.
+import flightstack.run  # noqa: F401
 from flightstack import __version__, cli
 
 REPO = Path(__file__).resolve().parents[1]
@@ -108,10 +111,10 @@ def fake_sim(monkeypatch):
     calls = []
 
     def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=None,
-                ideal_force=False, progress=True):
+                ideal_force=False, progress=True, csv=False, plots=True):
         calls.append(dict(scenario=scenario, out_dir=Path(out_dir), duration_s=duration_s,
                           dt_control_s=dt_control_s, variant=variant, ideal_force=ideal_force,
-                          progress=progress))
+                          progress=progress, csv=csv, plots=plots))
         return {"schema": 1, "formation_time_s": {"0.1": 9.81, "0.01": None},
                 "final_formation_error_m": 0.0031, "collision": False,
                 "min_distance_m": {"uav_uav": 2.1}, "observer_rms": {"force_N": None},
@@ -133,10 +136,26 @@ def test_sim_passes_options_and_prints_summary(fake_sim, tmp_path, capsys):
     assert call["out_dir"] == out
     assert (call["duration_s"], call["dt_control_s"], call["variant"]) == (5.0, 0.004, "literal")
     assert call["ideal_force"] is True and call["progress"] is False
+    assert call["csv"] is False and call["plots"] is True   # the defaults: npz only, plots
     text = capsys.readouterr().out
     assert "0.1: 9.81" in text and "0.01: never" in text
     assert "collision: no" in text and "realtime factor: 7.3" in text
     assert "force_N: n/a" in text
+
+
+def test_sim_csv_and_no_plots_reach_run_sim(fake_sim, tmp_path):
+    """GIVEN `sim --csv --no-plots` WHEN run THEN run_sim is asked for the CSV and no plots."""
+    assert cli.main(["sim", "--out", str(tmp_path / "r"), "--csv", "--no-plots"]) == 0
+    (call,) = fake_sim
+    assert call["csv"] is True and call["plots"] is False
+
+
+def test_run_has_csv_and_no_plots_options():
+    """GIVEN `run --csv --no-plots` WHEN parsed THEN both options are set (off by default)."""
+    args = cli.build_parser().parse_args(["run", "--csv", "--no-plots"])
+    assert args.csv is True and args.no_plots is True
+    args = cli.build_parser().parse_args(["run"])
+    assert args.csv is False and args.no_plots is False
 
 
 def test_sim_default_run_folder_is_timestamped(fake_sim, tmp_path, monkeypatch):

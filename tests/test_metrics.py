@@ -99,7 +99,7 @@ def test_save_load_round_trip(tmp_path):
     tel["rotor_sat"][3, 2, 1] = True
     tel["pwm_us"] = np.full((tel["t"].shape[0], 4, 4), 1500, dtype=np.int64)  # an extra series
     meta["loop"] = {"rate_hz": 500, "overrun_ratio": np.float64(0.0)}
-    save_telemetry(tmp_path, tel, meta)
+    save_telemetry(tmp_path, tel, meta, csv=True)
     tel2, meta2 = load_telemetry(tmp_path)
     assert set(tel2) == set(tel)
     for k, a in tel.items():
@@ -117,7 +117,7 @@ def test_csv_columns_and_values(tmp_path):
     tel["omega"][:, 0, 3] = 123.25
     tel["dist_uav"][:, 2] = 7.5  # pair (1, 2)
     tel["Theta"][:, 1, 2] = 0.1
-    save_telemetry(tmp_path, tel, meta)
+    save_telemetry(tmp_path, tel, meta, csv=True)
     lines = (tmp_path / "telemetry.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert len(lines) == tel["t"].shape[0] + 1

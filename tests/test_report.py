@@ -54,6 +54,37 @@ def test_all_pngs_written(tmp_path, n, k):
     check_pngs(paths, tmp_path)
 
 
+def test_parallel_report_equals_serial(tmp_path, monkeypatch):
+    """GIVEN one run folder WHEN the report is drawn by 2 worker processes and by this process
+    THEN the same files are written, byte for byte, and the workers are other processes."""
+    import os
+
+    import flightstack.report as report
+
+    tel, meta = random_telemetry(3, 200)
+    save_telemetry(tmp_path, tel, meta, csv=False)
+    serial = {p.name: p.read_bytes() for p in draw_report(tmp_path, workers=1)}
+    for p in tmp_path.glob("*.png"):
+        p.unlink()
+    pids = tmp_path / "pids"
+    pids.mkdir()
+
+    def noting(draw):
+        def draw_and_note(tel, meta, out):
+            (pids / str(os.getpid())).touch()
+            return draw(tel, meta, out)
+        return draw_and_note
+
+    # the forked workers inherit the patched table
+    monkeypatch.setattr(report, "FIGURES",
+                        {k: (noting(f), needs) for k, (f, needs) in report.FIGURES.items()})
+    paths = draw_report(tmp_path, workers=2)
+    assert [p.name for p in paths] == list(serial)
+    assert {p.name: p.read_bytes() for p in paths} == serial
+    workers = {int(p.name) for p in pids.iterdir()}
+    assert workers and os.getpid() not in workers
+
+
 def test_missing_series_skips_only_its_figure(tmp_path):
     """GIVEN telemetry without rotor speeds WHEN the report is drawn THEN every other figure is
     written and rotor_speeds.png is not."""

@@ -82,6 +82,25 @@ def test_compiled_chain_equals_plain_python():
     np.testing.assert_allclose(fast["omega_cmd"], slow["omega_cmd"], atol=1e-6, rtol=0)
 
 
+def test_run_sim_npz_by_default_csv_and_plots_on_request(tmp_path):
+    """GIVEN a 0.2 s flight WHEN written by default, with csv=True, and with plots=False THEN
+    the default folder has telemetry.npz and the plots but no CSV, csv=True adds the CSV, and
+    plots=False leaves the PNGs to `flightstack report` with the same telemetry."""
+    from flightstack.report import draw_report
+
+    run_sim(PAPER, tmp_path / "a", duration_s=0.2, progress=False)
+    run_sim(PAPER, tmp_path / "b", duration_s=0.2, progress=False, csv=True)
+    run_sim(PAPER, tmp_path / "c", duration_s=0.2, progress=False, plots=False)
+    assert (tmp_path / "a" / "telemetry.npz").is_file()
+    assert not (tmp_path / "a" / "telemetry.csv").exists()
+    assert (tmp_path / "b" / "telemetry.csv").stat().st_size > 1000
+    assert len(list((tmp_path / "a").glob("*.png"))) == 10
+    assert not list((tmp_path / "c").glob("*.png"))
+    assert len(draw_report(tmp_path / "c")) == 10
+    a, c = np.load(tmp_path / "a" / "telemetry.npz"), np.load(tmp_path / "c" / "telemetry.npz")
+    assert a.files == c.files and all(np.array_equal(a[k], c[k]) for k in a.files)
+
+
 def test_run_sim_writes_the_run_folder(tmp_path):
     """GIVEN a 1 s flight WHEN run_sim writes its folder THEN metrics.json has DESIGN.md's keys,
     agrees with the telemetry, and the plots exist."""
