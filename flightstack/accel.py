@@ -110,3 +110,83 @@ def compile_modules(names: list[str]) -> dict[str, object]:
             raise ValueError(f"function name {k!r} defined twice in {names}")
         out[k] = twin[f]
     return out
+
+
+class compile_progress:  # noqa: N801  (a context manager used like a function)
+    """While active, report each compilation of ``functions`` (not the disk-cache loads, not
+    numba's own helpers) on ``stream``.
+
+    ``functions`` is the ``{name: dispatcher}`` of :func:`compile_modules`.
+    ``with compile_progress(functions):`` prints, when the first function compiles, a header and
+    then ``compiling kernels: k/total NAME`` as each function starts compiling (k counts
+    distinct functions; one line each, or one line rewritten when ``stream`` is a terminal),
+    and at the end how many compiled in how long. Prints nothing when everything came from the
+    cache. total is the number of kernel functions; a flight need not call all of them.
+    """
+
+    def __init__(self, functions: dict, stream=None, label: str = "compiling kernels"):
+        import sys
+
+        self._mine = {id(d) for d in functions.values()}
+        self.total = len(functions)
+        self.stream = stream if stream is not None else sys.stderr
+        self.label = label
+        self.names: list[str] = []
+        self._t0 = 0.0
+        self._listener = None
+
+    def _started(self, name: str) -> None:
+        import time
+
+        if name in self.names:
+            return
+        if not self.names:
+            self._t0 = time.perf_counter()
+            print("numba is compiling the kernels (first run after an install or a change to "
+                  "a kernel module; cached for the next runs) ...", file=self.stream, flush=True)
+        self.names.append(name)
+        line = f"  {self.label}: {len(self.names)}/{self.total} {name}"
+        if self._tty():
+            print(f"\r{line:<72s}", end="", file=self.stream, flush=True)
+        else:
+            print(line, file=self.stream, flush=True)
+
+    def _tty(self) -> bool:
+        try:
+            return bool(self.stream.isatty())
+        except (AttributeError, ValueError):
+            return False
+
+    def __enter__(self):
+        if numba is None:
+            return self
+        from numba.core import event
+
+        progress = self
+
+        class _Listener(event.Listener):
+            def on_start(self, ev):
+                disp = ev.data.get("dispatcher")
+                if id(disp) in progress._mine:
+                    progress._started(disp.py_func.__name__)
+
+            def on_end(self, ev):
+                pass
+
+        self._listener = _Listener()
+        event.register("numba:compile", self._listener)
+        return self
+
+    def __exit__(self, *exc):
+        import time
+
+        if self._listener is not None:
+            from numba.core import event
+
+            event.unregister("numba:compile", self._listener)
+            self._listener = None
+        if self.names:
+            end = "\n" if self._tty() else ""
+            print(f"{end}  compiled {len(self.names)} of {self.total} kernel functions in "
+                  f"{time.perf_counter() - self._t0:.1f} s", file=self.stream, flush=True)
+        return False

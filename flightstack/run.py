@@ -396,7 +396,10 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         try:
             if progress:
                 print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
-            replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
+            from flightstack.sim import compiling
+
+            with compiling(progress):   # compiles every kernel the children call
+                replay(scn, duration_s=0.01, noise=noise)
             extra = []
             if duration_s is not None:
                 extra += ["--duration", repr(float(duration_s))]

@@ -41,6 +41,16 @@ LEADER_DIFF_S = 1e-4
 _COMPILED: dict[str, object] | None = None
 
 
+def compiling(show: bool = True):
+    """Context manager: report numba's compilations of the kernel on stderr (``show``), or
+    nothing. Compiles nothing itself; the first calls of the kernel's functions inside do."""
+    import contextlib
+
+    if not show:
+        return contextlib.nullcontext()
+    return accel.compile_progress(kernel(True))
+
+
 def kernel(compiled: bool = True) -> dict[str, object]:
     """The chain's functions, compiled (cached on disk by numba) or plain Python."""
     global _COMPILED
@@ -265,7 +275,8 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     # Compile (or load from numba's disk cache) with a 10 ms flight first, so that wall_s and
     # realtime_factor measure the flight, not the compilation (reported as compile_s).
     t0 = time.perf_counter()
-    fly_scenario(scenario, duration_s=0.01, dt_control_s=dt_control_s, variant=variant)
+    with compiling(progress):
+        fly_scenario(scenario, duration_s=0.01, dt_control_s=dt_control_s, variant=variant)
     compile_s = time.perf_counter() - t0
     tel, info = fly_scenario(scenario, duration_s=duration_s, dt_control_s=dt_control_s,
                              variant=variant)
