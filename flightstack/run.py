@@ -46,7 +46,8 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 
 #: Resident memory of one vehicle process [MB], measured (docs/reliability.md): Python, numpy,
-#: numba's loaded kernels, pymavlink, filterpy, Zenoh.
+#: numba's loaded kernels, pymavlink, Zenoh. 240 MB with filterpy and scipy, ~195 MB without
+#: them (bench/run_memory.py); the figure with a margin.
 VEHICLE_RSS_MB = 240.0
 #: The SITL (measured 181 MB) and this process (estimated like a vehicle) [MB].
 BASE_RSS_MB = 450.0
