@@ -175,7 +175,7 @@ def save_telemetry(run_dir: str | Path, tel: Mapping[str, np.ndarray],
     """Write ``telemetry.npz`` (compressed), ``meta.json`` and, with ``csv``, ``telemetry.csv``.
 
     Every reader (metrics, report) uses the npz; the CSV is a spreadsheet view written only on
-    request (``--csv``: ~50 MB and a few seconds for the 90 s paper flight).
+    request (``--csv``: 26 MB and seconds of formatting for the 90 s paper flight).
     Every array's first axis is the K samples of ``tel['t']``. The CSV has one row per sample
     and one column per scalar series (``t``, ``p_W[2].x``, ``omega[0][3]``, ``dist_uav[0-1]``,
     ``Theta[1].psi``); bool series are written as 0/1. Returns the path of ``telemetry.npz``.
