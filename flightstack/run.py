@@ -46,7 +46,8 @@ EXIT_OK = 0
 EXIT_FAILED = 1
 
 #: Resident memory of one vehicle process [MB], measured (docs/reliability.md): Python, numpy,
-#: numba's loaded kernels, pymavlink, filterpy, Zenoh.
+#: numba's loaded kernels, pymavlink, Zenoh. 240 MB with filterpy and scipy, ~195 MB without
+#: them (bench/run_memory.py); the figure with a margin.
 VEHICLE_RSS_MB = 240.0
 #: The SITL (measured 181 MB) and this process (estimated like a vehicle) [MB].
 BASE_RSS_MB = 450.0
@@ -230,7 +231,8 @@ def _read_json(path: Path) -> dict:
     return obj if isinstance(obj, dict) else {}
 
 
-def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True) -> dict:
+def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True,
+           csv: bool = False) -> dict:
     """Merge the processes' records in ``out`` into the run folder; return the metrics.
 
     A record that only survives as its incremental ``.rec`` (a process killed before it could
@@ -294,7 +296,8 @@ def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True) -> d
             "neighbour_missing": [v.get("counters", {}).get("neighbour_missing") for v in vinfo],
             "realtime": bool(sitl_info.get("realtime"))}
     meta["loop"] = loop
-    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")}, draw=draw)
+    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")}, draw=draw,
+                            csv=csv)
 
 
 def _params_check(scn, params_file: str) -> None:
@@ -329,8 +332,12 @@ def _draw_in_background(out: Path) -> int | None:
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
         bus_mode: str | None = None, params_file: str | None = None,
-        instance: int = 0, bus_key: str | None = None) -> tuple[int, dict | None]:
+        instance: int = 0, bus_key: str | None = None, csv: bool = False,
+        plots: bool = True) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
+
+    ``csv``: also write ``telemetry.csv``; ``plots``: draw the report (else ``flightstack report
+    DIR`` draws it later).
 
     The bus key: ``bus_key`` (a key file), else the scenario's ``firmware.bus_key``, else a
     fresh random 32-byte key written to ``<out>/bus.key`` (mode 0600) for this run only.
@@ -390,7 +397,10 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         try:
             if progress:
                 print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
-            replay(scn, duration_s=0.01, noise=noise)   # compiles every kernel the children call
+            from flightstack.sim import compiling
+
+            with compiling(progress):   # compiles every kernel the children call
+                replay(scn, duration_s=0.01, noise=noise)
             extra = []
             if duration_s is not None:
                 extra += ["--duration", repr(float(duration_s))]
@@ -485,7 +495,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     metrics = None
     if procs:
         try:
-            metrics = gather(scn, out, n, draw=False)
+            metrics = gather(scn, out, n, draw=False, csv=csv)
         except RuntimeError as exc:
             print(f"error: {exc}", file=sys.stderr)
             status = EXIT_FAILED if stopped_by is None else status
@@ -493,7 +503,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             why = "no space left" if is_no_space(exc) else str(exc)
             print(f"error: cannot write the run folder {out}: {why}", file=sys.stderr)
             status = EXIT_FAILED if stopped_by is None else status
-    if metrics is not None:
+    if metrics is not None and plots:
         if stopped_by is None and not sigs.received:
             from flightstack.report import draw_report
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack import accel
 from flightstack.chainsetup import (  # noqa: F401 (re-exported: the names callers use)
     LEADER_DIFF_S,
     Setup,
@@ -25,6 +26,16 @@ from flightstack.chainsetup import (  # noqa: F401 (re-exported: the names calle
 from flightstack.errors import ConfigError
 from flightstack.kernels import KERNEL_MODULES, kernel  # noqa: F401 (re-exported)
 from flightstack.setup import obstacle_speed_bound, safety_params  # noqa: F401 (re-exported)
+
+
+def compiling(show: bool = True):
+    """Context manager: report numba's compilations of the kernel on stderr (``show``), or
+    nothing. Compiles nothing itself; the first calls of the kernel's functions inside do."""
+    import contextlib
+
+    if not show:
+        return contextlib.nullcontext()
+    return accel.compile_progress(kernel(True))
 
 
 def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compiled=True):
@@ -44,8 +55,12 @@ def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compi
 
 
 def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=None,
-            ideal_force=False, progress=True) -> dict:
-    """Fly ``scenario`` (a Scenario) and write the run folder ``out_dir``; return the metrics."""
+            ideal_force=False, progress=True, csv=False, plots=True) -> dict:
+    """Fly ``scenario`` (a Scenario) and write the run folder ``out_dir``; return the metrics.
+
+    ``csv``: also write ``telemetry.csv``; ``plots``: draw the report (else ``flightstack report
+    DIR`` draws it later).
+    """
     from flightstack.gather import run_meta
     from flightstack.metrics import compute_metrics, write_metrics
     from flightstack.report import draw_report
@@ -61,17 +76,19 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     # Compile (or load from numba's disk cache) with a 10 ms flight first, so that wall_s and
     # realtime_factor measure the flight, not the compilation (reported as compile_s).
     t0 = time.perf_counter()
-    fly_scenario(scenario, duration_s=0.01, dt_control_s=dt_control_s, variant=variant)
+    with compiling(progress):
+        fly_scenario(scenario, duration_s=0.01, dt_control_s=dt_control_s, variant=variant)
     compile_s = time.perf_counter() - t0
     tel, info = fly_scenario(scenario, duration_s=duration_s, dt_control_s=dt_control_s,
                              variant=variant)
     compile_and_fly = time.perf_counter() - t0
     meta = run_meta(scenario, {**info, "compile_s": compile_s,
                                "wall_with_compile_s": compile_and_fly}, "sim")
-    save_telemetry(out, tel, meta)
+    save_telemetry(out, tel, meta, csv=csv)
     metrics = compute_metrics(tel, meta)
     metrics["completed"] = info["ok"]
     write_metrics(out, metrics)
-    draw_report(out)
+    if plots:
+        draw_report(out)
     (out / "sim.log").write_text(json.dumps(info, indent=2) + "\n")
     return metrics
