@@ -25,27 +25,8 @@ import os
 import types
 from pathlib import Path
 
-
-def _import_numba_without_scipy():
-    """``import numba`` without the ``import scipy`` of numba's version check of its optional
-    dependencies (numba/__init__.py ``_ensure_critical_deps``): the kernels use no scipy, and
-    scipy would otherwise sit in every vehicle and SITL process. A later ``import scipy`` (numba's
-    linalg, a user) works as usual; when scipy is already imported nothing is hidden."""
-    import sys
-
-    hide = "scipy" not in sys.modules
-    if hide:
-        sys.modules["scipy"] = None   # `import scipy` raises ImportError: the check is skipped
-    try:
-        import numba as nb
-    finally:
-        if hide and sys.modules.get("scipy", 0) is None:
-            del sys.modules["scipy"]
-    return nb
-
-
 try:  # numba is a hard dependency, but keep the reference path usable without it
-    numba = _import_numba_without_scipy()
+    import numba
 except ImportError:  # pragma: no cover - exercised only on broken installs
     numba = None
 

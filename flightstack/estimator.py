@@ -7,8 +7,7 @@ attitude Theta_i (Eq. (1)) and Euler rates Theta_dot_i (Eq. (3)). The paper assu
 this module estimates them from the sensors a real vehicle has (all in the paper's frames,
 W = ENU z up, B = FLU):
 
-- :class:`PositionVelocityKF` -- a linear Kalman filter (:class:`LinearKF`: the equations of
-  ``filterpy.kalman.KalmanFilter``) on
+- :class:`PositionVelocityKF` -- a linear Kalman filter (``filterpy.kalman.KalmanFilter``) on
   ``x = [p_W, v_W]``, driven by the kinematic acceleration of Eq. (2),
   ``a_W = R_WB f_B - g z_W`` (:func:`kinematic_acceleration`), corrected by GPS position and
   (optionally) velocity.
@@ -20,9 +19,9 @@ W = ENU z up, B = FLU):
 - :func:`euler_rates_from_gyro` -- ``Theta_dot`` from ``w_B = W(Theta) Theta_dot``.
 
 This is firmware, not a kernel module: it keeps mutable state in objects and is not compiled by
-``flightstack.accel``. It imports no I/O itself (numpy, math and ``flightstack.euler``); the KF is
-:class:`LinearKF`, filterpy's ``KalmanFilter`` operations without importing filterpy (whose
-package imports scipy.stats: ~0.6 s and tens of MB in every vehicle process).
+``flightstack.accel``. It imports no I/O itself (numpy, filterpy, math and ``flightstack.euler``),
+but note that importing ``filterpy.kalman`` imports scipy, which pulls in ``socket`` and
+``threading`` and costs ~0.6 s.
 
 Symbol table (paper / literature -> code)
 =========================================
@@ -48,6 +47,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from flightstack.euler import euler_rate_matrix, solve3
 
@@ -59,50 +59,6 @@ SMALL_ANGLE_RATE = 1e-9
 
 #: Horizontal magnetometer field below this (gauss) carries no usable heading; the update skips it.
 MAG_HORIZONTAL_MIN = 1e-6
-
-
-class LinearKF:
-    """The linear Kalman filter of ``filterpy.kalman.KalmanFilter`` reduced to what
-    :class:`PositionVelocityKF` calls: ``predict(u)`` and the Joseph-form ``update(z, R, H)``.
-
-    The same numpy operations in the same order as filterpy 1.4.5 (so the same bits; a test
-    compares the two), without importing filterpy, whose package imports scipy.stats (~0.6 s,
-    ~490 modules) into every vehicle process. ``x`` (dim_x, 1), ``P``, ``F``, ``B``, ``Q``,
-    ``H``, ``R`` are public attributes as in filterpy.
-    """
-
-    def __init__(self, dim_x: int, dim_z: int, dim_u: int = 0):
-        self.x = np.zeros((dim_x, 1))
-        self.P = np.eye(dim_x)  # noqa: N815
-        self.F = np.eye(dim_x)  # noqa: N815
-        self.B = None if dim_u == 0 else np.zeros((dim_x, dim_u))  # noqa: N815
-        self.Q = np.eye(dim_x)  # noqa: N815
-        self.H = np.zeros((dim_z, dim_x))  # noqa: N815
-        self.R = np.eye(dim_z)  # noqa: N815
-        self._I = np.eye(dim_x)  # noqa: N815
-
-    def predict(self, u=None) -> None:
-        """``x = F x + B u`` (``F x`` without ``u``), ``P = F P F^T + Q``."""
-        if self.B is not None and u is not None:
-            self.x = np.dot(self.F, self.x) + np.dot(self.B, u)
-        else:
-            self.x = np.dot(self.F, self.x)
-        self.P = np.dot(np.dot(self.F, self.P), self.F.T) + self.Q
-
-    def update(self, z, R=None, H=None) -> None:  # noqa: N803
-        """``K = P H^T (H P H^T + R)^-1``, ``x += K (z - H x)``,
-        ``P = (I - K H) P (I - K H)^T + K R K^T``; ``z`` a (dim_z, 1) column."""
-        if R is None:
-            R = self.R  # noqa: N806
-        if H is None:
-            H = self.H  # noqa: N806
-        y = z - np.dot(H, self.x)
-        PHT = np.dot(self.P, H.T)  # noqa: N806
-        S = np.dot(H, PHT) + R  # noqa: N806
-        K = np.dot(PHT, np.linalg.inv(S))  # noqa: N806
-        self.x = self.x + np.dot(K, y)
-        I_KH = self._I - np.dot(K, H)  # noqa: N806
-        self.P = np.dot(np.dot(I_KH, self.P), I_KH.T) + np.dot(np.dot(K, R), K.T)
 
 
 def _check_std(name: str, value: float, allow_zero: bool) -> float:
@@ -180,7 +136,7 @@ class PositionVelocityKF:
         if not (np.all(np.isfinite(p0)) and np.all(np.isfinite(v0))):
             raise ValueError("p0_W and v0_W must be finite")
 
-        kf = LinearKF(dim_x=6, dim_z=6, dim_u=3)
+        kf = KalmanFilter(dim_x=6, dim_z=6, dim_u=3)
         kf.x = np.concatenate((p0, v0)).reshape(6, 1)
         kf.P = np.diag([p0_var] * 3 + [v0_var] * 3)
         # z = H x + n: full fix (p, v) and position-only fix
