@@ -35,7 +35,9 @@ from comms.bus import ALIVE_WILDCARD, BusKey, Hello, encode_hello, hello_key, st
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
 
 HIL_PORT, BUS_PORT, GCS_PORT = 14760, 17560, 18870
-FLIGHT_S = 1.5
+# long enough that the attack window (0.3 s .. FLIGHT_S - 0.4 s of simulated time, read from
+# status.json) stays open whatever the speed of the flight on a loaded machine
+FLIGHT_S = 4.0
 N = 4
 U32 = 0xFFFFFFFF
 #: metrics.json entries that measure the wall clock, not the flight
@@ -167,7 +169,7 @@ def _flight(out: Path) -> tuple[dict, dict, list[dict]]:
 
 
 def test_forged_frames_without_the_key_change_nothing(tmp_path, repo_root):
-    """GIVEN the paper scenario flown twice in lockstep (1.5 s), once clean and once while a
+    """GIVEN the paper scenario flown twice in lockstep (FLIGHT_S), once clean and once while a
     local Zenoh session without the key puts the probe's frames (seq 2**32-1, p = (30, 30, 30)),
     1e300 values, v1 frames, forged hellos and replays of captured genuine frames
     THEN the attacked flight's metrics (all but wall-clock figures) and telemetry are
