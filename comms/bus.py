@@ -303,24 +303,18 @@ class Bus:
             remote = zenoh.Locality.REMOTE
             # State subscriber first, hello second: declarations travel in order, so a peer
             # that routes our hello to us also routes our state (see wait_peers).
+            # ring: a Zenoh ring channel drained by the waiting thread; else a callback
+            handler_state = (zenoh.handlers.RingChannel(RING_CAPACITY) if self.rx == "ring"
+                             else self._on_state)
+            handler_hello = (zenoh.handlers.RingChannel(RING_CAPACITY) if self.rx == "ring"
+                             else self._on_hello)
+            sub_state = s.declare_subscriber(STATE_WILDCARD, handler_state,
+                                             allowed_origin=remote)
+            sub_hello = s.declare_subscriber(HELLO_WILDCARD, handler_hello,
+                                             allowed_origin=remote)
+            self._entities.extend((sub_state, sub_hello))
             if self.rx == "ring":
-                self._ring = s.declare_subscriber(
-                    STATE_WILDCARD, zenoh.handlers.RingChannel(RING_CAPACITY),
-                    allowed_origin=remote)
-                self._entities.append(self._ring)
-            else:
-                self._entities.append(
-                    s.declare_subscriber(STATE_WILDCARD, self._on_state, allowed_origin=remote)
-                )
-            if self.rx == "ring":
-                self._ring_hello = s.declare_subscriber(
-                    HELLO_WILDCARD, zenoh.handlers.RingChannel(RING_CAPACITY),
-                    allowed_origin=remote)
-                self._entities.append(self._ring_hello)
-            else:
-                self._entities.append(
-                    s.declare_subscriber(HELLO_WILDCARD, self._on_hello, allowed_origin=remote)
-                )
+                self._ring, self._ring_hello = sub_state, sub_hello
             self._entities.append(
                 s.liveliness().declare_subscriber(ALIVE_WILDCARD, self._on_alive, history=True)
             )

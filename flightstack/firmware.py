@@ -41,6 +41,7 @@ from comms.hil import (
     speed_from_hil_command,
 )
 from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
+from flightstack.chunklog import ChunkedLog
 from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
@@ -108,7 +109,7 @@ class LoopCounters:
     neighbour_lost: int = 0     # neighbour-steps flown with the neighbour on its slot
 
 
-class Firmware:
+class Firmware(ChunkedLog):
     """Controller state of vehicle ``vehicle_id`` and its step (see the module docstring)."""
 
     def __init__(self, scn, vehicle_id: int, kern: dict, *, noise: bool,
@@ -528,19 +529,6 @@ class Firmware:
         self.k += 1
         self.counters.steps += 1
         return controls, msg
-
-    def attach_sink(self, sink, chunk: int) -> None:
-        """Keep only ``chunk`` samples in memory and hand every full chunk to ``sink.append(log,
-        n)`` (a :class:`flightstack.record.RecordWriter`); :meth:`flush_log` hands the rest."""
-        self.log = {k: np.zeros((chunk, *v.shape[1:])) for k, v in self.log.items()}
-        self.n_logged = 0
-        self.sink = sink
-
-    def flush_log(self) -> None:
-        """Hand the samples held in memory to the sink (no-op without one)."""
-        if self.sink is not None and self.n_logged:
-            n, self.n_logged = self.n_logged, 0
-            self.sink.append(self.log, n)
 
     def firmware_log(self) -> dict[str, np.ndarray]:
         """The recorded channels, trimmed to the samples logged so far."""

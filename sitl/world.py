@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightstack.chainsetup import build
+from flightstack.chunklog import ChunkedLog
 from flightstack.kernels import kernel
 from sitl.sensors import GpsSample, ImuSample, SensorSuite, load_sensors
 
@@ -44,7 +45,7 @@ class VehicleSample:
     truth_a_W: np.ndarray
 
 
-class World:
+class World(ChunkedLog):
     """The scenario's plants and world signals, stepped in lockstep."""
 
     def __init__(self, scn, *, duration_s: float | None = None, noise: bool | None = None,
@@ -162,19 +163,6 @@ class World:
         self.n_recorded += 1
         if self.sink is not None and self.n_logged == len(lg["t"]):
             self.flush_log()
-
-    def attach_sink(self, sink, chunk: int) -> None:
-        """Keep only ``chunk`` samples in memory and hand every full chunk to ``sink.append(log,
-        n)`` (a :class:`flightstack.record.RecordWriter`); :meth:`flush_log` hands the rest."""
-        self.log = {k: np.zeros((chunk, *v.shape[1:])) for k, v in self.log.items()}
-        self.n_logged = 0
-        self.sink = sink
-
-    def flush_log(self) -> None:
-        """Hand the samples held in memory to the sink (no-op without one)."""
-        if self.sink is not None and self.n_logged:
-            n, self.n_logged = self.n_logged, 0
-            self.sink.append(self.log, n)
 
     def step(self, omega_cmd: np.ndarray) -> bool:
         """Integrate every plant from ``t_k`` to ``t_{k+1}`` with ``omega_cmd`` (N, 4) held.
