@@ -355,20 +355,29 @@ class Bus:
         with self._cond:
             self._counts[name] += 1
 
-    def _on_state(self, sample) -> None:
+    def _decode(self, sample, decode, vehicle_id_of):
+        """Decode ``sample`` with ``decode(bytes, key)``; check that its key names the vehicle
+        ``vehicle_id_of(decoded)`` says. A frame that fails is counted (auth_failed, rejected,
+        malformed) and None is returned."""
         key = str(sample.key_expr)
         try:
-            frame = decode_state(sample.payload.to_bytes(), self._key)
-            if vehicle_id_from_key(key) != frame.msg.vehicle_id:
-                raise CodecError(f"key {key} carries vehicle {frame.msg.vehicle_id}")
+            out = decode(sample.payload.to_bytes(), self._key)
+            if vehicle_id_from_key(key) != vehicle_id_of(out):
+                raise CodecError(f"key {key} carries vehicle {vehicle_id_of(out)}")
         except AuthError:
             self._count("auth_failed")
-            return
+            return None
         except RejectedError:
             self._count("rejected")
-            return
+            return None
         except CodecError:
             self._count("malformed")
+            return None
+        return out
+
+    def _on_state(self, sample) -> None:
+        frame = self._decode(sample, decode_state, lambda f: f.msg.vehicle_id)
+        if frame is None:
             return
         msg = frame.msg
         j = msg.vehicle_id
@@ -403,19 +412,8 @@ class Bus:
             self._on_state(sample)
 
     def _on_hello(self, sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            hello = decode_hello(sample.payload.to_bytes(), self._key)
-            if vehicle_id_from_key(key) != hello.vehicle_id:
-                raise CodecError(f"key {key} carries vehicle {hello.vehicle_id}")
-        except AuthError:
-            self._count("auth_failed")
-            return
-        except RejectedError:
-            self._count("rejected")
-            return
-        except CodecError:
-            self._count("malformed")
+        hello = self._decode(sample, decode_hello, lambda h: h.vehicle_id)
+        if hello is None:
             return
         j = hello.vehicle_id
         if j == self.vehicle_id:
