@@ -16,9 +16,6 @@ started is stopped by PID.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import signal
 import struct
 import subprocess
 import sys
@@ -29,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from flights import finish, paper_on_ports
 
 from comms.bus import ALIVE_WILDCARD, BusKey, Hello, encode_hello, hello_key, state_key
 
@@ -44,37 +42,10 @@ U32 = 0xFFFFFFFF
 WALL_KEYS = {"wall_s", "realtime_factor", "loop", "created_utc", "timestamp_utc"}
 
 
-def _scenario(d: Path, repo_root: Path) -> Path:
-    src = repo_root / "scenarios"
-    shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
-    text = (src / "paper.toml").read_text()
-    text += (f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
-             f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\n")
-    (d / "paper.toml").write_text(text)
-    return d / "paper.toml"
-
-
 def _start(scn: Path, out: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scn), "--out",
            str(out), "--duration", str(FLIGHT_S), "--no-progress"]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _finish(proc: subprocess.Popen, out: Path, timeout_s: float = 400.0) -> tuple[int, str]:
-    try:
-        stdout, _ = proc.communicate(timeout=timeout_s)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        pids = out / "pids.json"
-        if pids.is_file():
-            for pid in json.loads(pids.read_text()).values():
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-    return proc.returncode, stdout
 
 
 def _sim_time(out: Path) -> float:
@@ -175,9 +146,9 @@ def test_forged_frames_without_the_key_change_nothing(tmp_path, repo_root):
     THEN the attacked flight's metrics (all but wall-clock figures) and telemetry are
     bit-identical to the clean flight's, and each vehicle counted every forged frame: v2 forgeries
     and hellos as auth_failed, v1 frames as malformed, replays as stale; none was accepted."""
-    scn = _scenario(tmp_path, repo_root)
+    scn = paper_on_ports(tmp_path, repo_root, HIL_PORT, BUS_PORT, GCS_PORT)
     clean_out, attacked_out = tmp_path / "clean", tmp_path / "attacked"
-    code, stdout = _finish(_start(scn, clean_out), clean_out)
+    code, stdout = finish(_start(scn, clean_out), clean_out)
     assert code == 0, stdout
 
     counts = {"forged_state": 0, "v1": 0, "forged_hello": 0, "replayed": 0}
@@ -185,7 +156,7 @@ def test_forged_frames_without_the_key_change_nothing(tmp_path, repo_root):
     try:
         _attack(attacked_out, proc, counts)
     finally:
-        code, stdout = _finish(proc, attacked_out)
+        code, stdout = finish(proc, attacked_out)
     assert code == 0, stdout
     assert counts["forged_state"] >= 10 and counts["replayed"] >= 3, counts
 

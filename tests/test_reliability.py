@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from flights import kill_pids, paper_on_ports, pid_alive
 
 from flightstack.record import read_record
 
@@ -29,30 +30,10 @@ pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
 HIL_PORT, BUS_PORT, GCS_PORT, ROUTER_PORT = 15560, 16460, 19670, 16447
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def _kill(pids) -> None:
-    for pid in pids:
-        if _alive(pid):
-            os.kill(pid, signal.SIGKILL)
-
-
 @pytest.fixture(scope="module")
 def scenario_file(tmp_path_factory, repo_root) -> Path:
-    d = tmp_path_factory.mktemp("scn")
-    src = repo_root / "scenarios"
-    shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
-    text = (src / "paper.toml").read_text()
-    text += (f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
-             f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\nrouter_port = {ROUTER_PORT}\n")
-    (d / "paper.toml").write_text(text)
-    return d / "paper.toml"
+    return paper_on_ports(tmp_path_factory.mktemp("scn"), repo_root, HIL_PORT, BUS_PORT,
+                          GCS_PORT, ROUTER_PORT)
 
 
 def _start(scenario_file: Path, out: Path, *extra: str, duration: float = 60.0):
@@ -76,7 +57,7 @@ def _wait_in_flight(out: Path, t_min: float = 0.5, timeout_s: float = 300.0) -> 
 
 def _wait_gone(pids, limit_s: float) -> float:
     t0 = time.monotonic()
-    while any(_alive(p) for p in pids) and time.monotonic() - t0 < limit_s:
+    while any(pid_alive(p) for p in pids) and time.monotonic() - t0 < limit_s:
         time.sleep(0.05)
     return time.monotonic() - t0
 
@@ -88,7 +69,7 @@ def _finish(proc: subprocess.Popen, pids: dict, timeout: float = 180.0) -> str:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        _kill(pids.values())
+        kill_pids(pids.values())
     return stdout
 
 
@@ -135,7 +116,7 @@ def test_sigint_twice_keeps_every_record(scenario_file, tmp_path, how):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        _kill(pids.values())
+        kill_pids(pids.values())
 
 
 def test_sigterm_to_run_stops_children_and_writes_metrics(scenario_file, tmp_path):
@@ -152,7 +133,7 @@ def test_sigterm_to_run_stops_children_and_writes_metrics(scenario_file, tmp_pat
         _assert_records_complete(tmp_path)
         assert json.loads((tmp_path / "metrics.json").read_text())["completed"] is False
     finally:
-        _kill(pids.values())
+        kill_pids(pids.values())
 
 
 def test_kill9_of_run_takes_the_children_down(scenario_file, tmp_path):
@@ -191,9 +172,9 @@ def test_kill9_of_the_sitl_keeps_its_truth(scenario_file, tmp_path):
         assert m["completed"] is False
         tel = np.load(tmp_path / "telemetry.npz")
         assert tel["t"][-1] >= t_status - 0.1 - 1e-9
-        assert not any(_alive(p) for p in pids.values())
+        assert not any(pid_alive(p) for p in pids.values())
     finally:
-        _kill(pids.values())
+        kill_pids(pids.values())
 
 
 def test_vehicle_dead_before_connecting_ends_the_run_fast(scenario_file, tmp_path):
@@ -214,7 +195,7 @@ def test_vehicle_dead_before_connecting_ends_the_run_fast(scenario_file, tmp_pat
         assert stdout.count("vehicle_1 exited with status -9") == 1, stdout
         assert "exited with status 1" not in stdout, stdout
     finally:
-        _kill(pids.values())
+        kill_pids(pids.values())
 
 
 def test_busy_port_is_refused_within_5_s(scenario_file, tmp_path):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from flights import finish, kill_pids, paper_on_ports, pid_alive
 
 from flightstack.scenario import load_scenario
 
@@ -30,52 +30,18 @@ ROUTER_PORT = 17447
 FLIGHT_S = 2.0
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie child of ours still answers kill(0); read its state
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def _kill_pids(pids) -> None:
-    for pid in pids:
-        if _pid_alive(pid):
-            os.kill(pid, signal.SIGKILL)
-
-
 @pytest.fixture(scope="module")
 def scenario_file(tmp_path_factory, repo_root) -> Path:
     """The paper scenario with the test ports."""
-    d = tmp_path_factory.mktemp("scn")
-    src = repo_root / "scenarios"
-    shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
-    text = (src / "paper.toml").read_text()
-    text += (f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
-             f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\nrouter_port = {ROUTER_PORT}\n")
-    (d / "paper.toml").write_text(text)
-    return d / "paper.toml"
+    return paper_on_ports(tmp_path_factory.mktemp("scn"), repo_root, HIL_PORT, BUS_PORT,
+                          GCS_PORT, ROUTER_PORT)
 
 
 def _run(scenario_file: Path, out: Path, *extra: str, timeout: float = 400.0):
     cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", str(scenario_file),
            "--out", str(out), "--duration", str(FLIGHT_S), "--no-progress", *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        stdout, _ = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        pids = out / "pids.json"
-        if pids.is_file():
-            _kill_pids(json.loads(pids.read_text()).values())
-    return proc.returncode, stdout
+    return finish(proc, out, timeout)
 
 
 @pytest.fixture(scope="module")
@@ -131,7 +97,7 @@ def test_processes_are_real_and_separate(idle_run):
         # real Zenoh traffic: every step after the first received from the 3 others
         assert info["bus"]["received"] >= 3 * (info["steps"] - 1)
         assert info["counters"]["neighbour_missing"] == 0
-    assert not any(_pid_alive(p) for p in pids.values())
+    assert not any(pid_alive(p) for p in pids.values())
 
 
 def test_run_folder_and_metrics(idle_run):
@@ -203,7 +169,7 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
         pids = _wait_in_flight(tmp_path)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        while any(_pid_alive(p) for p in pids.values()) and time.monotonic() - t0 < 10:
+        while any(pid_alive(p) for p in pids.values()) and time.monotonic() - t0 < 10:
             time.sleep(0.05)
         stopped_in = time.monotonic() - t0
         proc.communicate(timeout=120)
@@ -217,7 +183,7 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        _kill_pids(pids.values())
+        kill_pids(pids.values())
 
 
 def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
@@ -234,12 +200,12 @@ def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
         sitl = json.loads((tmp_path / "sitl.json").read_text())
         assert "vehicle 2" in sitl["reason"]
         assert (tmp_path / "sitl_truth.npz").is_file()
-        assert not any(_pid_alive(p) for p in pids.values())
+        assert not any(pid_alive(p) for p in pids.values())
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        _kill_pids(pids.values())
+        kill_pids(pids.values())
 
 
 def test_gcs_outputs_equal_the_output_stage(idle_run, scenario_file):

@@ -1,0 +1,60 @@
+"""Helpers the multi-process flight tests share: a paper scenario on test ports, stopping
+every process a flight started (by PID), and waiting for a `flightstack run` to end."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+from pathlib import Path
+
+
+def pid_alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie child of ours answers kill(0): read its state)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def kill_pids(pids) -> None:
+    """SIGKILL every PID of ``pids`` that still runs."""
+    for pid in pids:
+        if pid_alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def paper_on_ports(d: Path, repo_root: Path, hil: int, bus: int, gcs: int,
+                   router: int | None = None) -> Path:
+    """Write the paper scenario (and its vehicle file) into ``d`` with the ports moved."""
+    src = repo_root / "scenarios"
+    shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
+    text = (src / "paper.toml").read_text()
+    text += (f"\n[firmware]\nhil_base_port = {hil}\nbus_base_port = {bus}\n"
+             f"gcs_base_port = {gcs}\ngcs_stream_port = 0\n")
+    if router is not None:
+        text += f"router_port = {router}\n"
+    (d / "paper.toml").write_text(text)
+    return d / "paper.toml"
+
+
+def finish(proc: subprocess.Popen, out: Path, timeout_s: float = 400.0) -> tuple[int, str]:
+    """Wait for a `flightstack run` to end; kill it and every child in ``out/pids.json`` if
+    it has not (always, so no test leaves a process behind). Returns (exit status, stdout)."""
+    try:
+        stdout, _ = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        pids = out / "pids.json"
+        if pids.is_file():
+            kill_pids(json.loads(pids.read_text()).values())
+    return proc.returncode, stdout
