@@ -215,7 +215,12 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         no_space = is_no_space(exc)
         info["reason"] = f"{type(exc).__name__}: {exc}"
     finally:
-        sigs.begin_writing()   # no signal interrupts what follows
+        # no signal interrupts what follows; the one signal that raises may land on this very
+        # call (the loop ended on a closed link as the stop signal arrived): take it here
+        try:
+            sigs.begin_writing()
+        except StopError:
+            sigs.begin_writing()
         info["signals"] = sigs.received
         if core is not None:
             fw = core.firmware

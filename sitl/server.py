@@ -161,7 +161,12 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         traceback.print_exc()
         info["reason"] = f"internal error: {exc!r}"
     finally:
-        sigs.begin_writing()   # no signal interrupts what follows
+        # no signal interrupts what follows; the one signal that raises may land on this very
+        # call (the loop ended on a closed link as the stop signal arrived): take it here
+        try:
+            sigs.begin_writing()
+        except StopError:
+            sigs.begin_writing()
         for c in conns + listeners:
             c.close()
         wall = time.perf_counter() - t_wall0
