@@ -325,8 +325,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 def _child(args: argparse.Namespace) -> int:
     """``sitl``, ``vehicle`` and ``router``: the processes ``run`` starts (or a user by hand)."""
+    import faulthandler
+
     from flightstack.record import die_with_parent
 
+    # a fatal signal (SIGSEGV, SIGABRT, ...) prints every thread's Python stack to the child's
+    # log (stderr), so a crash in a native library names the call it happened in
+    faulthandler.enable()
     die_with_parent()
     if args.command == "router":
         import zenoh

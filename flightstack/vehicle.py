@@ -95,6 +95,67 @@ def loop_stats(arrive: np.ndarray, done: np.ndarray, period_s: float) -> dict:
     }
 
 
+def _hold_signals(sigs: StopSignals) -> None:
+    """From here on no signal raises; the one signal that raises may land on this very call
+    (the loop ended on a closed link as the stop signal arrived): take it here."""
+    try:
+        sigs.begin_writing()
+    except StopError:
+        sigs.begin_writing()
+
+
+def _reason_in_flight() -> str:
+    """The reason the exception being handled (if any) gives for leaving the loop."""
+    exc = sys.exc_info()[1]
+    return "" if exc is None else str(exc) if isinstance(exc, StopError) else \
+        f"{type(exc).__name__}: {exc}"
+
+
+def _save_record(fw, rec: RecordWriter, rec_path: Path, out: Path, info: dict) -> bool:
+    """Flush the telemetry still in memory and convert the record to ``vehicle_<i>.npz``;
+    True if the disk is full (the record then stays as ``.rec`` for ``run`` to convert)."""
+    try:
+        fw.flush_log()
+        rec.close()
+        info["samples"] = record_to_npz(rec_path, out / f"vehicle_{info['id']}.npz")
+    except (OSError, ValueError) as exc:
+        info["ok"] = False
+        info["reason"] += f"; record not written: {exc}"
+        return is_no_space(exc)
+    return False
+
+
+def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, arrive: list, done: list,
+                sigs: StopSignals, reason: str | None = None) -> bool:
+    """Write ``vehicle_<i>.json`` (counters, events, parameters in effect); True if the disk
+    is full. ``reason``: a provisional reason (written before the bus closes)."""
+    info["signals"] = sigs.received
+    if core is not None:
+        fw, ap = core.firmware, core.autopilot
+        info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
+                    gcs={**ap.counters, "received": gcs.received if gcs else 0,
+                         "bad": gcs.bad if gcs else 0,
+                         "peers_dropped": gcs.peers_dropped if gcs else 0},
+                    params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
+                                      "apf": fw.apf._asdict(), "fobs": fw.fobs_p._asdict(),
+                                      "tobs": fw.tobs_p._asdict()},
+                    params_changed={n: fw.params.get(n) for n in fw.params.names
+                                    if fw.params.get(n) != fw.params.spec(n).default})
+        info.update(steps=fw.k, counters=vars(fw.counters), bad_packets=core.decoder.bad,
+                    link_events=fw.link_events,
+                    loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
+                    bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})
+    info["wall_s"] = time.perf_counter() - info["t_start"]
+    shown = dict(info, reason=reason) if reason is not None and not info["reason"] else info
+    shown = {k: v for k, v in shown.items() if k != "t_start"}
+    try:
+        (out / f"vehicle_{info['id']}.json").write_text(json.dumps(shown, indent=2, default=str)
+                                                       + "\n")
+    except OSError as exc:   # the log is on the full disk too
+        return is_no_space(exc)
+    return False
+
+
 def _connect(port: int, timeout_s: float) -> socket.socket:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -132,7 +193,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     arrive: list[float] = []
     done: list[float] = []
     bus_stats: dict = {}
-    t_start = time.perf_counter()
+    info["t_start"] = time.perf_counter()
     try:
         kern = firmware_kernel(True)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
@@ -168,7 +229,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
             if not bus.wait_peers(peer_timeout_s):
                 raise StopError(f"peers {needed} not reachable on the bus within "
                                 f"{peer_timeout_s:g} s")
-            info["ready_s"] = time.perf_counter() - t_start
+            info["ready_s"] = time.perf_counter() - info["t_start"]
             sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
             try:
                 sock.sendall(core.heartbeat())
@@ -204,57 +265,34 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         for b in ap.pack(ap.telemetry(snap, wall_s=time.monotonic())):
                             gcs.send(b)
             finally:
+                # the record and the counters first, then the Zenoh session's close: what is
+                # recorded never waits on (or dies in) the bus's teardown
+                _hold_signals(sigs)
                 sock.close()
                 bus_stats = bus.stats()
+                if rec is not None:
+                    no_space = _save_record(core.firmware, rec, rec_path, out, info) or no_space
+                    rec = None
+                no_space = _write_info(out, info, core, gcs, bus_stats, arrive, done, sigs,
+                                       reason=_reason_in_flight()) or no_space
         info["ok"] = True
     except StopError as exc:
         info["reason"] = str(exc)
     except zenoh.ZError as exc:
         info["reason"] = f"cannot open the Zenoh bus ({info.get('bus_mode')}): {exc}"
     except (OSError, ValueError) as exc:
-        no_space = is_no_space(exc)
+        no_space = is_no_space(exc) or no_space
         info["reason"] = f"{type(exc).__name__}: {exc}"
     finally:
-        # no signal interrupts what follows; the one signal that raises may land on this very
-        # call (the loop ended on a closed link as the stop signal arrived): take it here
+        _hold_signals(sigs)
+        if core is not None and rec is not None:
+            no_space = _save_record(core.firmware, rec, rec_path, out, info) or no_space
+        no_space = _write_info(out, info, core, gcs, bus_stats, arrive, done, sigs) or no_space
         try:
-            sigs.begin_writing()
-        except StopError:
-            sigs.begin_writing()
-        info["signals"] = sigs.received
-        if core is not None:
-            fw = core.firmware
-            if rec is not None:
-                try:
-                    fw.flush_log()
-                    rec.close()
-                    info["samples"] = record_to_npz(rec_path, out / f"vehicle_{i}.npz")
-                except (OSError, ValueError) as exc:
-                    no_space = no_space or is_no_space(exc)
-                    info["ok"] = False
-                    info["reason"] += f"; record not written: {exc}"
-            ap = core.autopilot
-            info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
-                        gcs={**ap.counters, "received": gcs.received if gcs else 0,
-                             "bad": gcs.bad if gcs else 0,
-                             "peers_dropped": gcs.peers_dropped if gcs else 0},
-                        params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
-                                          "apf": fw.apf._asdict(), "fobs": fw.fobs_p._asdict(),
-                                          "tobs": fw.tobs_p._asdict()},
-                        params_changed={n: fw.params.get(n) for n in fw.params.names
-                                        if fw.params.get(n) != fw.params.spec(n).default})
-            info.update(steps=fw.k, counters=vars(fw.counters), bad_packets=core.decoder.bad,
-                        link_events=fw.link_events,
-                        loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
-                        bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})
-        info["wall_s"] = time.perf_counter() - t_start
-        try:
-            (out / f"vehicle_{i}.json").write_text(json.dumps(info, indent=2, default=str)
-                                                   + "\n")
             print(f"vehicle {i}: {info['reason'] or 'done'}", flush=True,
                   file=sys.stdout if info["ok"] else sys.stderr)
-        except OSError as exc:   # the log is on the full disk too
-            no_space = no_space or is_no_space(exc)
+        except OSError:   # the log is on the full disk too
+            pass
     if no_space:
         return EXIT_NO_SPACE
     return 0 if info["ok"] else 1

@@ -8,7 +8,10 @@ import os
 import shutil
 import signal
 import subprocess
+import time
 from pathlib import Path
+
+import pytest
 
 
 def pid_alive(pid: int) -> bool:
@@ -58,3 +61,23 @@ def finish(proc: subprocess.Popen, out: Path, timeout_s: float = 400.0) -> tuple
         if pids.is_file():
             kill_pids(json.loads(pids.read_text()).values())
     return proc.returncode, stdout
+
+
+def wait_in_flight(proc: subprocess.Popen, out: Path, t_min: float = 0.5,
+                   timeout_s: float = 300.0) -> dict:
+    """Wait until the SITL of the `flightstack run` ``proc`` reports t > ``t_min``; return the
+    processes' PIDs. Fails at once, with what `run` printed, if ``proc`` ends first."""
+    deadline = time.monotonic() + timeout_s
+    status = out / "status.json"
+    while time.monotonic() < deadline:
+        try:
+            if json.loads(status.read_text())["t_s"] > t_min:
+                return json.loads((out / "pids.json").read_text())
+        except (OSError, ValueError, KeyError):   # not there yet, or caught mid-write
+            pass
+        if proc.poll() is not None:
+            stdout = proc.stdout.read() if proc.stdout else ""
+            pytest.fail(f"`run` ended (status {proc.returncode}) before the flight reached "
+                        f"t = {t_min} s:\n{stdout}")
+        time.sleep(0.1)
+    pytest.fail(f"the flight did not reach t = {t_min} s within {timeout_s:g} s")

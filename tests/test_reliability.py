@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from flights import kill_pids, paper_on_ports, pid_alive
+from flights import kill_pids, paper_on_ports, pid_alive, wait_in_flight
 
 from flightstack.record import read_record
 
@@ -43,16 +43,6 @@ def _start(scenario_file: Path, out: Path, *extra: str, duration: float = 60.0):
                             start_new_session=True)
 
 
-def _wait_in_flight(out: Path, t_min: float = 0.5, timeout_s: float = 300.0) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if json.loads((out / "status.json").read_text())["t_s"] > t_min:
-                return json.loads((out / "pids.json").read_text())
-        except (OSError, ValueError, KeyError):
-            pass
-        time.sleep(0.1)
-    pytest.fail("the flight did not start")
 
 
 def _wait_gone(pids, limit_s: float) -> float:
@@ -92,7 +82,7 @@ def test_sigint_twice_keeps_every_record(scenario_file, tmp_path, how):
     proc = _start(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = _wait_in_flight(tmp_path)
+        pids = wait_in_flight(proc, tmp_path)
         targets = [proc.pid] + (list(pids.values()) if how == "terminal" else [])
         t0 = time.monotonic()
         for _ in range(2):
@@ -125,7 +115,7 @@ def test_sigterm_to_run_stops_children_and_writes_metrics(scenario_file, tmp_pat
     proc = _start(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = _wait_in_flight(tmp_path)
+        pids = wait_in_flight(proc, tmp_path)
         proc.send_signal(signal.SIGTERM)
         assert _wait_gone(pids.values(), 10.0) <= 5.0
         stdout = _finish(proc, pids)
@@ -143,7 +133,7 @@ def test_kill9_of_run_takes_the_children_down(scenario_file, tmp_path):
     proc = _start(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = _wait_in_flight(tmp_path)
+        pids = wait_in_flight(proc, tmp_path)
         proc.kill()
         proc.wait()
         assert _wait_gone(pids.values(), 10.0) <= 5.0
@@ -162,7 +152,7 @@ def test_kill9_of_the_sitl_keeps_its_truth(scenario_file, tmp_path):
     proc = _start(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = _wait_in_flight(tmp_path, t_min=1.0)
+        pids = wait_in_flight(proc, tmp_path, t_min=1.0)
         t_status = json.loads((tmp_path / "status.json").read_text())["t_s"]
         os.kill(pids["sitl"], signal.SIGKILL)
         stdout = _finish(proc, pids)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from flights import finish, kill_pids, paper_on_ports, pid_alive
+from flights import finish, kill_pids, paper_on_ports, pid_alive, wait_in_flight
 
 from flightstack.scenario import load_scenario
 
@@ -68,18 +68,6 @@ def _start_long_run(scenario_file: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _wait_in_flight(out: Path, timeout_s: float = 300.0) -> dict:
-    """Wait until the SITL reports t > 0.5 s; return the processes' PIDs."""
-    deadline = time.monotonic() + timeout_s
-    status = out / "status.json"
-    while time.monotonic() < deadline:
-        try:
-            if status.is_file() and json.loads(status.read_text())["t_s"] > 0.5:
-                return json.loads((out / "pids.json").read_text())
-        except ValueError:   # caught mid-write
-            pass
-        time.sleep(0.2)
-    pytest.fail("the flight did not start")
 
 
 def test_processes_are_real_and_separate(idle_run):
@@ -166,7 +154,7 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
     proc = _start_long_run(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = _wait_in_flight(tmp_path)
+        pids = wait_in_flight(proc, tmp_path)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
         while any(pid_alive(p) for p in pids.values()) and time.monotonic() - t0 < 10:
@@ -192,7 +180,7 @@ def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
     proc = _start_long_run(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = _wait_in_flight(tmp_path)
+        pids = wait_in_flight(proc, tmp_path)
         os.kill(pids["vehicle_2"], signal.SIGKILL)
         stdout, _ = proc.communicate(timeout=120)
         assert proc.returncode == 1
