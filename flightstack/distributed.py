@@ -89,6 +89,11 @@ def local_formation_terms(i, p_W, v_W, p_t, v_t, a_t, h, H, grad_F, grad_T, grad
             e_X[0] = e_X[0] + H[i, j] * (p_W[j] - p_t - h[j])
             de_X[0] = de_X[0] + H[i, j] * (v_W[j] - v_t)
     e_w = p_W[i] - p_t - h[i]
+    if params.slot_surface:
+        # Extension F: the surface on the own slot error, e_w,i = X_i - X_t - h_i and
+        # e_dot_w,i = X_dot_i - X_dot_t, in place of e_X,i and e_dot_X,i
+        e_X[0] = e_w
+        de_X[0] = v_W[i] - v_t
     e_Xb, e_scale = clip_rows(e_X, params.e_max)
     g_U = np.zeros((1, 3))
     dg_U = np.zeros((1, 3))
@@ -233,7 +238,11 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
                                       pos_p.hysteresis)
     terms = local_formation_terms(i, p_form, v_form, p_t, v_t, a_t, cfg.h, cfg.H, gF[i], gT[i],
                                   gO[i], dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i], pos_p)
-    if cfg.law == LAW_JACOBI:
+    if pos_p.slot_surface:
+        # Extension F: the term is (H (x) I3) f(e_w) for the swarm, so [H^-1 (H f)]_i = f_i
+        # exactly, for every law: no exchange and no sweep
+        x_i = terms.r.copy()
+    elif cfg.law == LAW_JACOBI:
         x_i = jacobi_row(i, terms.r, x_all, cfg.H)
     elif cfg.law == LAW_SOLO:
         # H_ii x_i = r_i: the vehicle's own row, neighbours' terms taken as zero

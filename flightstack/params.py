@@ -167,6 +167,9 @@ _ROWS: tuple[tuple, ...] = (
     ("POS_Q_NORM", "pos.q_norm_ratio", "engineered.q_norm_ratio", "", 0.0, 1.0, "local_apf",
      "1: Eq. (42)'s q weight as the bounded norm ratio, 0: the paper's componentwise ratio "
      "(engineered)", {"integer": True}),
+    ("POS_SLOT_SURF", "pos.slot_surface", "engineered.slot_surface", "", 0.0, 1.0, "local_apf",
+     "1: the formation surface on the own slot error X_i - X_t - h_i (Extension F), 0: on e_X "
+     "through [H (x) I3]^-1 (engineered)", {"integer": True}),
     # --- attitude law, Eq. (46)-(50)
     ("ATT_BETA2", "att.beta2", "engineered.beta2", "", 0.001, 100.0, "gain",
      "beta2 of the attitude sliding surface (Eq. (48)); engineered default", {}),

@@ -71,6 +71,10 @@ class PositionParams(NamedTuple):
     #: |grad U_io| / (|grad U_io| + |grad U - grad U_io|) in [0, 1] (False = the paper's
     #: componentwise ratio, unbounded where a component of grad U crosses zero).
     q_norm_ratio: bool = False
+    #: Engineered (Extension F): the formation surface of Eq. (41)/(69) on each vehicle's own
+    #: slot error e_w,i = X_i - X_t - h_i instead of e_X,i = [(H (x) I3) e_w]_i, applied
+    #: without [H (x) I3]^-1 (False = the paper's surface on e_X through H^-1).
+    slot_surface: bool = False
 
 
 def formation_errors(p_W, v_W, p_t, v_t, h, H):

@@ -288,6 +288,9 @@ class EngineeredParams:
                                doc="Eq. (42)'s q weight as the bounded ratio of norms "
                                "norm(grad U_io) / (norm(grad U_io) + norm(other fields)), "
                                "not componentwise")
+    slot_surface: bool = param(default=True,
+                               doc="Extension F: the formation surface on each UAV's own slot "
+                               "error X_i - X_t - h_i, not on e_X through H^-1")
     safety_filter: bool = param(default=True,
                                 doc="Extensions S and D (flightstack.safety): braking-aware "
                                 "safety filter and deadlock escape on the law's acceleration")

@@ -128,7 +128,8 @@ def vehicle_setup(scn, *, duration_s=None, dt_control_s=None, variant=None) -> V
     if eng:
         pos = PositionParams(en.beta1, en.a, ps.k, ps.zeta, en.eta1, ps.eta2, ps.alpha1, ps.u_s,
                              obstacle_speed_bound(scn), en.e_max, en.apf_max,
-                             en.apf_rate_max, en.hysteresis, en.local_apf, en.q_norm_ratio)
+                             en.apf_rate_max, en.hysteresis, en.local_apf, en.q_norm_ratio,
+                             en.slot_surface)
         att = AttitudeParams(en.beta2, at.b, at.lam, en.eta4, at.eta5, at.alpha2, at.u_s,
                              en.filter_wn, math.radians(en.tilt_max_deg), en.ua3_min)
     else:

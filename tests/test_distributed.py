@@ -42,6 +42,8 @@ def test_rows_reproduce_swarm_law(paper_built, seed, spread):
     THEN u_i equals position_law's row i (1e-9 N: same operations, different summation order)."""
     _s0, cfg, _traj, _plant, apf, _fo, _to, pos, *_ = paper_built
     assert pos.local_apf
+    # the paper's surface on e_X (Extension F's own-slot surface: tests/test_formation_slot.py)
+    pos = pos._replace(slot_surface=False)
     p, v, p_t, v_t, a_t, p_o, d_hat = _swarm_instant(seed, spread)
     gF, gT, gO = apf_gradients(p, p_t, p_o, apf)
     dgF, dgT, dgO = apf_gradient_rates(p, v, p_t, v_t, p_o, np.zeros(3), apf)
