@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"flightstack {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    scen_help = "scenario: 'paper' (packaged) or a TOML file (default: paper)"
+    scen_help = ("scenario: a packaged one ('paper', 'hexagon_ring') or a TOML file "
+                 "(default: paper)")
 
     def sensors(sp: argparse.ArgumentParser) -> None:
         g = sp.add_mutually_exclusive_group()

@@ -261,7 +261,7 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
         # Extension D: slide round a blocking body towards the slot
         grad_i = gF[i] + gT[i] + gO[i]
         a_nom = a_nom + escape_acceleration(p_W[i], v_W[i], p_t + cfg.h[i], v_t, grad_i,
-                                            in_any[i], saf_p)
+                                            in_any[i], a_nom, saf_p)
         # Extension S: the closest acceleration whose closing speeds can still be braked
         a_s, n_active, h_min = safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs,
                                                  apf_p.d_uav, apf_p.d_leader, apf_p.d_obs,

@@ -213,7 +213,7 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
     return a, n_active, h_min
 
 
-def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, sp):
+def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp):
     """Extension D: a tangential slide towards the slot while inside an APF field.
 
     ``grad_U_i`` (3,) is vehicle i's APF gradient (it points towards the repelling bodies:
@@ -223,7 +223,11 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, sp):
     velocity command ``v_slide t`` along the unit tangent t (the slot direction with its
     component along the gradient removed) is tracked with gain ``k_escape`` in the tangent
     plane, weighted by ``w = max(0, 1 - |v_rel| / (2 v_slide))`` so that it acts on a vehicle
-    that is stuck, not on one the formation law is moving; bounded by ``3 k_escape v_slide``.
+    that is stuck, not on one the formation law is moving. With weight w it *owns* the tangent
+    plane: the returned correction replaces w of the tangential part of ``a_nom`` (the law's
+    acceleration, which inside a field damps the velocity relative to the leader and so holds
+    the vehicle back) by the tracking command; the component along the gradient (repulsion) is
+    left to the law. Returns the correction to add to ``a_nom``.
     """
     out = np.zeros(3)
     if in_any_i < 0.5 or sp.v_slide <= 0.0:
@@ -265,7 +269,10 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, sp):
     # in a transient that the formation law is flying
     w = max(0.0, 1.0 - v_rel_n / (2.0 * sp.v_slide))
     v_t_along = v_rel[0] * gh[0] + v_rel[1] * gh[1] + v_rel[2] * gh[2]
+    a_along = a_nom[0] * gh[0] + a_nom[1] * gh[1] + a_nom[2] * gh[2]
     for c in range(3):
-        # a_D = w k (v_slide t - (I - g g^T) v_rel),  w = max(0, 1 - |v_rel| / (2 v_slide))
-        out[c] = w * sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
+        # a_D = w (k (v_slide t - (I - g g^T) v_rel) - (I - g g^T) a_nom),
+        # w = max(0, 1 - |v_rel| / (2 v_slide))
+        out[c] = w * (sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
+                      - (a_nom[c] - a_along * gh[c]))
     return out

@@ -45,7 +45,7 @@ if TYPE_CHECKING:  # imported lazily at run time (load_scenario)
     from mixers.vehicle import Airframe
 
 #: Name of the packaged scenario -> file inside the ``scenarios`` package.
-PACKAGED = {"paper": "paper.toml"}
+PACKAGED = {"paper": "paper.toml", "hexagon_ring": "hexagon_ring.toml"}
 
 
 class _Missing:

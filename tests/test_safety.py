@@ -16,6 +16,7 @@ from flightstack.safety import (
 )
 
 SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200)
+Z3 = np.zeros(3)
 
 
 @given(gap=st.floats(0.0, 50.0), a_b=st.floats(0.5, 10.0), t_r=st.floats(0.01, 1.0))
@@ -172,13 +173,32 @@ def test_escape_slides_round_a_body_straight_ahead():
     zero outside a field, near the slot, or when the slot lies away from the body."""
     p_i, slot = np.zeros(3), np.array([0.0, 0.0, 6.0])
     grad = np.array([0.0, 0.0, 1.0])            # the body above, between UAV and slot
-    a = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, SP)
+    a = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)
     assert np.linalg.norm(a) > 0.5 and abs(a @ grad) < 1e-12
-    assert np.all(escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, SP) == 0)
+    assert np.all(escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, Z3,
+                                      SP) == 0)
     assert np.all(escape_acceleration(p_i, np.zeros(3), np.array([0, 0, 0.3]), np.zeros(3),
-                                      grad, 1.0, SP) == 0)
-    assert np.all(escape_acceleration(p_i, np.zeros(3), -slot, np.zeros(3), grad, 1.0, SP) == 0)
+                                      grad, 1.0, Z3, SP) == 0)
+    assert np.all(escape_acceleration(p_i, np.zeros(3), -slot, np.zeros(3), grad, 1.0, Z3,
+                                      SP) == 0)
     # an oblique slot: the push has the slot's tangential direction
     a2 = escape_acceleration(p_i, np.zeros(3), np.array([3.0, 0.0, 3.0]), np.zeros(3), grad,
-                             1.0, SP)
+                             1.0, Z3, SP)
     assert a2[0] > 0.5 and abs(a2[2]) < 1e-12
+
+
+def test_escape_owns_the_tangent_plane_of_a_stuck_vehicle():
+    """GIVEN a UAV at rest in a field whose law damps it tangentially (a_nom with a component
+    against the slide) WHEN the escape is added THEN the tangential part of the sum is the
+    tracking command alone (w = 1 at rest), the part along the gradient is the law's; moving
+    at 2 v_slide relative to the slot (w = 0) the law's acceleration is left unchanged."""
+    p_i, slot = np.zeros(3), np.array([3.0, 0.0, 3.0])
+    grad = np.array([0.0, 0.0, 1.0])
+    a_nom = np.array([-1.5, 0.4, -2.0])
+    free = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)
+    a = a_nom + escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, a_nom, SP)
+    np.testing.assert_allclose(a[:2], free[:2], atol=1e-12)     # tangent plane: the slide only
+    assert a[2] == a_nom[2]                                     # along the gradient: the law's
+    fast = np.array([0.0, 2.0 * SP.v_slide, 0.0])
+    d = escape_acceleration(p_i, fast, slot, np.zeros(3), grad, 1.0, a_nom, SP)
+    assert np.all(d == 0.0)
