@@ -8,12 +8,25 @@ microseconds since the Unix epoch, then the raw MAVLink packet), so the run fold
 the ground station saw. At most :data:`MAX_PEERS` ground-station addresses are served: a new
 one beyond that replaces the one heard least recently (counted in ``peers_dropped``). Opened
 explicitly (``with GcsLink(...) as link``), never in a constructor.
+
+MAVLink 2 signing (optional, :class:`GcsKey` from :func:`read_gcs_key_file`): with a key the
+link accepts only messages signed under it, with a timestamp newer than the last one of their
+stream (link id, system, component) and, for a stream it has not heard yet, at most one minute
+older than its own clock; every other frame (unsigned, MAVLink 1, another key, altered, replayed)
+is dropped before decoding, counted (``unsigned``, ``bad_signature``, ``replayed``) and never
+handed to the autopilot, and a sender is not served telemetry until one of its frames passes.
+:meth:`GcsLink.sign_outgoing` makes the autopilot's packer sign everything it packs under the
+same state. The link's signing clock is the wall clock (10 us units since 2015-01-01 00:00 UTC,
+as the MAVLink signing spec advises and MAVProxy does), raised to it at every :meth:`poll`, so
+it never goes backwards across restarts while the system clock does not; it is not persisted.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import socket
+import stat
 import struct
 import time
 from pathlib import Path
@@ -21,11 +34,109 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
+from flightstack.errors import ConfigError  # noqa: E402
+
 GCS_BASE_PORT = 18570
 QGC_PORT = 14550
 #: Ground-station addresses served at once (the most recently heard ones).
 MAX_PEERS = 4
 _TLOG_STAMP = struct.Struct(">Q")
+#: A signing key is exactly this many bytes (the MAVLink 2 signing spec; SETUP_SIGNING's field).
+GCS_KEY_BYTES = 32
+#: The signing timestamp's epoch (2015-01-01 00:00:00 UTC, Unix s) and unit (10 us).
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+SIGNING_UNITS_PER_S = 100_000
+#: A stream not heard before is accepted only if its timestamp is at most this much older than
+#: the link's clock (the spec's one minute, as pymavlink checks it), in signing units.
+NEW_STREAM_MAX_AGE = 60 * SIGNING_UNITS_PER_S
+#: The outgoing link id (the vehicle has one link to ground stations).
+LINK_ID = 0
+#: pymavlink's BAD_DATA reason for a frame its signature check refused.
+_INVALID_SIGNATURE = "Invalid signature"
+
+
+class GcsKey:
+    """A 32-byte MAVLink 2 signing secret; shown only by its fingerprint."""
+
+    def __init__(self, secret: bytes) -> None:
+        if len(secret) != GCS_KEY_BYTES:
+            raise ValueError(f"a signing key is {GCS_KEY_BYTES} bytes, not {len(secret)}")
+        self.secret = bytes(secret)
+        #: first 8 hex digits of SHA-256 of the secret (never the secret itself)
+        self.fingerprint = hashlib.sha256(self.secret).hexdigest()[:8]
+
+    def __repr__(self) -> str:
+        return f"GcsKey({self.fingerprint})"
+
+    @classmethod
+    def from_passphrase(cls, passphrase: str) -> GcsKey:
+        """The key MAVProxy's ``signing key PASSPHRASE`` uses: SHA-256 of the ASCII passphrase."""
+        return cls(hashlib.sha256(passphrase.encode("ascii")).digest())
+
+
+def read_gcs_key_file(path: str | Path) -> GcsKey:
+    """The signing key in ``path``: 64 hexadecimal digits (32 bytes), surrounding whitespace
+    ignored, mode 0600. Raises `ConfigError` naming the file if it is missing, not a regular
+    file, readable or writable by group or others, not hex, or not 32 bytes.
+
+    A MAVProxy passphrase's key is ``printf %s PASSPHRASE | sha256sum | cut -c1-64``."""
+    p = Path(path)
+    try:
+        st = p.stat()
+        text = p.read_text(encoding="ascii")
+    except FileNotFoundError:
+        raise ConfigError(str(p), "gcs_key", str(p), "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(p), "gcs_key", str(p), f"cannot read it: {exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(str(p), "gcs_key", str(p), "not a regular file")
+    if st.st_mode & 0o077:
+        raise ConfigError(str(p), "gcs_key", str(p),
+                          f"mode {stat.S_IMODE(st.st_mode):04o} lets group/others read or write "
+                          f"it (chmod 600 it)")
+    try:
+        raw = bytes.fromhex(text.strip())
+    except ValueError:
+        raise ConfigError(str(p), "gcs_key", str(p), "not hexadecimal text") from None
+    if len(raw) != GCS_KEY_BYTES:
+        raise ConfigError(str(p), "gcs_key", str(p),
+                          f"{len(raw)} bytes; a MAVLink signing key is {GCS_KEY_BYTES} bytes "
+                          f"({2 * GCS_KEY_BYTES} hex digits)")
+    return GcsKey(raw)
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """MAVLink 2 signing time of ``unix_s``: 10 us units since 2015-01-01 00:00:00 UTC (0
+    before that)."""
+    return max(0, int((unix_s - SIGNING_EPOCH_UNIX_S) * SIGNING_UNITS_PER_S))
+
+
+class _SigningParser(mav.MAVLink):
+    """pymavlink's parser with its signature check made safe and explained.
+
+    pymavlink (2.4.50) records a stream's timestamp *before* comparing the signature, so one
+    forged frame with a far-future timestamp would make every later genuine frame of that stream
+    look replayed. Here a frame that fails leaves the stream's timestamp as it was, and
+    ``refusal`` says why the last check failed ("replayed": not newer than its stream, or a new
+    stream over a minute old; "bad_signature": the signature does not verify).
+    """
+
+    refusal = ""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        ts = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+        seen = self.signing.stream_timestamps.get(stream)
+        stale = ts <= seen if seen is not None else ts + NEW_STREAM_MAX_AGE < \
+            self.signing.timestamp
+        ok = super().check_signature(msgbuf, srcSystem, srcComponent)
+        if not ok:
+            self.refusal = "replayed" if stale else "bad_signature"
+            if seen is None:
+                self.signing.stream_timestamps.pop(stream, None)
+            else:
+                self.signing.stream_timestamps[stream] = seen
+        return ok
 
 
 class GcsLink:
@@ -33,7 +144,7 @@ class GcsLink:
 
     def __init__(self, vehicle_id: int, tlog_path: str | Path | None, *,
                  base_port: int = GCS_BASE_PORT, qgc_port: int | None = QGC_PORT,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", key: GcsKey | None = None) -> None:
         self.vehicle_id = vehicle_id
         self.port = base_port + vehicle_id
         self.host = host
@@ -43,11 +154,22 @@ class GcsLink:
         self.tlog = None
         self.peers: list[tuple[str, int]] = []   # least recently heard first
         self.peers_dropped = 0
-        self.parser = mav.MAVLink(None)
+        self.parser = _SigningParser(None)
         self.parser.robust_parsing = True
+        self.key = key
+        if key is not None:
+            sg = self.parser.signing
+            sg.secret_key = key.secret
+            sg.link_id = LINK_ID
+            sg.allow_unsigned_callback = None   # no exception: every frame must be signed
+            self.tick()
         self.bad = 0
         self.received = 0
         self.sent = 0
+        #: refused by signing: no signature (or MAVLink 1), wrong signature, stale timestamp
+        self.unsigned = 0
+        self.bad_signature = 0
+        self.replayed = 0
 
     def __enter__(self) -> GcsLink:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -70,6 +192,29 @@ class GcsLink:
         if self.tlog is not None:
             self.tlog.write(_TLOG_STAMP.pack(int(time.time() * 1e6)) + data)
 
+    def sign_outgoing(self, packer: mav.MAVLink) -> None:
+        """Make ``packer`` (the autopilot's MAVLink object) sign every message it packs, under
+        this link's key and signing clock (one state for both directions). No key: no-op."""
+        if self.key is None:
+            return
+        packer.signing = self.parser.signing
+        packer.signing.sign_outgoing = True
+
+    def tick(self, unix_s: float | None = None) -> None:
+        """Raise the signing clock to the wall clock (``unix_s``, default now); it never goes
+        back, and each signed packet still adds one unit."""
+        if self.key is None:
+            return
+        now = signing_timestamp(time.time() if unix_s is None else unix_s)
+        sg = self.parser.signing
+        sg.timestamp = max(sg.timestamp, now)
+
+    def counters(self) -> dict:
+        """The link's receive counters (``vehicle_<i>.json`` ``gcs``)."""
+        return {"received": self.received, "bad": self.bad, "peers_dropped": self.peers_dropped,
+                "signed": self.key is not None, "unsigned": self.unsigned,
+                "bad_signature": self.bad_signature, "replayed": self.replayed}
+
     def send(self, data: bytes) -> None:
         """Send one packet to every known ground station (QGC's port until one talks to us)."""
         if self.sock is None:
@@ -84,10 +229,13 @@ class GcsLink:
         self.sent += 1
 
     def poll(self, max_packets: int = 64) -> list:
-        """Decoded messages received since the last call (non-blocking); malformed counted."""
+        """Decoded messages received since the last call (non-blocking); malformed and refused
+        frames counted. Raises the signing clock to the wall clock first (with a key), so that
+        what the vehicle packs after a poll is stamped with the time."""
         out = []
         if self.sock is None:
             return out
+        self.tick()
         for _ in range(max_packets):
             try:
                 data, addr = self.sock.recvfrom(65536)
@@ -95,17 +243,43 @@ class GcsLink:
                 break
             except ConnectionRefusedError:   # an earlier sendto hit a closed port
                 continue
-            if addr in self.peers:
-                self.peers.remove(addr)
-            self.peers.append(addr)
-            if len(self.peers) > MAX_PEERS:
-                self.peers.pop(0)
-                self.peers_dropped += 1
-            self._log(data)
-            for m in self.parser.parse_buffer(data) or []:
-                if m.get_type() == "BAD_DATA":
-                    self.bad += 1
-                else:
-                    self.received += 1
-                    out.append(m)
+            out += self.receive(data, addr)
         return out
+
+    def receive(self, data: bytes, addr: tuple[str, int] | None = None) -> list:
+        """The messages of one datagram from ``addr``, counted and logged. With a key only the
+        authentic ones, and ``addr`` becomes a peer only if one was; without, any datagram
+        makes it one."""
+        self._log(data)
+        self.tick()
+        out = []
+        for m in self.parser.parse_buffer(data) or []:
+            if m.get_type() != "BAD_DATA":
+                self.received += 1
+                out.append(m)
+            elif getattr(m, "reason", "") != _INVALID_SIGNATURE:
+                self.bad += 1
+            elif _is_signed(m.data):
+                if self.parser.refusal == "replayed":
+                    self.replayed += 1
+                else:
+                    self.bad_signature += 1
+            else:
+                self.unsigned += 1
+        if addr is not None and (out or self.key is None):
+            self._add_peer(addr)
+        return out
+
+    def _add_peer(self, addr: tuple[str, int]) -> None:
+        if addr in self.peers:
+            self.peers.remove(addr)
+        self.peers.append(addr)
+        if len(self.peers) > MAX_PEERS:
+            self.peers.pop(0)
+            self.peers_dropped += 1
+
+
+def _is_signed(frame: bytes | bytearray) -> bool:
+    """A MAVLink 2 frame with the signed flag (incompat_flags bit 0)."""
+    return len(frame) > 2 and frame[0] == mav.PROTOCOL_MARKER_V2 and bool(
+        frame[2] & mav.MAVLINK_IFLAG_SIGNED)

@@ -98,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--bus-key", metavar="FILE",
                    help="swarm key file (hex, mode 0600) instead of a fresh key per run "
                         "(default: the scenario's firmware.bus_key, else <out>/bus.key)")
+    r.add_argument("--gcs-key", metavar="FILE",
+                   help="MAVLink 2 signing key file of the ground-station links (64 hex "
+                        "digits, mode 0600): every vehicle signs what it sends and drops "
+                        "unsigned or badly signed frames (default: the scenario's "
+                        "firmware.gcs_key, else unsigned)")
     outputs(r)
     sensors(r)
 
@@ -175,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--bus-key", metavar="FILE",
                    help="swarm key file (hex, mode 0600; default: the scenario's "
                         "firmware.bus_key; one of them is required)")
+    v.add_argument("--gcs-key", metavar="FILE",
+                   help="MAVLink 2 signing key file of the ground-station link (64 hex "
+                        "digits, mode 0600; default: the scenario's firmware.gcs_key, else "
+                        "unsigned)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
@@ -267,8 +276,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     status, metrics = run(scenario, out, duration_s=args.duration, noise=args.noise,
                           realtime=args.realtime, progress=not args.no_progress,
                           wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params,
-                          instance=args.instance, bus_key=args.bus_key, csv=args.csv,
-                          plots=not args.no_plots)
+                          instance=args.instance, bus_key=args.bus_key,
+                          gcs_key=args.gcs_key, csv=args.csv, plots=not args.no_plots)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -362,7 +371,8 @@ def _child(args: argparse.Namespace) -> int:
 
     return vehicle_main(scn, args.id, args.out, duration_s=args.duration, noise=args.noise,
                         zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
-                        params_file=args.params, bus_mode=args.bus, bus_key=args.bus_key)
+                        params_file=args.params, bus_mode=args.bus, bus_key=args.bus_key,
+                        gcs_key=args.gcs_key)
 
 
 def _exit_now(code: int) -> None:

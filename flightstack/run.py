@@ -332,8 +332,8 @@ def _draw_in_background(out: Path) -> int | None:
 def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
         bus_mode: str | None = None, params_file: str | None = None,
-        instance: int = 0, bus_key: str | None = None, csv: bool = False,
-        plots: bool = True) -> tuple[int, dict | None]:
+        instance: int = 0, bus_key: str | None = None, gcs_key: str | None = None,
+        csv: bool = False, plots: bool = True) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
 
     ``csv``: also write ``telemetry.csv``; ``plots``: draw the report (else ``flightstack report
@@ -341,6 +341,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
 
     The bus key: ``bus_key`` (a key file), else the scenario's ``firmware.bus_key``, else a
     fresh random 32-byte key written to ``<out>/bus.key`` (mode 0600) for this run only.
+    The ground-station signing key: ``gcs_key`` (a key file), else the scenario's
+    ``firmware.gcs_key``, else none (the links are unsigned); one key for the swarm.
 
     ``instance`` moves every port by ``flightstack.ports.INSTANCE_STRIDE * instance``. Raises
     ConfigError for bad input (exit 2).
@@ -375,6 +377,13 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                   out / "metrics.json", out / BUS_KEY, *out.glob("vehicle_*.npz"),
                   *out.glob("vehicle_*.rec"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
+    from comms.gcs import read_gcs_key_file
+
+    if gcs_key is None and scn.firmware.gcs_key:
+        gcs_key = str(Path(scn.path).parent / scn.firmware.gcs_key)
+    if gcs_key is not None:
+        gcs_key = str(Path(gcs_key).resolve())
+        read_gcs_key_file(gcs_key)   # refused here, before any process starts
     from comms.bus import read_key_file, write_key_file
 
     if bus_key is None and scn.firmware.bus_key:
@@ -415,6 +424,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                 "--bus", bus_mode, "--bus-key", str(key_file)]
             if params_file:
                 veh_extra += ["--params", str(Path(params_file).resolve())]
+            if gcs_key is not None:
+                veh_extra += ["--gcs-key", gcs_key]
             lf = open(out / "sitl.log", "w")  # noqa: SIM115 - closed in finally
             logs.append(lf)
             procs["sitl"] = _spawn(_child_cmd("sitl", scn.path, out, sitl_extra), lf, env)

@@ -372,6 +372,10 @@ class FirmwareParams:
                          doc="swarm key file of the bus (hex, mode 0600), relative to the "
                          "scenario file's folder; empty: `run` draws a fresh key per run "
                          "(docs/security.md)")
+    gcs_key: str = param(default="",
+                         doc="MAVLink 2 signing key file of every vehicle's ground-station link "
+                         "(64 hex digits, mode 0600), relative to the scenario file's folder; "
+                         "empty: the link is unsigned (docs/security.md)")
     hil_base_port: int = param(default=4560, ge=1024, le=65000,
                                doc="SITL serves vehicle i on TCP 127.0.0.1:(hil_base_port + i)")
     gcs_base_port: int = param(default=18570, ge=1024, le=65000,

@@ -32,7 +32,7 @@ from comms.bus import (
     loopback_peer_config,
     read_key_file,
 )
-from comms.gcs import GcsLink
+from comms.gcs import GcsLink, read_gcs_key_file
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.kernels import firmware_kernel
@@ -133,9 +133,7 @@ def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, arrive: list,
     if core is not None:
         fw, ap = core.firmware, core.autopilot
         info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
-                    gcs={**ap.counters, "received": gcs.received if gcs else 0,
-                         "bad": gcs.bad if gcs else 0,
-                         "peers_dropped": gcs.peers_dropped if gcs else 0},
+                    gcs={**ap.counters, **(gcs.counters() if gcs else {})},
                     params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
                                       "apf": fw.apf._asdict(), "fobs": fw.fobs_p._asdict(),
                                       "tobs": fw.tobs_p._asdict()},
@@ -174,11 +172,13 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                  noise: bool | None = None, zenoh_config: str | None = None,
                  peer_timeout_s: float = 120.0, wait_gcs: bool = False,
                  params_file: str | None = None, bus_mode: str | None = None,
-                 bus_key: str | None = None) -> int:
+                 bus_key: str | None = None, gcs_key: str | None = None) -> int:
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status.
 
     ``bus_key``: the swarm key file; default the scenario's ``firmware.bus_key`` (relative to
     the scenario's folder). Without either the vehicle refuses to start (ConfigError).
+    ``gcs_key``: the MAVLink 2 signing key file of the ground-station link; default the
+    scenario's ``firmware.gcs_key``; without either the link is unsigned.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -195,6 +195,12 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     bus_stats: dict = {}
     info["t_start"] = time.perf_counter()
     try:
+        # the signing key first: a bad file is refused before anything is compiled or opened
+        gcs_key_path = gcs_key or (str(Path(scn.path).parent / scn.firmware.gcs_key)
+                                   if scn.firmware.gcs_key else None)
+        signing = read_gcs_key_file(gcs_key_path) if gcs_key_path else None
+        info["gcs_key"] = ({"path": str(gcs_key_path), "fingerprint": signing.fingerprint}
+                           if signing else None)
         kern = firmware_kernel(True)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
         noisy = scn.sitl.noise if noise is None else bool(noise)
@@ -224,7 +230,11 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         info["bus_mode"] = "file" if zenoh_config else (bus_mode or scn.firmware.bus_mode)
         needed = [j for j in range(n) if j != i]
         gcs = GcsLink(i, out / f"gcs_{i}.tlog", base_port=scn.firmware.gcs_base_port,
-                      qgc_port=scn.firmware.gcs_stream_port or None)
+                      qgc_port=scn.firmware.gcs_stream_port or None, key=signing)
+        gcs.sign_outgoing(ap.mav)
+        if signing:
+            print(f"gcs: MAVLink 2 signing on (key {signing.fingerprint}): unsigned or badly "
+                  f"signed frames are dropped", flush=True)
         with Bus(i, cfg, needed, key=key, period_s=fw.dt_nominal * fw.pos_div) as bus, gcs:
             if not bus.wait_peers(peer_timeout_s):
                 raise StopError(f"peers {needed} not reachable on the bus within "
