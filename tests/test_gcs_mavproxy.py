@@ -7,6 +7,7 @@ types commands into its stdin and waits for its answers on stdout (events, not s
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import queue
@@ -20,6 +21,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+os.environ.setdefault("MAVLINK20", "1")   # the pymavlink clients below speak MAVLink 2
 
 from flightstack.params import ParamTable, load_params, param_specs
 from flightstack.scenario import load_scenario
@@ -48,8 +51,13 @@ class Console:
         self.proc.stdin.write(text + "\n")
         self.proc.stdin.flush()
 
-    def expect(self, pattern: str, timeout: float = 30.0) -> re.Match:
+    def expect(self, pattern: str, timeout: float = 30.0, seen: bool = False) -> re.Match:
+        """The first line from now on matching ``pattern`` (``seen``: or one printed already)."""
         rx = re.compile(pattern)
+        for line in self.seen if seen else []:
+            m = rx.search(line)
+            if m:
+                return m
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
@@ -64,18 +72,20 @@ class Console:
         raise AssertionError(f"MAVProxy never printed /{pattern}/; last lines:\n{tail}")
 
 
-@pytest.fixture()
-def swarm(tmp_path, repo_root):
-    src = repo_root / "scenarios"
+def _fly(tmp_path: Path, ports: tuple[int, int, int], extra: list[str]):
+    """`run --wait-gcs` of the paper swarm on ``ports`` (HIL, bus, GCS) with ``extra``
+    arguments; yields once the SITL has flown 0.2 s, stops every process after."""
+    src = Path(__file__).resolve().parents[1] / "scenarios"
     shutil.copy(src / "quad_1200g.toml", tmp_path / "quad_1200g.toml")
+    hil, bus, gcs = ports
     (tmp_path / "paper.toml").write_text(
         (src / "paper.toml").read_text()
-        + f"\n[firmware]\nhil_base_port = {HIL_PORT}\nbus_base_port = {BUS_PORT}\n"
-        f"gcs_base_port = {GCS_PORT}\ngcs_stream_port = 0\n")
+        + f"\n[firmware]\nhil_base_port = {hil}\nbus_base_port = {bus}\n"
+        f"gcs_base_port = {gcs}\ngcs_stream_port = 0\n")
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "flightstack", "run", "--scenario",
                              str(tmp_path / "paper.toml"), "--out", str(out), "--duration",
-                             "300", "--wait-gcs", "--no-progress"],
+                             "300", "--wait-gcs", "--no-progress", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     pids: dict = {}
     try:
@@ -107,6 +117,32 @@ def swarm(tmp_path, repo_root):
                 pass
 
 
+@pytest.fixture()
+def swarm(tmp_path):
+    yield from _fly(tmp_path, (HIL_PORT, BUS_PORT, GCS_PORT), [])
+
+
+def _mavproxy(mp_dir: Path, port: int, *args: str) -> subprocess.Popen:
+    """MAVProxy on udpout to ``port``, headless, its state and HOME in ``mp_dir`` (so no
+    ~/.mavproxy file of the user's, e.g. signing.keys, takes part)."""
+    return subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpout:127.0.0.1:{port}",
+                             "--logfile", str(mp_dir / "gcs.tlog"), "--state-basedir",
+                             str(mp_dir), *args],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=mp_dir,
+                            env={**os.environ, "HOME": str(mp_dir)})
+
+
+def _stop_vehicle(out: Path, i: int = 0) -> dict:
+    """SIGINT vehicle ``i`` of the run in ``out``; its vehicle_<i>.json (bounded wait)."""
+    path = out / f"vehicle_{i}.json"
+    os.kill(json.loads((out / "pids.json").read_text())[f"vehicle_{i}"], signal.SIGINT)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not path.is_file():
+        time.sleep(0.2)
+    return json.loads(path.read_text())
+
+
 def test_mavproxy_drives_a_vehicle(swarm):
     """GIVEN a running swarm waiting for its ground station
     WHEN MAVProxy connects to vehicle 0, fetches the parameters, sets a gain, tries an
@@ -122,11 +158,7 @@ def test_mavproxy_drives_a_vehicle(swarm):
     mp_dir = tmp_path / "mavproxy"
     mp_dir.mkdir()
     tlog = mp_dir / "gcs.tlog"
-    proc = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpout:127.0.0.1:{GCS_PORT}",
-                             "--logfile", str(tlog), "--state-basedir", str(mp_dir),
-                             "--default-modules=param,arm,log,cmdlong"],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=mp_dir)
+    proc = _mavproxy(mp_dir, GCS_PORT, "--default-modules=param,arm,log,cmdlong")
     con = Console(proc)
     try:
         con.expect(r"Detected vehicle 1:1", 60)
@@ -179,15 +211,124 @@ def test_mavproxy_drives_a_vehicle(swarm):
     assert dump.returncode == 0, dump.stderr
     assert "HEARTBEAT" in dump.stdout and "PARAM_VALUE" in dump.stdout
     # the law used the new gain: the vehicle reports the parameters in force when it stops
-    run_proc_stop = out / "vehicle_0.json"
-    os.kill(json.loads((out / "pids.json").read_text())["vehicle_0"], signal.SIGINT)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not run_proc_stop.is_file():
-        time.sleep(0.2)
-    info = json.loads(run_proc_stop.read_text())
+    info = _stop_vehicle(out)
     assert info["params_in_effect"]["pos"]["eta1"] == pytest.approx(2.5)
     assert info["params_changed"] == {"POS_ETA1": pytest.approx(2.5)}
     texts = [e[1] for e in info["events"]]
     assert "mode HOLD" in texts
     assert any(t.startswith("armed (ground station)") for t in texts)
     assert any(t.startswith("disarmed (ground station)") for t in texts)
+
+
+SIGNED_PORTS = (14860, 17660, 18870)
+PASSPHRASE = "flightstack-test-swarm"
+
+
+@pytest.fixture()
+def signed_swarm(tmp_path):
+    """The swarm of `swarm`, on other ports, its ground-station links signed under the key of
+    PASSPHRASE (written as MAVProxy derives it: SHA-256 of the passphrase, 64 hex digits)."""
+    key = tmp_path / "gcs.key"
+    fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(hashlib.sha256(PASSPHRASE.encode()).hexdigest() + "\n")
+    yield from _fly(tmp_path, SIGNED_PORTS, ["--gcs-key", str(key)])
+
+
+def _intruder(port: int, secret: bytes | None):
+    """A pymavlink ground station (sysid 245) on udpout to ``port``, unsigned or signing under
+    ``secret`` (not the swarm's)."""
+    from pymavlink import mavutil
+
+    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=245,
+                                   source_component=190, dialect="ardupilotmega")
+    if secret is not None:
+        c.setup_signing(secret, sign_outgoing=True)
+    return c
+
+
+def _attack(c, value: float) -> None:
+    """The commands a ground station flies with: HEARTBEAT, PARAM_SET, arm, SET_MODE HOLD,
+    DO_SET_MODE HOLD."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    c.mav.param_set_send(1, 1, b"POS_ETA1", value, mav.MAV_PARAM_TYPE_REAL32)
+    c.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    c.mav.set_mode_send(1, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, (4 << 16) | (3 << 24))
+    c.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+
+
+def test_signed_mavproxy_obeyed_unsigned_client_refused(signed_swarm):
+    """GIVEN a swarm whose ground-station links are signed (`run --gcs-key FILE`)
+    WHEN an unsigned pymavlink client and one signing under another key send PARAM_SET, arm and
+    mode commands to vehicle 0; then MAVProxy, signing with `--cmd "signing key PASSPHRASE"`,
+    sets a parameter, arms, disarms and sets HOLD; then the unsigned client tries again
+    THEN the intruders get no answer at all and change nothing (counted unsigned and
+    bad_signature), MAVProxy detects the vehicle and every command of its is ACCEPTED and
+    obeyed; the vehicle's tlog shows every frame it sent signed."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    tmp_path, out = signed_swarm
+    port = SIGNED_PORTS[2]
+    intruders = [_intruder(port, None), _intruder(port, hashlib.sha256(b"other").digest())]
+    try:
+        for c in intruders:
+            _attack(c, 3.0)
+        for c in intruders:      # not even telemetry: an unauthenticated sender is no peer
+            assert c.recv_match(blocking=True, timeout=3.0) is None
+        mp_dir = tmp_path / "mavproxy"
+        mp_dir.mkdir()
+        proc = _mavproxy(mp_dir, port, "--default-modules=param,arm,log,cmdlong,signing",
+                         "--cmd", f"signing key {PASSPHRASE}")
+        con = Console(proc)
+        try:
+            con.expect(r"Setup signing key", 60)
+            con.expect(r"Detected vehicle 1:1", 60)
+            con.expect(r"Mode POSCTL", 30)
+            con.expect(r"Received \d+ parameters", 60, seen=True)   # MAVProxy fetches them
+            con.send("param set POS_ETA1 2.5")
+            con.expect(r"AP: POS_ETA1 = 2\.5")
+            con.send("arm throttle")
+            con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
+            con.expect(r"\bARMED\b")
+            con.send("disarm")
+            con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
+            con.expect(r"DISARMED")
+            con.send("long DO_SET_MODE 1 4 3")
+            con.expect(r"DO_SET_MODE: ACCEPTED")
+            con.expect(r"Mode LOITER")
+            _attack(intruders[0], 3.0)     # while MAVProxy is served: still nothing
+            assert intruders[0].recv_match(blocking=True, timeout=3.0) is None
+            con.send("exit")
+            proc.stdin.close()
+            proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    finally:
+        for c in intruders:
+            c.close()
+    info = _stop_vehicle(out)
+    g = info["gcs"]
+    assert g["signed"] is True and info["gcs_key"]["fingerprint"]
+    assert g["unsigned"] >= 10 and g["bad_signature"] >= 5, g
+    assert info["params_changed"] == {"POS_ETA1": pytest.approx(2.5)}
+    texts = [e[1] for e in info["events"]]
+    assert sum(t.startswith("armed (ground station)") for t in texts) == 1
+    assert sum(t.startswith("disarmed (ground station)") for t in texts) == 1
+    assert "POS_ETA1 = 3" not in texts and texts[-1] == "mode HOLD"
+    # the vehicle's own record of the link: every frame from system 1 carries a signature
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(out / "gcs_0.tlog"), dialect="ardupilotmega")
+    sent = signed = 0
+    for _ in range(1_000_000):
+        m = log.recv_match()
+        if m is None:
+            break
+        if m.get_srcSystem() == 1 and m.get_type() != "BAD_DATA":
+            sent += 1
+            signed += bool(m._header.incompat_flags & mav.MAVLINK_IFLAG_SIGNED)
+    assert sent > 50 and signed == sent
