@@ -12,9 +12,10 @@ explicitly (``with GcsLink(...) as link``), never in a constructor.
 MAVLink 2 signing (optional, :class:`GcsKey` from :func:`read_gcs_key_file`): with a key the
 link accepts only messages signed under it, with a timestamp newer than the last one of their
 stream (link id, system, component) and, for a stream it has not heard yet, at most one minute
-older than its own clock; every other frame (unsigned, MAVLink 1, another key, altered, replayed)
-is dropped before its payload is decoded, counted (``unsigned``, ``bad_signature``, ``replayed``) and never
-handed to the autopilot, and a sender is not served telemetry until one of its frames passes.
+older than its own clock; every other frame (unsigned, MAVLink 1, another key, altered,
+replayed) is dropped before its payload is decoded, counted (``unsigned``, ``bad_signature``,
+``replayed``) and never handed to the autopilot, and a sender is not served telemetry until one
+of its frames passes.
 :meth:`GcsLink.sign_outgoing` makes the autopilot's packer sign everything it packs under the
 same state. The link's signing clock is the wall clock (10 us units since 2015-01-01 00:00 UTC,
 as the MAVLink signing spec advises and MAVProxy does), raised to it at every :meth:`poll`, so
