@@ -347,6 +347,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     ``instance`` moves every port by ``flightstack.ports.INSTANCE_STRIDE * instance``. Raises
     ConfigError for bad input (exit 2).
     """
+    from comms.gcs import read_gcs_key_file
     from flightstack.ports import busy_port, check_distinct, with_instance
     from flightstack.replay import replay
 
@@ -359,6 +360,11 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     _check_out_dir(out)
     if params_file:
         _params_check(scn, params_file)
+    if gcs_key is None and scn.firmware.gcs_key:
+        gcs_key = str(Path(scn.path).parent / scn.firmware.gcs_key)
+    if gcs_key is not None:
+        gcs_key = str(Path(gcs_key).resolve())
+        read_gcs_key_file(gcs_key)   # refused here, before any process starts
     _check_memory(scn, n)
     free = shutil.disk_usage(out).free
     need = _disk_need_bytes(scn, n, duration)
@@ -377,13 +383,6 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                   out / "metrics.json", out / BUS_KEY, *out.glob("vehicle_*.npz"),
                   *out.glob("vehicle_*.rec"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
-    from comms.gcs import read_gcs_key_file
-
-    if gcs_key is None and scn.firmware.gcs_key:
-        gcs_key = str(Path(scn.path).parent / scn.firmware.gcs_key)
-    if gcs_key is not None:
-        gcs_key = str(Path(gcs_key).resolve())
-        read_gcs_key_file(gcs_key)   # refused here, before any process starts
     from comms.bus import read_key_file, write_key_file
 
     if bus_key is None and scn.firmware.bus_key:

@@ -247,3 +247,21 @@ def test_cli_refuses_a_bad_gcs_key_file(tmp_path, capsys):
                      str(bus), "--gcs-key", str(bad)]) == 2
     err = capsys.readouterr().err
     assert f"error: {bad}: gcs_key = " in err and "chmod 600" in err and "Traceback" not in err
+
+
+def test_scenario_gcs_key_is_relative_to_the_scenario(tmp_path, repo_root, capsys):
+    """GIVEN a scenario whose `[firmware] gcs_key` names a file beside it that is missing
+    WHEN `flightstack run` starts THEN exit 2 naming that file (resolved from the scenario's
+    folder, not the working directory)."""
+    from flightstack import cli
+
+    d = tmp_path / "scn"
+    d.mkdir()
+    (d / "quad_1200g.toml").write_text((repo_root / "scenarios" / "quad_1200g.toml").read_text())
+    (d / "paper.toml").write_text((repo_root / "scenarios" / "paper.toml").read_text()
+                                  + '\n[firmware]\ngcs_key = "keys/gcs.key"\n')
+    assert cli.main(["run", "--scenario", str(d / "paper.toml"), "--out", str(tmp_path / "r"),
+                     "--duration", "0.1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {d / 'keys' / 'gcs.key'}: gcs_key = " in err and "no such file" in err
+    assert "Traceback" not in err
