@@ -340,8 +340,12 @@ def _child(args: argparse.Namespace) -> int:
     from flightstack.record import die_with_parent
 
     # a fatal signal (SIGSEGV, SIGABRT, ...) prints every thread's Python stack to the child's
-    # log (stderr), so a crash in a native library names the call it happened in
-    faulthandler.enable()
+    # log (stderr), so a crash in a native library names the call it happened in; a stderr
+    # without a file descriptor (called in-process with stderr captured, as tests do) has none
+    try:
+        faulthandler.enable()
+    except ValueError:   # io.UnsupportedOperation: no fileno()
+        pass
     die_with_parent()
     if args.command == "router":
         import zenoh
