@@ -24,6 +24,8 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")   # the pymavlink clients below speak MAVLink 2
 
+from flights import kill_pids, paper_on_ports, pid_alive, wait_in_flight
+
 from flightstack.params import ParamTable, load_params, param_specs
 from flightstack.scenario import load_scenario
 
@@ -75,32 +77,16 @@ class Console:
 def _fly(tmp_path: Path, ports: tuple[int, int, int], extra: list[str]):
     """`run --wait-gcs` of the paper swarm on ``ports`` (HIL, bus, GCS) with ``extra``
     arguments; yields once the SITL has flown 0.2 s, stops every process after."""
-    src = Path(__file__).resolve().parents[1] / "scenarios"
-    shutil.copy(src / "quad_1200g.toml", tmp_path / "quad_1200g.toml")
-    hil, bus, gcs = ports
-    (tmp_path / "paper.toml").write_text(
-        (src / "paper.toml").read_text()
-        + f"\n[firmware]\nhil_base_port = {hil}\nbus_base_port = {bus}\n"
-        f"gcs_base_port = {gcs}\ngcs_stream_port = 0\n")
+    repo = Path(__file__).resolve().parents[1]
+    scn = paper_on_ports(tmp_path, repo, *ports)
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "flightstack", "run", "--scenario",
-                             str(tmp_path / "paper.toml"), "--out", str(out), "--duration",
-                             "300", "--wait-gcs", "--no-progress", *extra],
+                             str(scn), "--out", str(out), "--duration", "300", "--wait-gcs",
+                             "--no-progress", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     pids: dict = {}
     try:
-        deadline = time.monotonic() + 300
-        status = out / "status.json"
-        while time.monotonic() < deadline:
-            try:
-                if status.is_file() and json.loads(status.read_text())["t_s"] > 0.2:
-                    break
-            except ValueError:
-                pass
-            if proc.poll() is not None:
-                pytest.fail(f"run exited early: {proc.stdout.read()}")
-            time.sleep(0.2)
-        pids = json.loads((out / "pids.json").read_text())
+        pids = wait_in_flight(proc, out, t_min=0.2)
         yield tmp_path, out
     finally:
         if proc.poll() is None:
@@ -110,11 +96,7 @@ def _fly(tmp_path: Path, ports: tuple[int, int, int], extra: list[str]):
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        for pid in pids.values():
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        kill_pids(pids.values())
 
 
 @pytest.fixture()
@@ -134,13 +116,14 @@ def _mavproxy(mp_dir: Path, port: int, *args: str) -> subprocess.Popen:
 
 
 def _stop_vehicle(out: Path, i: int = 0) -> dict:
-    """SIGINT vehicle ``i`` of the run in ``out``; its vehicle_<i>.json (bounded wait)."""
-    path = out / f"vehicle_{i}.json"
-    os.kill(json.loads((out / "pids.json").read_text())[f"vehicle_{i}"], signal.SIGINT)
+    """SIGINT vehicle ``i`` of the run in ``out``; its final vehicle_<i>.json, read once the
+    process has ended (it writes the file twice: before its bus closes, then at exit)."""
+    pid = json.loads((out / "pids.json").read_text())[f"vehicle_{i}"]
+    os.kill(pid, signal.SIGINT)
     deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not path.is_file():
+    while time.monotonic() < deadline and pid_alive(pid):
         time.sleep(0.2)
-    return json.loads(path.read_text())
+    return json.loads((out / f"vehicle_{i}.json").read_text())
 
 
 def test_mavproxy_drives_a_vehicle(swarm):
