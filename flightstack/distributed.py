@@ -49,7 +49,7 @@ from flightstack.position_law import (
     q_term_rate,
     remark4_sat,
 )
-from flightstack.safety import escape_acceleration, safe_acceleration
+from flightstack.safety import blocking_direction, escape_acceleration, safe_acceleration
 from mixers.allocation import speeds_from_wrench
 
 #: Codes of the two distributed laws (kernel functions take ints, not strings).
@@ -260,8 +260,16 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
         a_nom[2] -= cfg.g
         # Extension D: slide round a blocking body towards the slot
         grad_i = gF[i] + gT[i] + gO[i]
+        engaged = in_any[i]
+        if engaged < 0.5:
+            # outside every field, but a body across the path to the slot within the safety
+            # filter's reach holds the vehicle off: slide round that body
+            n_b, engaged = blocking_direction(i, p_W, p_t + cfg.h[i], p_t, obs, apf_p.d_uav,
+                                              apf_p.d_leader, apf_p.d_obs,
+                                              apf_p.delta_uav, saf_p)
+            grad_i = n_b
         a_nom = a_nom + escape_acceleration(p_W[i], v_W[i], p_t + cfg.h[i], v_t, grad_i,
-                                            in_any[i], a_nom, saf_p)
+                                            engaged, a_nom, saf_p)
         # Extension S: the closest acceleration whose closing speeds can still be braked
         a_s, n_active, h_min = safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs,
                                                  apf_p.d_uav, apf_p.d_leader, apf_p.d_obs,

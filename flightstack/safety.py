@@ -213,6 +213,67 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
     return a, n_active, h_min
 
 
+def _block_gap(p_i, sh, e_n, c, clear, reach):
+    """Gap (m) from vehicle ``p_i`` to the clearance ball (centre ``c``, radius ``clear``) when
+    that ball lies across the straight path to the slot (unit ``sh``, length ``e_n``) and
+    within ``reach``; ``inf`` otherwise."""
+    d = c - p_i
+    along = d[0] * sh[0] + d[1] * sh[1] + d[2] * sh[2]
+    if along <= 0.0 or along >= e_n + clear:
+        return np.inf
+    q = d - along * sh
+    if q[0] * q[0] + q[1] * q[1] + q[2] * q[2] >= clear * clear:
+        return np.inf
+    gap = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) - clear
+    if gap > reach:
+        return np.inf
+    return gap
+
+
+def blocking_direction(i, p_W, p_slot, p_t, obs, d_uav, d_leader, d_obs, reach, sp):
+    """Extension D's blocking test: the unit direction from vehicle ``i`` to the nearest body
+    whose clearance ball (its danger radius plus ``sp.margin``, plus the radius of an obstacle)
+    lies across the straight path to the slot and within ``reach`` (m) of the vehicle; and 1.0,
+    or zeros and 0.0 when the path is clear. Bodies: the other vehicles (rows of ``p_W``), the
+    leader ``p_t`` and the obstacles ``obs`` (M, 4: centre, radius).
+
+    The APF's fields end at the sensing radius, but the safety filter (Extension S) holds a
+    vehicle off a body from farther away (braking distance); a slot behind a body then stalls the
+    vehicle outside every field, where Eq. (42)'s switch does not see it. This finds that body.
+    """
+    n_out = np.zeros(3)
+    p_i = p_W[i]
+    e = p_slot - p_i
+    e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    if e_n <= sp.e_escape:
+        return n_out, 0.0
+    sh = e / e_n
+    best = np.inf
+    c_best = np.zeros(3)
+    for j in range(p_W.shape[0]):
+        if j != i:
+            g = _block_gap(p_i, sh, e_n, p_W[j], d_uav + sp.margin, reach)
+            if g < best:
+                best = g
+                c_best = p_W[j].copy()
+    g = _block_gap(p_i, sh, e_n, p_t, d_leader + sp.margin, reach)
+    if g < best:
+        best = g
+        c_best = p_t.copy()
+    for m in range(obs.shape[0]):
+        g = _block_gap(p_i, sh, e_n, obs[m, :3], obs[m, 3] + d_obs + sp.margin, reach)
+        if g < best:
+            best = g
+            c_best = obs[m, :3].copy()
+    if best == np.inf:
+        return n_out, 0.0
+    d = c_best - p_i
+    d_n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    if d_n < 1e-9:
+        return n_out, 0.0
+    return d / d_n, 1.0
+
+
 def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp):
     """Extension D: a tangential slide towards the slot while inside an APF field.
 
@@ -222,8 +283,10 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp)
     hysteresis band (sigma = 0 but no gradient) t is the slot direction. Otherwise the
     velocity command ``v_slide t`` along the unit tangent t (the slot direction with its
     component along the gradient removed) is tracked with gain ``k_escape`` in the tangent
-    plane, weighted by ``w = max(0, 1 - |v_rel| / (2 v_slide))`` so that it acts on a vehicle
-    that is stuck, not on one the formation law is moving. With weight w it *owns* the tangent
+    plane, weighted by ``w = clip(1 - c / (2 v_slide), 0, 1)`` with ``c = v_rel . s`` the speed
+    at which the vehicle closes on its slot (``s`` the unit slot direction): it acts on a vehicle
+    that makes no headway (stuck, or held back by a body while its slot runs away), not on one
+    the formation law is bringing in. With weight w it *owns* the tangent
     plane: the returned correction replaces w of the tangential part of ``a_nom`` (the law's
     acceleration, which inside a field damps the velocity relative to the leader and so holds
     the vehicle back) by the tracking command; the component along the gradient (repulsion) is
@@ -264,15 +327,15 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp)
     t = t / t_n
     speed = sp.v_slide * min(1.0, e_n / (4.0 * sp.e_escape))
     v_rel = v_i - v_slot
-    v_rel_n = np.sqrt(v_rel[0] * v_rel[0] + v_rel[1] * v_rel[1] + v_rel[2] * v_rel[2])
-    # engaged only while the vehicle is (nearly) still relative to its slot: stuck, not
-    # in a transient that the formation law is flying
-    w = max(0.0, 1.0 - v_rel_n / (2.0 * sp.v_slide))
+    # engaged while the vehicle makes no headway towards its slot (stuck, or held back while
+    # the slot runs away), not while the formation law is closing on it: the closing speed
+    closing = v_rel[0] * sh[0] + v_rel[1] * sh[1] + v_rel[2] * sh[2]
+    w = min(1.0, max(0.0, 1.0 - closing / (2.0 * sp.v_slide)))
     v_t_along = v_rel[0] * gh[0] + v_rel[1] * gh[1] + v_rel[2] * gh[2]
     a_along = a_nom[0] * gh[0] + a_nom[1] * gh[1] + a_nom[2] * gh[2]
     for c in range(3):
         # a_D = w (k (v_slide t - (I - g g^T) v_rel) - (I - g g^T) a_nom),
-        # w = max(0, 1 - |v_rel| / (2 v_slide))
+        # w = clip(1 - (v_rel . s) / (2 v_slide), 0, 1)
         out[c] = w * (sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
                       - (a_nom[c] - a_along * gh[c]))
     return out

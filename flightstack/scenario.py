@@ -308,7 +308,7 @@ class EngineeredParams:
                                   doc="bound on the law's acceleration before the filter, as a "
                                   "multiple of the smallest acceleration the vehicle can "
                                   "produce in any direction")
-    slide_mps: float = param(default=1.0, unit="m/s", ge=0.0,
+    slide_mps: float = param(default=2.5, unit="m/s", ge=0.0,
                              doc="deadlock escape: tangential slide speed (0 = off)")
     escape_error_m: float = param(default=0.5, unit="m", gt=0.0,
                                   doc="deadlock escape acts beyond this formation error")

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from flightstack.safety import (
     SafetyParams,
     barrier_row,
+    blocking_direction,
     brake_speed,
     escape_acceleration,
     qp_halfspaces,
@@ -190,8 +191,9 @@ def test_escape_slides_round_a_body_straight_ahead():
 def test_escape_owns_the_tangent_plane_of_a_stuck_vehicle():
     """GIVEN a UAV at rest in a field whose law damps it tangentially (a_nom with a component
     against the slide) WHEN the escape is added THEN the tangential part of the sum is the
-    tracking command alone (w = 1 at rest), the part along the gradient is the law's; moving
-    at 2 v_slide relative to the slot (w = 0) the law's acceleration is left unchanged."""
+    tracking command alone (w = 1 at rest), the part along the gradient is the law's; closing
+    on the slot at 2 v_slide (w = 0) the law's acceleration is left unchanged; held back while
+    the slot runs away (receding) the escape acts in full."""
     p_i, slot = np.zeros(3), np.array([3.0, 0.0, 3.0])
     grad = np.array([0.0, 0.0, 1.0])
     a_nom = np.array([-1.5, 0.4, -2.0])
@@ -199,6 +201,38 @@ def test_escape_owns_the_tangent_plane_of_a_stuck_vehicle():
     a = a_nom + escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, a_nom, SP)
     np.testing.assert_allclose(a[:2], free[:2], atol=1e-12)     # tangent plane: the slide only
     assert a[2] == a_nom[2]                                     # along the gradient: the law's
-    fast = np.array([0.0, 2.0 * SP.v_slide, 0.0])
-    d = escape_acceleration(p_i, fast, slot, np.zeros(3), grad, 1.0, a_nom, SP)
+    closing = 2.0 * SP.v_slide * slot / np.linalg.norm(slot)
+    d = escape_acceleration(p_i, closing, slot, np.zeros(3), grad, 1.0, a_nom, SP)
     assert np.all(d == 0.0)
+    # the slot runs away at 3 m/s while the body holds the vehicle: w = 1, the slide owns the
+    # tangent plane (tracking the slide relative to the slot's tangential motion)
+    v_slot = np.array([3.0, 0.0, 0.0])
+    a_run = a_nom + escape_acceleration(p_i, np.zeros(3), slot, v_slot, grad, 1.0, a_nom, SP)
+    free_run = escape_acceleration(p_i, np.zeros(3), slot, v_slot, grad, 1.0, Z3, SP)
+    np.testing.assert_allclose(a_run[:2], free_run[:2], atol=1e-12)
+    assert np.linalg.norm(free_run) > 0.5
+
+
+def test_blocking_direction_finds_the_body_across_the_path_to_the_slot():
+    """GIVEN a UAV 8 m below its slot and a 2 m obstacle on the straight path, 2.7 m from the
+    UAV's surface (outside the 2.5 m APF field, inside the filter's reach)
+    THEN the blocking direction points at the obstacle; a body beside the path (clearance ball
+    missed), behind the UAV, beyond the slot, or farther than the reach is not blocking; another
+    UAV or the leader across the path is."""
+    p_W = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
+    slot = np.array([0.0, 0.0, 8.0])
+    far = np.array([100.0, 100.0, 100.0])
+    obs = np.array([[0.0, 0.2, 4.7, 2.0]])          # surface 2.7 m above the UAV
+    n, hit = blocking_direction(0, p_W, slot, far, obs, 1.0, 1.0, 1.0, 2.5, SP)
+    assert hit == 1.0
+    np.testing.assert_allclose(n, obs[0, :3] / np.linalg.norm(obs[0, :3]))
+    for centre in ([4.0, 0.0, 4.0], [0.0, 0.0, -4.7], [0.0, 0.0, 14.0], [0.0, 0.0, 12.0]):
+        o = np.array([[*centre, 2.0]])
+        assert blocking_direction(0, p_W, slot, far, o, 1.0, 1.0, 1.0, 2.5, SP)[1] == 0.0, centre
+    none = np.zeros((0, 4))
+    p_W2 = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 3.0]])     # a UAV in the way
+    n2, hit2 = blocking_direction(0, p_W2, slot, far, none, 1.0, 1.0, 1.0, 2.5, SP)
+    assert hit2 == 1.0 and n2[2] > 0.99
+    n3, hit3 = blocking_direction(0, p_W, slot, np.array([0.0, 0.5, 3.0]), none, 1.0, 1.0,
+                                  1.0, 2.5, SP)
+    assert hit3 == 1.0 and n3[2] > 0.98
