@@ -40,6 +40,7 @@ from comms.frames import (  # noqa: E402
     quat_NF_from_euler,
     velocity_ned_cm_s,
 )
+from comms.mavframe import MavStream  # noqa: E402
 from flightstack.euler import rotation_matrix  # noqa: E402
 
 #: HIL_SENSOR fields_updated bits: accel x/y/z (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
@@ -185,53 +186,200 @@ class ObstacleMsg:
     obstacle_id: int = 0
 
 
+# --------------------------------------------------------------------------------------------
+# What the vehicle accepts from the SITL (docs/interfaces.md, "Inbound fields")
+
+#: Accelerometer full scale, m/s^2 per axis (16 g, the common MEMS IMU range).
+ACCEL_MAX_MS2 = 16.0 * 9.80665
+#: Gyro full scale, rad/s per axis (2000 deg/s).
+GYRO_MAX_RADS = 35.0
+#: Magnetometer full scale, gauss per axis (Earth's field is about 0.25-0.65 gauss).
+MAG_MAX_GAUSS = 16.0
+#: Barometric / GPS / leader altitude AMSL accepted, m.
+ALT_MIN_M, ALT_MAX_M = -1000.0, 20000.0
+#: Any decoded position beyond this from home, m (as the bus: ``busframe.P_MAX_M``).
+P_MAX_M = 1.0e6
+#: Any decoded velocity component beyond this, m/s; acceleration, m/s^2.
+V_MAX_MS = 1.0e3
+A_MAX_MS2 = 1.0e4
+#: |quaternion| of HIL_STATE_QUATERNION within 1 +- this.
+QUAT_NORM_TOL = 1.0e-2
+#: A stamp more than this ahead of the last HIL_SENSOR's is a jump (us); simulated time starts
+#: at 0 and ends before `T_MAX_US` (1e8 s, as the bus's t_s).
+JUMP_MAX_US = 1_000_000
+T_MAX_US = 100_000_000 * 1_000_000
+#: What the vehicle decodes; any other message id is refused at the frame header.
+VEHICLE_RX_IDS = (mav.MAVLINK_MSG_ID_HIL_SENSOR, mav.MAVLINK_MSG_ID_HIL_GPS,
+                  mav.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, mav.MAVLINK_MSG_ID_FOLLOW_TARGET,
+                  mav.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D)
+#: What the SITL decodes.
+SITL_RX_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS)
+
+
+def _finite_within(xs, bound: float) -> bool:
+    """Every value finite and of magnitude at most ``bound``."""
+    return all(math.isfinite(x) and abs(x) <= bound for x in xs)
+
+
+def _geodetic_ok(lat_e7: int, lon_e7: int) -> bool:
+    return -900_000_000 <= lat_e7 <= 900_000_000 and -1_800_000_000 <= lon_e7 <= 1_800_000_000
+
+
 class HilDecoder:
-    """Vehicle side: bytes from the SITL -> decoded messages. Malformed packets are counted."""
+    """Vehicle side: bytes from the SITL -> decoded, checked messages.
+
+    Framing (:class:`comms.mavframe.MavStream`): frames that do not verify are counted in
+    ``bad``. Values: every field the firmware uses is checked; a message with a field outside
+    its accepted range (docs/interfaces.md) is refused and counted in ``refused`` by
+    ``"<MESSAGE>.<reason>"`` -- the firmware keeps the last accepted message of that kind. A
+    HIL_SENSOR with a good stamp (after the last one, at most `JUMP_MAX_US` ahead) but a bad
+    value is the step's trigger and cannot be dropped without stalling lockstep: it is stepped
+    with the last accepted sensor values at its stamp (``held``); one before any accepted, or
+    with a bad stamp, triggers no step.
+    """
 
     def __init__(self, tangent: LocalTangent) -> None:
         self.tangent = tangent
-        self.mav = mav.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.bad = 0
+        self.stream = MavStream(VEHICLE_RX_IDS)
         self.ignored = 0
+        self.held = 0
+        self.refused: dict[str, int] = {}
+        self.last_imu: ImuMsg | None = None
+        self._t_imu: int | None = None          # last accepted HIL_SENSOR stamp, us
+        self._t_last: dict[str, int] = {}       # last accepted stamp per message kind
+
+    @property
+    def bad(self) -> int:
+        return self.stream.bad
+
+    def _refuse(self, what: str) -> None:
+        self.refused[what] = self.refused.get(what, 0) + 1
+
+    def _stamp_ok(self, kind: str, t_usec: int, strict: bool = True) -> bool:
+        """After the last accepted ``kind`` (not before it for millisecond stamps, which a
+        fast world rate may repeat: ``strict`` False), and within a jump of the last IMU."""
+        if not 0 <= t_usec <= T_MAX_US:
+            return False
+        last = self._t_last.get(kind)
+        if last is not None and (t_usec <= last if strict else t_usec < last):
+            return False
+        return self._t_imu is None or abs(t_usec - self._t_imu) <= JUMP_MAX_US
+
+    def _position(self, lat_e7: int, lon_e7: int, alt_m: float) -> np.ndarray | None:
+        """World position of a geodetic fix, or None when it is absurd."""
+        if not (_geodetic_ok(lat_e7, lon_e7) and math.isfinite(alt_m)
+                and ALT_MIN_M <= alt_m <= ALT_MAX_M):
+            return None
+        p_W = self.tangent.W_from_geodetic(e7_to_deg(lat_e7), e7_to_deg(lon_e7), alt_m)
+        return p_W if _finite_within(p_W, P_MAX_M) else None
+
+    def _imu(self, m) -> ImuMsg | None:
+        t = m.time_usec
+        last = self._t_imu
+        if not (0 <= t <= T_MAX_US and (last is None or last < t <= last + JUMP_MAX_US)):
+            self._refuse("HIL_SENSOR.time")
+            return None
+        f = (m.xacc, m.yacc, m.zacc)
+        w = (m.xgyro, m.ygyro, m.zgyro)
+        b = (m.xmag, m.ymag, m.zmag)
+        alt = m.pressure_alt
+        if not (_finite_within(f, ACCEL_MAX_MS2) and _finite_within(w, GYRO_MAX_RADS)
+                and _finite_within(b, MAG_MAX_GAUSS) and math.isfinite(alt)
+                and ALT_MIN_M <= alt <= ALT_MAX_M):
+            self._refuse("HIL_SENSOR.value")
+            if self.last_imu is None:
+                return None
+            self._t_imu = t
+            self.held += 1
+            h = self.last_imu
+            return ImuMsg(t, h.f_B.copy(), h.w_B.copy(), h.m_B.copy(), h.pressure_alt_m)
+        self._t_imu = t
+        self.last_imu = ImuMsg(t, frd_to_flu(np.array(f)), frd_to_flu(np.array(w)),
+                               frd_to_flu(np.array(b)), alt - self.tangent.alt0_m)
+        return self.last_imu
+
+    def _gps(self, m) -> GpsMsg | None:
+        if not self._stamp_ok("gps", m.time_usec):
+            self._refuse("HIL_GPS.time")
+            return None
+        p_W = self._position(m.lat, m.lon, mm_to_m(m.alt))
+        if m.fix_type < 3 or p_W is None:
+            self._refuse("HIL_GPS.value")
+            return None
+        self._t_last["gps"] = m.time_usec
+        v_W = ned_to_enu(np.array([m.vn, m.ve, m.vd]) / 100.0)
+        return GpsMsg(m.time_usec, p_W, v_W, m.fix_type, m.lat, m.lon, m.alt, m.eph, m.epv,
+                      m.vel, m.cog, m.satellites_visible)
+
+    def _truth(self, m) -> TruthMsg | None:
+        if not self._stamp_ok("truth", m.time_usec):
+            self._refuse("HIL_STATE_QUATERNION.time")
+            return None
+        q = m.attitude_quaternion
+        rates = (m.rollspeed, m.pitchspeed, m.yawspeed)
+        p_W = self._position(m.lat, m.lon, mm_to_m(m.alt))
+        if not (_finite_within(q, 1.0 + QUAT_NORM_TOL) and _finite_within(rates, GYRO_MAX_RADS)
+                and abs(math.sqrt(sum(c * c for c in q)) - 1.0) <= QUAT_NORM_TOL
+                and p_W is not None):
+            self._refuse("HIL_STATE_QUATERNION.value")
+            return None
+        self._t_last["truth"] = m.time_usec
+        v_W = ned_to_enu(np.array([m.vx, m.vy, m.vz]) / 100.0)
+        Theta = euler_from_quat_NF(np.array(q))
+        w_B = frd_to_flu(np.array(rates))
+        return TruthMsg(m.time_usec, Theta, w_B, p_W, v_W)
+
+    def _leader(self, m) -> LeaderMsg | None:
+        if not self._stamp_ok("leader", m.timestamp * 1000, strict=False):
+            self._refuse("FOLLOW_TARGET.time")
+            return None
+        p_W = self._position(m.lat, m.lon, m.alt)
+        if p_W is None or not (_finite_within(m.vel, V_MAX_MS)
+                               and _finite_within(m.acc, A_MAX_MS2)):
+            self._refuse("FOLLOW_TARGET.value")
+            return None
+        self._t_last["leader"] = m.timestamp * 1000
+        return LeaderMsg(m.timestamp / 1000.0, p_W, ned_to_enu(np.array(m.vel)),
+                         ned_to_enu(np.array(m.acc)))
+
+    def _obstacle(self, m) -> ObstacleMsg | None:
+        kind = f"obstacle{m.obstacle_id}"
+        if not self._stamp_ok(kind, m.time_boot_ms * 1000, strict=False):
+            self._refuse("OBSTACLE_DISTANCE_3D.time")
+            return None
+        xyz = (m.x, m.y, m.z)
+        if m.frame != mav.MAV_FRAME_LOCAL_NED or not _finite_within(xyz, P_MAX_M):
+            self._refuse("OBSTACLE_DISTANCE_3D.value")
+            return None
+        self._t_last[kind] = m.time_boot_ms * 1000
+        return ObstacleMsg(m.time_boot_ms / 1000.0, ned_to_enu(np.array(xyz)), m.obstacle_id)
 
     def feed(self, data: bytes) -> list:
-        """Parse ``data`` (any chunking); return the decoded messages in arrival order."""
+        """Parse ``data`` (any chunking); return the accepted messages in arrival order."""
         out = []
-        msgs = self.mav.parse_buffer(data) or []
-        for m in msgs:
+        for m in self.stream.feed(data):
             t = m.get_type()
-            if t == "BAD_DATA":
-                self.bad += 1
-            elif t == "HIL_SENSOR":
-                out.append(ImuMsg(m.time_usec,
-                                  frd_to_flu(np.array([m.xacc, m.yacc, m.zacc])),
-                                  frd_to_flu(np.array([m.xgyro, m.ygyro, m.zgyro])),
-                                  frd_to_flu(np.array([m.xmag, m.ymag, m.zmag])),
-                                  m.pressure_alt - self.tangent.alt0_m))
+            if t == "HIL_SENSOR":
+                d = self._imu(m)
             elif t == "HIL_GPS":
-                p_W = self.tangent.W_from_geodetic(e7_to_deg(m.lat), e7_to_deg(m.lon),
-                                                   mm_to_m(m.alt))
-                v_W = ned_to_enu(np.array([m.vn, m.ve, m.vd]) / 100.0)
-                out.append(GpsMsg(m.time_usec, p_W, v_W, m.fix_type, m.lat, m.lon, m.alt,
-                                  m.eph, m.epv, m.vel, m.cog, m.satellites_visible))
+                d = self._gps(m)
             elif t == "HIL_STATE_QUATERNION":
-                p_W = self.tangent.W_from_geodetic(e7_to_deg(m.lat), e7_to_deg(m.lon),
-                                                   mm_to_m(m.alt))
-                v_W = ned_to_enu(np.array([m.vx, m.vy, m.vz]) / 100.0)
-                Theta = euler_from_quat_NF(np.array(m.attitude_quaternion))
-                w_B = frd_to_flu(np.array([m.rollspeed, m.pitchspeed, m.yawspeed]))
-                out.append(TruthMsg(m.time_usec, Theta, w_B, p_W, v_W))
+                d = self._truth(m)
             elif t == "FOLLOW_TARGET":
-                p_W = self.tangent.W_from_geodetic(e7_to_deg(m.lat), e7_to_deg(m.lon), m.alt)
-                out.append(LeaderMsg(m.timestamp / 1000.0, p_W, ned_to_enu(np.array(m.vel)),
-                                     ned_to_enu(np.array(m.acc))))
+                d = self._leader(m)
             elif t == "OBSTACLE_DISTANCE_3D":
-                out.append(ObstacleMsg(m.time_boot_ms / 1000.0,
-                                       ned_to_enu(np.array([m.x, m.y, m.z])), m.obstacle_id))
+                d = self._obstacle(m)
             else:
                 self.ignored += 1
+                d = None
+            if d is not None:
+                out.append(d)
         return out
+
+    def counters(self) -> dict:
+        """What was refused (for ``vehicle_<i>.json``)."""
+        return {"bad_frames": self.bad, "refused": dict(sorted(self.refused.items())),
+                "imu_held": self.held, "ignored": self.ignored}
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,36 +412,60 @@ class ActuatorEncoder:
         return msg.pack(self.mav)
 
 
+#: Motor outputs (controls 0..3) lie in [0, 1], the others in [-1, 1] (PX4's convention),
+#: each within this of the bound (float rounding of a saturated speed; clipped on use).
+CONTROL_TOL = 1.0e-3
+#: HIL_ACTUATOR_CONTROLS flags: bit 0 (lockstep) is the only one MAVLink defines. ``mode`` is a
+#: MAV_MODE_FLAG byte (every value is a flag set; only SAFETY_ARMED is read).
+FLAG_BITS = LOCKSTEP_FLAG
+
+
 @dataclass
 class ActuatorMsg:
     t_usec: int
     controls: np.ndarray   # (16,) float32 values as float64
     armed: bool
     lockstep: bool
+    valid: bool = True     # every field within its accepted range (see `actuators_valid`)
+
+
+def actuators_valid(controls, flags: int) -> bool:
+    """HIL_ACTUATOR_CONTROLS' fields within their accepted ranges (docs/interfaces.md)."""
+    lo = -CONTROL_TOL
+    ok_motors = all(math.isfinite(c) and lo <= c <= 1.0 + CONTROL_TOL for c in controls[:4])
+    ok_rest = _finite_within(controls[4:], 1.0 + CONTROL_TOL)
+    return ok_motors and ok_rest and flags & ~FLAG_BITS == 0
 
 
 class ActuatorDecoder:
-    """SITL side: bytes from a vehicle -> HEARTBEAT flag and actuator messages."""
+    """SITL side: bytes from a vehicle -> HEARTBEAT count and actuator messages.
+
+    Frames that do not verify are counted in ``bad``; an answer with a field outside its range
+    is returned with ``valid`` False and counted in ``refused`` (the SITL decides the fallback).
+    """
 
     def __init__(self) -> None:
-        self.mav = mav.MAVLink(None)
-        self.mav.robust_parsing = True
-        self.bad = 0
+        self.stream = MavStream(SITL_RX_IDS)
         self.heartbeats = 0
         self.ignored = 0
+        self.refused = 0
+
+    @property
+    def bad(self) -> int:
+        return self.stream.bad
 
     def feed(self, data: bytes) -> list[ActuatorMsg]:
         out = []
-        for m in self.mav.parse_buffer(data) or []:
+        for m in self.stream.feed(data):
             t = m.get_type()
             if t == "HIL_ACTUATOR_CONTROLS":
+                ok = actuators_valid(m.controls, m.flags)
+                self.refused += not ok
                 out.append(ActuatorMsg(m.time_usec, np.array(m.controls, dtype=float),
                                        bool(m.mode & mav.MAV_MODE_FLAG_SAFETY_ARMED),
-                                       bool(m.flags & LOCKSTEP_FLAG)))
+                                       bool(m.flags & LOCKSTEP_FLAG), ok))
             elif t == "HEARTBEAT":
                 self.heartbeats += 1
-            elif t == "BAD_DATA":
-                self.bad += 1
             else:
                 self.ignored += 1
         return out

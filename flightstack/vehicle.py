@@ -244,6 +244,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                         params_changed={n: fw.params.get(n) for n in fw.params.names
                                         if fw.params.get(n) != fw.params.spec(n).default})
             info.update(steps=fw.k, counters=vars(fw.counters), bad_packets=core.decoder.bad,
+                        hil_inbound=core.decoder.counters(),
                         link_events=fw.link_events,
                         loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
                         bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})

@@ -32,6 +32,8 @@ class SitlCore:
         self.armed = np.zeros(n, dtype=bool)
         self.answered = np.zeros(n, dtype=bool)
         self.stale_answers = 0
+        #: answers of the current step refused for a value (the last valid command flown)
+        self.held_answers = [0] * n
         self.omega_min = scn.airframe.omega_min
         self.omega_max = scn.airframe.omega_max
 
@@ -52,11 +54,22 @@ class SitlCore:
                 for enc, s in zip(self.encoders, self.world.samples(), strict=True)]
 
     def take_actuators(self, i: int, data: bytes) -> bool:
-        """Decode vehicle i's bytes; True once its answer to the current step has arrived."""
+        """Decode vehicle i's bytes; True once its answer to the current step has arrived.
+
+        Only the first answer with the step's ``time_usec`` counts; others are stale. An answer
+        whose fields are out of range (:func:`comms.hil.actuators_valid`) still ends the wait
+        (the vehicle will not send another) and the step keeps the last valid command.
+        """
         t_now = self.world.t_usec
         for m in self.decoders[i].feed(data):
-            if m.t_usec != t_now:
+            if m.t_usec != t_now or self.answered[i]:
                 self.stale_answers += 1
+                continue
+            self.answered[i] = True
+            if not m.valid:
+                # this step's answer with a field out of range: the step flies vehicle i's
+                # last valid command (rotor speeds and armed state as they are)
+                self.held_answers[i] += 1
                 continue
             self.armed[i] = m.armed
             if m.armed:
@@ -64,8 +77,13 @@ class SitlCore:
                                                           self.omega_max)
             else:
                 self.omega_cmd[i] = 0.0
-            self.answered[i] = True
         return bool(self.answered[i])
+
+    def counters(self) -> dict:
+        """Refused inbound data per vehicle (for ``sitl.json``)."""
+        return {"bad_frames": [d.bad for d in self.decoders],
+                "refused_answers": [d.refused for d in self.decoders],
+                "held_answers": list(self.held_answers), "stale_answers": self.stale_answers}
 
     def end_step(self) -> bool:
         """Advance the plants with the answers; False when the flight cannot go on."""

@@ -173,7 +173,8 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         info.update(t_end_s=world.t, steps=world.k, wall_s=wall,
                     fly_wall_s=wall - info.get("fly_start_wall_s", wall),
                     stale_answers=core.stale_answers,
-                    bad_packets=[d.bad for d in core.decoders], signals=sigs.received)
+                    bad_packets=[d.bad for d in core.decoders], inbound=core.counters(),
+                    signals=sigs.received)
         try:
             world.flush_log()
             rec.close()

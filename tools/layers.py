@@ -63,6 +63,7 @@ MODULES: dict[str, tuple[str, str | None]] = {
     # 3 codec
     "comms": ("codec", None),
     "comms.frames": ("codec", None),
+    "comms.mavframe": ("codec", None),
     "comms.hil": ("codec", None),
     "comms.busframe": ("codec", None),
     # 4 core

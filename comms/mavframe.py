@@ -1,0 +1,142 @@
+"""A resynchronising MAVLink 2 stream framer for the HIL TCP link: bytes -> verified messages.
+
+Why not pymavlink's own parser: once it has read a frame's length byte it waits for that many
+bytes, and a frame whose length byte lies (claims more payload than it has) swallows the next
+genuine frames -- on the lockstep HIL link the step's HIL_SENSOR, so the vehicle never answers
+and the flight stalls until the SITL's step timeout. This framer
+
+- accepts a start byte (0xFD) only if its header is possible: incompatibility flags 0 (the HIL
+  link is unsigned), a message id of the dialect, and a length no bigger than that message's
+  definition allows (its full payload, extensions included) -- else it is refused at once;
+- verifies the CRC (with the message's CRC_EXTRA) before decoding; a frame that fails is refused
+  and the search resumes at the byte after its start byte, so a genuine frame inside the bytes a
+  bad one claimed is still found (MAVLink's own resynchronisation rule);
+- never holds a complete, CRC-valid frame behind an incomplete candidate: when the candidate at
+  the head cannot complete yet but a verified frame starts further on, the head is refused.
+
+Pure (no I/O): :mod:`comms.hil` wraps it for both ends of the HIL link. Each refusal adds one
+to ``bad``; bytes that cannot start a frame add one per run of such bytes.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402 - after MAVLINK20
+
+STX_V2 = 0xFD
+HEADER_LEN = 10
+CRC_LEN = 2
+#: The largest frame MAVLink 2 allows without a signature (header, 255 payload bytes, CRC).
+MAX_FRAME = HEADER_LEN + 255 + CRC_LEN
+
+
+def _max_payload(msg_id: int) -> int:
+    """Payload length of message ``msg_id``'s full definition (extensions included)."""
+    return mav.mavlink_map[msg_id].unpacker.size
+
+
+#: msg id -> (largest payload, CRC_EXTRA), for every message of the dialect.
+DEFINITIONS: dict[int, tuple[int, int]] = {
+    i: (_max_payload(i), cls.crc_extra) for i, cls in mav.mavlink_map.items()}
+
+
+def frame_crc(frame: bytes | bytearray, crc_extra: int) -> int:
+    """X.25 CRC of a frame's bytes after the start byte and before the CRC, with CRC_EXTRA."""
+    crc = mav.x25crc(bytes(frame[1:-CRC_LEN]))
+    crc.accumulate(bytes((crc_extra,)))
+    return crc.crc
+
+
+class MavStream:
+    """One direction of a MAVLink 2 byte stream (any chunking) -> decoded messages.
+
+    ``msg_ids``: the message ids this end accepts (others are refused at the header: the
+    smaller the set, the fewer bytes a lying length byte can claim); None = the whole dialect.
+    """
+
+    def __init__(self, msg_ids: Iterable[int] | None = None) -> None:
+        ids = DEFINITIONS if msg_ids is None else {i: DEFINITIONS[i] for i in msg_ids}
+        self.defs: dict[int, tuple[int, int]] = dict(ids)
+        self.mav = mav.MAVLink(None)
+        self.buf = bytearray()
+        self.bad = 0
+
+    # ---------------------------------------------------------------------------------------
+    def _header_ok(self, b: bytearray, i: int) -> int:
+        """Frame length if the header at ``b[i:i + 10]`` is possible, else 0."""
+        length, incompat = b[i + 1], b[i + 2]
+        msg_id = b[i + 7] | (b[i + 8] << 8) | (b[i + 9] << 16)
+        d = self.defs.get(msg_id)
+        if incompat != 0 or d is None or length > d[0]:
+            return 0
+        return HEADER_LEN + length + CRC_LEN
+
+    def _verified(self, b: bytearray, i: int) -> int:
+        """Frame length if a complete frame with a valid CRC starts at ``b[i]``, else 0."""
+        if len(b) - i < HEADER_LEN:
+            return 0
+        n = self._header_ok(b, i)
+        if n == 0 or len(b) - i < n:
+            return 0
+        frame = b[i:i + n]
+        msg_id = b[i + 7] | (b[i + 8] << 8) | (b[i + 9] << 16)
+        crc = frame[-2] | (frame[-1] << 8)
+        return n if crc == frame_crc(frame, self.defs[msg_id][1]) else 0
+
+    def _later_frame(self, b: bytearray, i: int) -> bool:
+        """True if a verified frame starts anywhere after ``b[i]``."""
+        j = b.find(STX_V2, i + 1)
+        while j >= 0:
+            if self._verified(b, j):
+                return True
+            j = b.find(STX_V2, j + 1)
+        return False
+
+    def feed(self, data: bytes) -> list:
+        """Append ``data``; return every message now complete, in stream order."""
+        b = self.buf
+        b += data
+        out = []
+        i = 0
+        while i < len(b):
+            j = b.find(STX_V2, i)
+            if j < 0:          # nothing here can start a frame
+                self.bad += 1
+                i = len(b)
+                break
+            if j > i:
+                self.bad += 1
+                i = j
+            if len(b) - i < HEADER_LEN:
+                break          # wait for the header
+            n = self._header_ok(b, i)
+            if n == 0:
+                self.bad += 1
+                i += 1
+                continue
+            if len(b) - i < n:
+                if self._later_frame(b, i):
+                    self.bad += 1       # a lying length: a genuine frame lies in its span
+                    i += 1
+                    continue
+                break          # wait for the rest
+            try:
+                m = self.mav.decode(bytearray(b[i:i + n]))
+            except Exception:  # noqa: BLE001 - CRC or payload refused: outside input never raises
+                m = None
+            if m is None:
+                self.bad += 1
+                i += 1
+                continue
+            out.append(m)
+            i += n
+        del b[:i]
+        return out
+
+    @property
+    def pending(self) -> int:
+        """Bytes held for a frame not complete yet (at most `MAX_FRAME`)."""
+        return len(self.buf)
