@@ -83,6 +83,17 @@ class GcsLink:
         self._log(data)
         self.sent += 1
 
+    def _end_datagram(self) -> None:
+        """A datagram holds whole frames: bytes left over (a frame whose length byte claims
+        more than the datagram carried) are dropped and counted, so they cannot swallow the
+        frames of the next datagrams (pymavlink's parser would wait for them)."""
+        p = self.parser
+        if p.buf_len() > 0:
+            self.bad += 1
+            p.buf = bytearray()
+            p.buf_index = 0
+            p.expected_length = mav.HEADER_LEN_V1 + 2
+
     def poll(self, max_packets: int = 64) -> list:
         """Decoded messages received since the last call (non-blocking); malformed counted."""
         out = []
@@ -108,4 +119,5 @@ class GcsLink:
                 else:
                     self.received += 1
                     out.append(m)
+            self._end_datagram()
         return out

@@ -136,6 +136,10 @@ class MavStream:
         del b[:i]
         return out
 
+    def split_frames(self, data: bytes) -> list[bytes]:
+        """Like :meth:`feed`, but each message's frame as it came (for tests and the soak)."""
+        return [bytes(m.get_msgbuf()) for m in self.feed(data)]
+
     @property
     def pending(self) -> int:
         """Bytes held for a frame not complete yet (at most `MAX_FRAME`)."""
