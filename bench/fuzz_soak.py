@@ -53,7 +53,7 @@ DT_S = 0.002
 
 def in_private_netns() -> bool:
     """True when loopback is the only network interface (``unshare -n``)."""
-    return sorted(os.listdir("/sys/class/net")) == ["lo"]
+    return [name for _, name in socket.if_nameindex()] == ["lo"]
 
 
 def scenario_on_ports(d: Path, hil: int, bus: int, gcs: int) -> Path:
@@ -378,12 +378,14 @@ def soak(args) -> dict:
     bus_sent = [0]
     t1 = time.monotonic()
     proc = start_run(scn, fuzzed, args.duration, fuzz_env)
-    # the floods start once the flight does, and are paced to end within ~60 % of the clean
-    # flight's wall time (the fuzzed one is slower)
+    # the floods start once the flight does, and are paced to end within half the clean
+    # flight's time in the air (the fuzzed one is slower)
     threads = []
     while flight_t(fuzzed) < 0.02 and proc.poll() is None and time.monotonic() - t1 < 600:
         time.sleep(0.05)
-    span = max(1.0, 0.6 * wall)
+    fly_wall = json.loads((clean / "sitl.json").read_text()).get("fly_wall_s", wall)
+    span = max(1.0, 0.5 * fly_wall)
+    report["flood_span_s"] = round(span, 2)
     if proc.poll() is None:
         threads = [
             threading.Thread(target=gcs_flood, args=(
