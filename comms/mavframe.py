@@ -11,8 +11,10 @@ and the flight stalls until the SITL's step timeout. This framer
 - verifies the CRC (with the message's CRC_EXTRA) before decoding; a frame that fails is refused
   and the search resumes at the byte after its start byte, so a genuine frame inside the bytes a
   bad one claimed is still found (MAVLink's own resynchronisation rule);
-- never holds a complete, CRC-valid frame behind an incomplete candidate: when the candidate at
-  the head cannot complete yet but a verified frame starts further on, the head is refused.
+- never lets a candidate swallow a complete, CRC-valid frame: a candidate (complete or still
+  waiting for bytes) in whose span a verified frame starts is refused. So a lying frame neither
+  holds the genuine frames behind it nor, when its CRC passes by chance (1 in 65536 for a 16-bit
+  CRC: it happened in the 100,000-frame soak), consumes them.
 
 Pure (no I/O): :mod:`comms.hil` wraps it for both ends of the HIL link. Each refusal adds one
 to ``bad``; bytes that cannot start a frame add one per run of such bytes.
@@ -86,13 +88,13 @@ class MavStream:
         crc = frame[-2] | (frame[-1] << 8)
         return n if crc == frame_crc(frame, self.defs[msg_id][1]) else 0
 
-    def _later_frame(self, b: bytearray, i: int) -> bool:
-        """True if a verified frame starts anywhere after ``b[i]``."""
-        j = b.find(STX_V2, i + 1)
+    def _frame_inside(self, b: bytearray, i: int, end: int) -> bool:
+        """True if a verified frame starts in ``b[i + 1:end]``."""
+        j = b.find(STX_V2, i + 1, end)
         while j >= 0:
             if self._verified(b, j):
                 return True
-            j = b.find(STX_V2, j + 1)
+            j = b.find(STX_V2, j + 1, end)
         return False
 
     def feed(self, data: bytes) -> list:
@@ -117,11 +119,13 @@ class MavStream:
                 self.bad += 1
                 i += 1
                 continue
+            # a verified frame inside the span: this length byte lies (a 16-bit CRC passes
+            # one lying frame in 65536, which would swallow the genuine frame)
+            if self._frame_inside(b, i, min(i + n, len(b))):
+                self.bad += 1
+                i += 1
+                continue
             if len(b) - i < n:
-                if self._later_frame(b, i):
-                    self.bad += 1       # a lying length: a genuine frame lies in its span
-                    i += 1
-                    continue
                 break          # wait for the rest
             try:
                 m = self.mav.decode(bytearray(b[i:i + n]))

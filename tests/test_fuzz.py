@@ -185,6 +185,33 @@ def test_a_lying_length_byte_does_not_stall_the_stream():
     assert ms.feed(bytes(too_long[:12])) == [] and ms.pending == 0 and ms.bad >= 1
 
 
+def test_a_lying_frame_whose_crc_passes_by_chance_does_not_swallow_the_next():
+    """GIVEN a frame whose length byte lies and whose CRC was made to pass (a 16-bit CRC lets
+    one in 65536 through; the 100,000-frame soak met one) with a genuine answer inside its span
+    WHEN the SITL's decoder reads them THEN the genuine answer comes out (a candidate in whose
+    span a verified frame starts is refused), where pymavlink's parser loses it."""
+    from comms.mavframe import frame_crc
+
+    good = ActuatorEncoder(0).actuators(4000, [0.5] * 4, armed=True)
+    msg_id = mav.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+    length = 60        # span 72: header, 20 own bytes, 40 of the answer, CRC = answer[40:42]
+    head = bytes((0xFD, length, 0, 0, 0, 1, 1, msg_id, 0, 0))
+    for x in range(1 << 16):
+        own = bytes(18) + x.to_bytes(2, "little")
+        span = head + own + good[:length - 20] + good[length - 20:length - 18]
+        if frame_crc(span, DEFINITIONS[msg_id][1]) == int.from_bytes(span[-2:], "little"):
+            break
+    else:
+        pytest.fail("no CRC collision found")
+    data = head + own + good
+    old = mav.MAVLink(None)
+    old.robust_parsing = True
+    assert [m.time_usec for m in old.parse_buffer(data) or []
+            if m.get_type() == "HIL_ACTUATOR_CONTROLS"] != [4000]
+    dec = ActuatorDecoder()
+    assert [m.t_usec for m in dec.feed(data)] == [4000] and dec.bad >= 1
+
+
 @FUZZ
 @given(junk=st.lists(st.binary(max_size=300), min_size=1, max_size=30), data=st.data())
 def test_junk_between_frames_never_hides_a_genuine_frame(junk, data):
