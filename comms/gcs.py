@@ -229,6 +229,17 @@ class GcsLink:
         self._log(data)
         self.sent += 1
 
+    def _end_datagram(self) -> None:
+        """A datagram holds whole frames: bytes left over (a frame whose length byte claims
+        more than the datagram carried) are dropped and counted, so they cannot swallow the
+        frames of the next datagrams (pymavlink's parser would wait for them)."""
+        p = self.parser
+        if p.buf_len() > 0:
+            self.bad += 1
+            p.buf = bytearray()
+            p.buf_index = 0
+            p.expected_length = mav.HEADER_LEN_V1 + 2
+
     def poll(self, max_packets: int = 64) -> list:
         """Decoded messages received since the last call (non-blocking); malformed and refused
         frames counted. Raises the signing clock to the wall clock first (with a key), so that
@@ -267,6 +278,7 @@ class GcsLink:
                     self.bad_signature += 1
             else:
                 self.unsigned += 1
+        self._end_datagram()
         if addr is not None and (out or self.key is None):
             self._add_peer(addr)
         return out
