@@ -84,6 +84,8 @@ def test_lockstep_hil_messages(sitl_proc):
         seen_types = set()
         for k in range(5):
             for i, s in enumerate(socks):
+                # the first step waits for the SITL to compile (or load) its kernels
+                s.settimeout(max(5.0, deadline - time.monotonic()) if k == 0 else 5.0)
                 msgs = _read_until_sensor(s, parsers[i], deadline)
                 seen_types |= {m.get_type() for m in msgs}
                 hs = msgs[-1]
