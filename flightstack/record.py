@@ -150,15 +150,26 @@ class StopSignals:
     """SIGINT/SIGTERM/SIGHUP discipline of a child process.
 
     The first signal raises :class:`StopError` in the main thread (to break out of blocking
-    socket calls) unless the record is being written; every later signal, and any signal while
-    ``writing`` is set, only counts. So a second Ctrl-C (the terminal's group SIGINT followed by
-    the parent's) never interrupts the writing of the record.
+    socket calls) unless the record is being written or the process is inside
+    :meth:`deferred`; every later signal, and any signal while ``writing`` is set, only counts.
+    So a second Ctrl-C (the terminal's group SIGINT followed by the parent's) never interrupts
+    the writing of the record.
+
+    Why :meth:`deferred`: a signal handler that raises while numba's dispatcher is unboxing the
+    arguments or boxing the result of a compiled kernel (it runs Python code there) leaves the
+    dispatcher with an exception it does not expect: ``SystemError: CPUDispatcher(...) returned
+    a result with an exception set``, or a SIGSEGV (docs/reliability.md). Compiled code
+    therefore runs only inside ``with sigs.deferred():``, where a stop signal is held and
+    raised on leaving it; only the blocking waits between steps are interruptible.
     """
 
     def __init__(self) -> None:
         self.received: list[str] = []
         self.writing = False
         self._raised = False
+        self._defer = 0
+        self._pending: str | None = None
+        self._guard = _Deferred(self)
 
     def install(self) -> StopSignals:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -170,13 +181,42 @@ class StopSignals:
         self.received.append(name)
         if self._raised or self.writing:
             return
+        if self._defer:
+            if self._pending is None:
+                self._pending = name
+            return
         self._raised = True
         raise StopError(name)
+
+    def deferred(self) -> _Deferred:
+        """Context manager: no signal raises inside; a stop signal that arrived meanwhile
+        raises :class:`StopError` on leaving (unless the record is being written)."""
+        return self._guard
 
     def begin_writing(self) -> None:
         """From here on no signal raises (call first thing in the ``finally`` that writes)."""
         self.writing = True
         self._raised = True
+
+
+class _Deferred:
+    """The (reentrant) context manager of :meth:`StopSignals.deferred`."""
+
+    def __init__(self, sigs: StopSignals) -> None:
+        self._sigs = sigs
+
+    def __enter__(self) -> None:
+        self._sigs._defer += 1
+
+    def __exit__(self, exc_type, _exc, _tb) -> bool:
+        s = self._sigs
+        s._defer -= 1
+        if s._defer == 0 and s._pending is not None and exc_type is None:
+            name, s._pending = s._pending, None
+            if not (s._raised or s.writing):
+                s._raised = True
+                raise StopError(name)
+        return False
 
 
 def die_with_parent() -> None:

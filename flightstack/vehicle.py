@@ -245,35 +245,39 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                 sock.sendall(core.heartbeat())
                 t_s = 0.0
                 while True:
+                    # a stop signal raises only in the two blocking waits (select, recv);
+                    # everything that calls compiled kernels runs deferred (record.StopSignals)
                     if not select.select([sock], [], [], GCS_IDLE_S)[0]:
                         # the SITL is silent (waiting for another vehicle, or stalled): keep
                         # the ground-station link alive
-                        serve_gcs(gcs, ap, t_s)
-                        for b in ap.pack(ap.liveness(time.monotonic())):
-                            gcs.send(b)
+                        with sigs.deferred():
+                            serve_gcs(gcs, ap, t_s)
+                            for b in ap.pack(ap.liveness(time.monotonic())):
+                                gcs.send(b)
                         continue
                     data = sock.recv(65536)
                     t_arr = time.perf_counter()
                     if not data:
                         info["reason"] = "SITL closed the link"
                         break
-                    for imu in core.feed(data):
-                        t_s = imu.t_usec * 1e-6
-                        serve_gcs(gcs, ap, t_s)
-                        neigh = {}
-                        if fw.is_position_step and fw.bus_seq > 0:
-                            neigh = bus.wait_for(fw.bus_seq - 1, fw.bus_timeout_s)
-                        res = core.step(imu, neigh)
-                        if res.publish is not None:
-                            bus.publish(res.publish)
-                        sock.sendall(res.actuator_bytes)
-                        t_done = time.perf_counter()
-                        arrive.append(t_arr)
-                        done.append(t_done)
-                        snap = core.snapshot(imu.t_usec, (t_done - t_arr) / fw.dt_nominal)
-                        ap.watch(snap)
-                        for b in ap.pack(ap.telemetry(snap, wall_s=time.monotonic())):
-                            gcs.send(b)
+                    with sigs.deferred():
+                        for imu in core.feed(data):
+                            t_s = imu.t_usec * 1e-6
+                            serve_gcs(gcs, ap, t_s)
+                            neigh = {}
+                            if fw.is_position_step and fw.bus_seq > 0:
+                                neigh = bus.wait_for(fw.bus_seq - 1, fw.bus_timeout_s)
+                            res = core.step(imu, neigh)
+                            if res.publish is not None:
+                                bus.publish(res.publish)
+                            sock.sendall(res.actuator_bytes)
+                            t_done = time.perf_counter()
+                            arrive.append(t_arr)
+                            done.append(t_done)
+                            snap = core.snapshot(imu.t_usec, (t_done - t_arr) / fw.dt_nominal)
+                            ap.watch(snap)
+                            for b in ap.pack(ap.telemetry(snap, wall_s=time.monotonic())):
+                                gcs.send(b)
             finally:
                 # the record and the counters first, then the Zenoh session's close: what is
                 # recorded never waits on (or dies in) the bus's teardown

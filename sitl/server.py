@@ -104,7 +104,10 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         next_status = 0.0
         fd_to_i = {c.fileno(): i for i, c in enumerate(conns)}
         while True:
-            outs = core.begin_step()
+            # compiled kernels run deferred: a stop signal raises only in the blocking
+            # calls (sendall, select, recv; record.StopSignals)
+            with sigs.deferred():
+                outs = core.begin_step()
             for i, c in enumerate(conns):
                 c.setblocking(True)
                 try:
@@ -130,13 +133,17 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                                          f"s: {exc}") from None
                     if not data:
                         raise StopError(f"vehicle {i} disconnected at t = {core.world.t:.3f} s")
-                    if core.take_actuators(i, data):
+                    with sigs.deferred():
+                        answered = core.take_actuators(i, data)
+                    if answered:
                         pending.discard(i)
             if core.done:
                 info["ok"] = True
                 info["reason"] = "completed"
                 break
-            if not core.end_step():
+            with sigs.deferred():
+                stepped = core.end_step()
+            if not stepped:
                 info["reason"] = f"non-finite state at t = {core.world.t:.3f} s"
                 break
             now = time.perf_counter() - t_fly0
