@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import os
-import stat
 import threading
 import time
 from pathlib import Path
@@ -64,6 +63,7 @@ from comms.busframe import (  # noqa: F401 (re-exported: the bus's public names)
     vehicle_id_from_key,
 )
 from flightstack.errors import ConfigError
+from flightstack.keyfile import read_hex_key
 
 _U16_MAX = 0xFFFF
 _U32_MAX = 0xFFFFFFFF
@@ -79,23 +79,7 @@ def read_key_file(path: str | Path) -> BusKey:
     64), surrounding whitespace ignored. Raises `ConfigError` naming the file if it is missing,
     not hex, too short, or readable or writable by group or others (``chmod 600 FILE``)."""
     p = Path(path)
-    try:
-        st = p.stat()
-        text = p.read_text(encoding="ascii")
-    except FileNotFoundError:
-        raise ConfigError(str(p), "bus_key", str(p), "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(p), "bus_key", str(p), f"cannot read it: {exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ConfigError(str(p), "bus_key", str(p), "not a regular file")
-    if st.st_mode & 0o077:
-        raise ConfigError(str(p), "bus_key", str(p),
-                          f"mode {stat.S_IMODE(st.st_mode):04o} lets group/others read or write "
-                          f"it (chmod 600 it)")
-    try:
-        raw = bytes.fromhex(text.strip())
-    except ValueError:
-        raise ConfigError(str(p), "bus_key", str(p), "not hexadecimal text") from None
+    raw = read_hex_key(p, "bus_key")
     if len(raw) < KEY_MIN_BYTES:
         raise ConfigError(str(p), "bus_key", str(p),
                           f"{len(raw)} bytes; a key is at least {KEY_MIN_BYTES} bytes "

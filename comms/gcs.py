@@ -27,7 +27,6 @@ from __future__ import annotations
 import hashlib
 import os
 import socket
-import stat
 import struct
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
 from flightstack.errors import ConfigError  # noqa: E402
+from flightstack.keyfile import read_hex_key  # noqa: E402
 
 GCS_BASE_PORT = 18570
 QGC_PORT = 14550
@@ -82,23 +82,7 @@ def read_gcs_key_file(path: str | Path) -> GcsKey:
 
     A MAVProxy passphrase's key is ``printf %s PASSPHRASE | sha256sum | cut -c1-64``."""
     p = Path(path)
-    try:
-        st = p.stat()
-        text = p.read_text(encoding="ascii")
-    except FileNotFoundError:
-        raise ConfigError(str(p), "gcs_key", str(p), "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(p), "gcs_key", str(p), f"cannot read it: {exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ConfigError(str(p), "gcs_key", str(p), "not a regular file")
-    if st.st_mode & 0o077:
-        raise ConfigError(str(p), "gcs_key", str(p),
-                          f"mode {stat.S_IMODE(st.st_mode):04o} lets group/others read or write "
-                          f"it (chmod 600 it)")
-    try:
-        raw = bytes.fromhex(text.strip())
-    except ValueError:
-        raise ConfigError(str(p), "gcs_key", str(p), "not hexadecimal text") from None
+    raw = read_hex_key(p, "gcs_key")
     if len(raw) != GCS_KEY_BYTES:
         raise ConfigError(str(p), "gcs_key", str(p),
                           f"{len(raw)} bytes; a MAVLink signing key is {GCS_KEY_BYTES} bytes "

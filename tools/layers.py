@@ -54,6 +54,7 @@ MODULES: dict[str, tuple[str, str | None]] = {
     "flightstack.kernels": ("compile", None),
     # 2 config
     "flightstack.errors": ("config", None),
+    "flightstack.keyfile": ("config", None),
     "flightstack.chunklog": ("config", None),
     "flightstack.expr": ("config", None),
     "flightstack.scenario": ("config", None),
