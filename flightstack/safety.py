@@ -275,10 +275,13 @@ def blocking_direction(i, p_W, p_slot, p_t, obs, d_uav, d_leader, d_obs, reach, 
 
 
 def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp):
-    """Extension D: a tangential slide towards the slot while inside an APF field.
+    """Extension D: a tangential slide towards the slot while inside an APF field, or while a
+    body across the path to the slot holds the vehicle off outside every field.
 
     ``grad_U_i`` (3,) is vehicle i's APF gradient (it points towards the repelling bodies:
-    g < 0 inside the sensing radius, Eq. (15)). Zero outside a field, near the slot
+    g < 0 inside the sensing radius, Eq. (15)), or outside the fields the unit direction of
+    :func:`blocking_direction`; ``in_any_i`` says whether either applies. Zero when neither
+    does, near the slot
     (``|X_i - slot| <= e_escape``) or when the slot lies away from the bodies. In the switch's
     hysteresis band (sigma = 0 but no gradient) t is the slot direction. Otherwise the
     velocity command ``v_slide t`` along the unit tangent t (the slot direction with its

@@ -107,8 +107,9 @@ def _hold_signals(sigs: StopSignals) -> None:
 def _reason_in_flight() -> str:
     """The reason the exception being handled (if any) gives for leaving the loop."""
     exc = sys.exc_info()[1]
-    return "" if exc is None else str(exc) if isinstance(exc, StopError) else \
-        f"{type(exc).__name__}: {exc}"
+    if exc is None:
+        return ""
+    return str(exc) if isinstance(exc, StopError) else f"{type(exc).__name__}: {exc}"
 
 
 def _save_record(fw, rec: RecordWriter, rec_path: Path, out: Path, info: dict) -> bool:
