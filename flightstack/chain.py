@@ -148,6 +148,7 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
         filt_x[i, 2] = cfg.psi_d
     in_any = np.zeros(n)
     in_obs = np.zeros(n)
+    slide = np.zeros((n, 3))
     int_tau_p = np.zeros((n, 3))
     omega_cmd = state.omega.copy()
     sat = np.zeros((n, 4), dtype=np.bool_)
@@ -218,10 +219,11 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
                     p_known[i] = state.p_W[i]
                     v_known[i] = state.v_W[i]
                     po = vehicle_position_step(p_known, v_known, p_known, v_known, p_t, v_t,
-                                               a_t, obs, in_any[i], in_obs[i], r_prev, x_prev,
-                                               vcfg, apf_p, pos_p, saf_p)
+                                               a_t, obs, in_any[i], in_obs[i], slide[i],
+                                               r_prev, x_prev, vcfg, apf_p, pos_p, saf_p)
                     u_ff[i] = po.u_ff_W
                     in_any[i] = po.in_any
+                    slide[i] = po.slide_axis
                     in_obs[i] = po.in_obs
                     sig_all[i] = po.sigma
                     e_all[i] = po.e_w

@@ -194,6 +194,7 @@ class PositionStepOutput(NamedTuple):
     U: float                # potential of the swarm as vehicle i knows it
     n_active: int           # barriers of the safety filter that bind (Extension S)
     h_min: float            # smallest barrier value, m/s (inf: filter off)
+    slide_axis: np.ndarray  # (3,) Extension D's committed axis (zeros: not sliding)
 
 
 class AttitudeStepOutput(NamedTuple):
@@ -210,7 +211,7 @@ class AttitudeStepOutput(NamedTuple):
 
 
 def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_prev,
-                          in_obs_prev, r_all, x_all, cfg, apf_p, pos_p, saf_p):
+                          in_obs_prev, slide_prev, r_all, x_all, cfg, apf_p, pos_p, saf_p):
     """Vehicle ``cfg.i``'s position step: APF (Eq. (16)), switches (Eq. (42)) and the
     distributed Eq. (69) without its ``-d_hat`` term, which the attitude step subtracts at the
     loop rate (so the observer's estimate is applied as fresh as it is); then, when
@@ -221,7 +222,9 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
     ``p_form``/``v_form`` (N, 3): the states its formation terms use (the same arrays in
     formation flight; under ``LAW_SOLO`` the others sit on their slots, so their errors are 0);
     ``r_all``, ``x_all`` (N, 3) the others' published terms of the previous bus step;
-    ``obs`` (M, 4) the obstacles it senses (centre, radius).
+    ``obs`` (M, 4) the obstacles it senses (centre, radius); ``in_any_prev``/``in_obs_prev``
+    the switches' previous states and ``slide_prev`` (3,) Extension D's previous axis (the
+    outputs ``in_any``, ``in_obs``, ``slide_axis`` of the last step).
     """
     i = cfg.i
     n = p_W.shape[0]
@@ -254,6 +257,7 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
     u_ff[2] += cfg.mass * cfg.g
     n_active = 0
     h_min = np.inf
+    slide_axis = np.zeros(3)
     if saf_p.enabled:
         # the acceleration the law asks for: m X_ddot = (u_ff - d_hat) + d - m g z, d_hat ~ d
         a_nom = u_ff / cfg.mass
@@ -268,8 +272,9 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
                                               apf_p.d_leader, apf_p.d_obs,
                                               apf_p.delta_uav, saf_p)
             grad_i = n_b
-        a_nom = a_nom + escape_acceleration(p_W[i], v_W[i], p_t + cfg.h[i], v_t, grad_i,
-                                            engaged, a_nom, saf_p)
+        a_esc, slide_axis = escape_acceleration(p_W[i], v_W[i], p_t + cfg.h[i], v_t, grad_i,
+                                                engaged, a_nom, slide_prev, saf_p)
+        a_nom = a_nom + a_esc
         # Extension S: the closest acceleration whose closing speeds can still be braked
         a_s, n_active, h_min = safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs,
                                                  apf_p.d_uav, apf_p.d_leader, apf_p.d_obs,
@@ -278,7 +283,7 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
         u_ff[2] += cfg.mass * cfg.g
     U = apf_potential(p_W, p_t, obs, apf_p)
     return PositionStepOutput(u_ff, in_any[i], in_obs[i], terms.r, x_i, terms.e_w,
-                              terms.sigma, U, n_active, h_min)
+                              terms.sigma, U, n_active, h_min, slide_axis)
 
 
 def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg,

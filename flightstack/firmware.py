@@ -166,6 +166,7 @@ class Firmware(ChunkedLog):
         self.filt_xd = np.zeros(3)
         self.in_any = 0.0
         self.in_obs = 0.0
+        self.slide = np.zeros(3)
         self.omega_est = state0.omega[i].copy()
         self.omega_cmd = state0.omega[i].copy()
         self.fobs = None
@@ -460,10 +461,12 @@ class Firmware(ChunkedLog):
                 vcfg = self.vcfg._replace(law=LAW_SOLO)
             po = kern["vehicle_position_step"](p_apf, self.v_known, p_form, v_form, p_t,
                                                v_t, a_t, self.obs, self.in_any,
-                                               self.in_obs, self.r_all, self.x_all, vcfg,
-                                               self.apf, self.pos_p, self.saf_p)
+                                               self.in_obs, self.slide, self.r_all,
+                                               self.x_all, vcfg, self.apf, self.pos_p,
+                                               self.saf_p)
             self.u_ff = po.u_ff_W
             self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
+            self.slide = po.slide_axis
             self.sigma = float(po.sigma)
             self.r_all[i] = po.r
             self.x_all[i] = po.x

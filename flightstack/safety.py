@@ -274,59 +274,88 @@ def blocking_direction(i, p_W, p_slot, p_t, obs, d_uav, d_leader, d_obs, reach, 
     return d / d_n, 1.0
 
 
-def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp):
+def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axis_prev, sp):
     """Extension D: a tangential slide towards the slot while inside an APF field, or while a
     body across the path to the slot holds the vehicle off outside every field.
 
     ``grad_U_i`` (3,) is vehicle i's APF gradient (it points towards the repelling bodies:
     g < 0 inside the sensing radius, Eq. (15)), or outside the fields the unit direction of
     :func:`blocking_direction`; ``in_any_i`` says whether either applies. Zero when neither
-    does, near the slot
-    (``|X_i - slot| <= e_escape``) or when the slot lies away from the bodies. In the switch's
-    hysteresis band (sigma = 0 but no gradient) t is the slot direction. Otherwise the
-    velocity command ``v_slide t`` along the unit tangent t (the slot direction with its
-    component along the gradient removed) is tracked with gain ``k_escape`` in the tangent
-    plane, weighted by ``w = clip(1 - c / (2 v_slide), 0, 1)`` with ``c = v_rel . s`` the speed
-    at which the vehicle closes on its slot (``s`` the unit slot direction): it acts on a vehicle
-    that makes no headway (stuck, or held back by a body while its slot runs away), not on one
-    the formation law is bringing in. With weight w it *owns* the tangent
-    plane: the returned correction replaces w of the tangential part of ``a_nom`` (the law's
-    acceleration, which inside a field damps the velocity relative to the leader and so holds
-    the vehicle back) by the tracking command; the component along the gradient (repulsion) is
-    left to the law. Returns the correction to add to ``a_nom``.
+    does, near the slot (``|X_i - slot| <= e_escape``) or when the slot lies away from the
+    bodies. In the switch's hysteresis band (sigma = 0 but no gradient) t is the slot direction.
+
+    The slide turns about an axis ``a`` (unit, normal to the plane of body, vehicle and slot):
+    ``t = a x g`` is the unit tangent towards the slot, ``a`` the direction of ``g x s`` (``g``
+    the unit gradient, ``s`` the unit slot direction). The axis is *committed*: it is carried
+    from step to step (``axis_prev``, zeros when the escape was not acting) and turned by
+    ``g x s``, whose length is the sine of the angle between body and slot. Where the slot
+    lies nearly straight behind the body that sine is small and the axis holds, so the vehicle
+    keeps sliding round one side instead of dithering between sides (a vehicle under a body
+    its slot climbs through); elsewhere the axis follows the geometry within a few steps. A
+    first engagement with the slot exactly behind the body takes a fixed perpendicular
+    (``g x z``, else ``g x x``): deterministic.
+
+    The velocity command ``v_slide t`` is tracked with gain ``k_escape`` in the tangent plane,
+    weighted by ``w = clip(1 - c / (2 v_slide), 0, 1)`` with ``c = v_rel . s`` the speed at
+    which the vehicle closes on its slot: it acts on a vehicle that makes no headway (stuck, or
+    held back by a body while its slot runs away), not on one the formation law is bringing
+    in. With weight w it *owns* the tangent plane: the returned correction replaces w of the
+    tangential part of ``a_nom`` (the law's acceleration, which inside a field damps the
+    velocity relative to the leader and so holds the vehicle back) by the tracking command;
+    the component along the gradient (repulsion) is left to the law.
+
+    Returns ``(correction (3,), axis (3,))``: the correction to add to ``a_nom`` and the axis
+    to pass back as ``axis_prev`` next step (zeros when the escape is off).
     """
     out = np.zeros(3)
+    axis = np.zeros(3)
     if in_any_i < 0.5 or sp.v_slide <= 0.0:
-        return out
+        return out, axis
     e = p_slot - p_i
     e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     g_n = np.sqrt(grad_U_i[0] ** 2 + grad_U_i[1] ** 2 + grad_U_i[2] ** 2)
     if e_n <= sp.e_escape:
-        return out
+        return out, axis
     sh = e / e_n
     gh = np.zeros(3)
     along = 0.0
     if g_n > 1e-12:
         gh = grad_U_i / g_n
         along = sh[0] * gh[0] + sh[1] * gh[1] + sh[2] * gh[2]
-    # (no gradient: the hysteresis band of Eq. (42)'s switch, sigma = 0 with no field; the
-    # slot direction itself is free)
     if along < 0.0:
         # the slot lies away from the bodies: repulsion and the field's exit lead there
-        return out
-    t = sh - along * gh
+        return out, axis_prev.copy()
+    # (no gradient: the hysteresis band of Eq. (42)'s switch, sigma = 0 with no field; the
+    # slot direction itself is free, and the axis is kept for the next engagement)
+    t = sh.copy()
+    axis = axis_prev.copy()
+    if g_n > 1e-12:
+        # c = g x s, |c| = sin(angle between body and slot)
+        cr = np.cross(gh, sh)
+        # a = (a_prev + g x s) / |.|   (committed axis, turned by the geometry)
+        a = axis_prev + cr
+        a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        if a_n < 0.5:
+            # no axis yet, or the slot swung to the other side: the geometry's own axis
+            a = cr
+            a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        if a_n < 0.2:
+            # first engagement, slot straight behind the body: t = g x z (else g x x)
+            t[0] = gh[1]
+            t[1] = -gh[0]
+            t[2] = 0.0
+            if t[0] * t[0] + t[1] * t[1] < 0.04:
+                t[0] = 0.0
+                t[1] = gh[2]
+                t[2] = -gh[1]
+            a = np.cross(gh, t)
+            a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        axis = a / a_n
+        # t = a x g: the tangent of the slide about the axis
+        t = np.cross(axis, gh)
     t_n = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
-    if t_n < 0.2 and g_n > 1e-12:
-        # slot straight behind the body: a fixed perpendicular, n x z (else n x x)
-        t[0] = gh[1]
-        t[1] = -gh[0]
-        t[2] = 0.0
-        t_n = np.sqrt(t[0] * t[0] + t[1] * t[1])
-        if t_n < 0.2:
-            t[0] = 0.0
-            t[1] = gh[2]
-            t[2] = -gh[1]
-            t_n = np.sqrt(t[1] * t[1] + t[2] * t[2])
+    if t_n < 1e-9:
+        return out, axis
     t = t / t_n
     speed = sp.v_slide * min(1.0, e_n / (4.0 * sp.e_escape))
     v_rel = v_i - v_slot
@@ -341,4 +370,4 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, sp)
         # w = clip(1 - (v_rel . s) / (2 v_slide), 0, 1)
         out[c] = w * (sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
                       - (a_nom[c] - a_along * gh[c]))
-    return out
+    return out, axis

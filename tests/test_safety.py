@@ -168,22 +168,27 @@ def test_filter_output_finite_and_bounded(seed, n):
     assert np.all(np.isfinite(a)) and np.linalg.norm(a) <= 2.0 * SP.a_max * (1 + 1e-12)
 
 
+def _esc(p_i, v_i, slot, v_slot, grad, in_any, a_nom, sp):
+    """Extension D's correction on a first engagement (no committed axis yet)."""
+    return escape_acceleration(p_i, v_i, slot, v_slot, grad, in_any, a_nom, Z3, sp)[0]
+
+
 def test_escape_slides_round_a_body_straight_ahead():
     """GIVEN a UAV at rest, its slot straight behind the leader (gradient along the slot
     direction) WHEN the escape is evaluated THEN it pushes perpendicular to the gradient; it is
     zero outside a field, near the slot, or when the slot lies away from the body."""
     p_i, slot = np.zeros(3), np.array([0.0, 0.0, 6.0])
     grad = np.array([0.0, 0.0, 1.0])            # the body above, between UAV and slot
-    a = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)
+    a = _esc(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)
     assert np.linalg.norm(a) > 0.5 and abs(a @ grad) < 1e-12
-    assert np.all(escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, Z3,
+    assert np.all(_esc(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, Z3,
                                       SP) == 0)
-    assert np.all(escape_acceleration(p_i, np.zeros(3), np.array([0, 0, 0.3]), np.zeros(3),
+    assert np.all(_esc(p_i, np.zeros(3), np.array([0, 0, 0.3]), np.zeros(3),
                                       grad, 1.0, Z3, SP) == 0)
-    assert np.all(escape_acceleration(p_i, np.zeros(3), -slot, np.zeros(3), grad, 1.0, Z3,
+    assert np.all(_esc(p_i, np.zeros(3), -slot, np.zeros(3), grad, 1.0, Z3,
                                       SP) == 0)
     # an oblique slot: the push has the slot's tangential direction
-    a2 = escape_acceleration(p_i, np.zeros(3), np.array([3.0, 0.0, 3.0]), np.zeros(3), grad,
+    a2 = _esc(p_i, np.zeros(3), np.array([3.0, 0.0, 3.0]), np.zeros(3), grad,
                              1.0, Z3, SP)
     assert a2[0] > 0.5 and abs(a2[2]) < 1e-12
 
@@ -197,18 +202,18 @@ def test_escape_owns_the_tangent_plane_of_a_stuck_vehicle():
     p_i, slot = np.zeros(3), np.array([3.0, 0.0, 3.0])
     grad = np.array([0.0, 0.0, 1.0])
     a_nom = np.array([-1.5, 0.4, -2.0])
-    free = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)
-    a = a_nom + escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, a_nom, SP)
+    free = _esc(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)
+    a = a_nom + _esc(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, a_nom, SP)
     np.testing.assert_allclose(a[:2], free[:2], atol=1e-12)     # tangent plane: the slide only
     assert a[2] == a_nom[2]                                     # along the gradient: the law's
     closing = 2.0 * SP.v_slide * slot / np.linalg.norm(slot)
-    d = escape_acceleration(p_i, closing, slot, np.zeros(3), grad, 1.0, a_nom, SP)
+    d = _esc(p_i, closing, slot, np.zeros(3), grad, 1.0, a_nom, SP)
     assert np.all(d == 0.0)
     # the slot runs away at 3 m/s while the body holds the vehicle: w = 1, the slide owns the
     # tangent plane (tracking the slide relative to the slot's tangential motion)
     v_slot = np.array([3.0, 0.0, 0.0])
-    a_run = a_nom + escape_acceleration(p_i, np.zeros(3), slot, v_slot, grad, 1.0, a_nom, SP)
-    free_run = escape_acceleration(p_i, np.zeros(3), slot, v_slot, grad, 1.0, Z3, SP)
+    a_run = a_nom + _esc(p_i, np.zeros(3), slot, v_slot, grad, 1.0, a_nom, SP)
+    free_run = _esc(p_i, np.zeros(3), slot, v_slot, grad, 1.0, Z3, SP)
     np.testing.assert_allclose(a_run[:2], free_run[:2], atol=1e-12)
     assert np.linalg.norm(free_run) > 0.5
 
@@ -236,3 +241,32 @@ def test_blocking_direction_finds_the_body_across_the_path_to_the_slot():
     n3, hit3 = blocking_direction(0, p_W, slot, np.array([0.0, 0.5, 3.0]), none, 1.0, 1.0,
                                   1.0, 2.5, SP)
     assert hit3 == 1.0 and n3[2] > 0.98
+
+
+def test_escape_axis_is_committed_under_a_body_its_slot_passes_through():
+    """GIVEN a UAV under a body whose slot lies nearly straight behind it, the slot's small
+    sideways offset flipping sign from step to step (a slot passing through the body) WHEN the
+    escape is iterated carrying its axis THEN the slide keeps one side (the push's x component
+    never changes sign); evaluated afresh each step (no axis carried) it flips with the offset,
+    the dithering the committed axis removes. A slot well to the other side turns the axis."""
+    p_i, grad = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    axis = Z3
+    carried, fresh = [], []
+    for k in range(20):
+        slot = np.array([1.5 * (-1.0) ** k, 0.0, 6.0])     # sine ~ 0.24
+        a, axis = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3,
+                                      axis, SP)
+        carried.append(np.sign(a[0]))
+        fresh.append(np.sign(_esc(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3, SP)[0]))
+        assert abs(a @ grad) < 1e-12 and np.linalg.norm(a) > 0.5
+        assert abs(np.linalg.norm(axis) - 1.0) < 1e-12
+    assert len(set(carried)) == 1 and len(set(fresh)) == 2
+    # the slot far to the other side (sine ~0.7): the axis follows the geometry
+    slot = np.array([-carried[0] * 6.0, 0.0, 6.0])
+    for _ in range(3):
+        a, axis = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 1.0, Z3,
+                                      axis, SP)
+    assert np.sign(a[0]) == -carried[0]
+    # outside a field or at the slot the axis is dropped
+    _, gone = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, Z3, axis, SP)
+    assert np.all(gone == 0.0)
