@@ -729,8 +729,8 @@ def run_jobs(jobs: Sequence[tuple[str, float | None, bool]], *, scheduler: str |
 COLUMNS = ("name", "mode", "n", "graph", "leads", "shape", "leader", "obstacle", "start",
            "disturbance", "duration_s", "min_uav_uav_m", "min_uav_leader_m",
            "min_uav_obstacle_m", "danger_margin_m", "danger_violation", "formation_time_0.1_s",
-           "final_error_m", "peak_excursion_m", "stuck_time_s", "stuck_total_s",
-           "peak_command_force_N", "peak_force_N", "completed", "wall_s", "error", "file")
+           "final_error_m", "peak_excursion_m", "forced_excursion_m",
+           "peak_excursion_unforced_m", "stuck_time_s", "stuck_total_s", "peak_command_force_N", "peak_force_N", "completed", "wall_s", "error", "file")
 
 
 def result_row(spec: Mapping, m: Mapping) -> dict:
@@ -749,7 +749,10 @@ def result_row(spec: Mapping, m: Mapping) -> dict:
         "danger_violation": m.get("collision"),
         "formation_time_0.1_s": ft.get("0.1"),
         "final_error_m": m.get("final_formation_error_m"),
-        "peak_excursion_m": m.get("peak_excursion_m"), "stuck_time_s": m.get("stuck_time_s"),
+        "peak_excursion_m": m.get("peak_excursion_m"),
+        "forced_excursion_m": m.get("forced_excursion_m"),
+        "peak_excursion_unforced_m": m.get("peak_excursion_unforced_m"),
+        "stuck_time_s": m.get("stuck_time_s"),
         "stuck_total_s": m.get("stuck_total_s"),
         "peak_command_force_N": m.get("peak_command_force_N"),
         "peak_force_N": m.get("peak_force_N"), "completed": m.get("completed"),
@@ -824,6 +827,11 @@ def summarise(rows: Sequence[Mapping], k: int = 3) -> dict:
         "formed_0.1_pct": 100.0 * len(formed) / len(flown) if flown else None,
         "max_stuck_time_s": mx("stuck_time_s"),
         "max_peak_excursion_m": mx("peak_excursion_m"),
+        "excursion_over_3m": sum(1 for r in flown if (r.get("peak_excursion_m") or 0.0) > 3.0),
+        "max_forced_excursion_m": mx("forced_excursion_m"),
+        "max_peak_excursion_unforced_m": mx("peak_excursion_unforced_m"),
+        "unforced_excursion_over_3m": sum(
+            1 for r in flown if (r.get("peak_excursion_unforced_m") or 0.0) > 3.0),
         "worst_margin": _worst(flown, "danger_margin_m", False, k),
         "worst_stuck": _worst(flown, "stuck_time_s", True, k),
         "worst_excursion": _worst(flown, "peak_excursion_m", True, k),
@@ -847,8 +855,8 @@ def _f(v: object, fmt: str = ".3g") -> str:
 def summary_markdown(s: Mapping, meta: Mapping) -> str:
     """``summary.md``: the counts and the worst-case tables."""
     cols = ("name", "n", "graph", "shape", "leader", "obstacle", "start", "disturbance",
-            "danger_margin_m", "stuck_time_s", "peak_excursion_m", "formation_time_0.1_s",
-            "final_error_m")
+            "danger_margin_m", "stuck_time_s", "peak_excursion_m", "forced_excursion_m",
+            "peak_excursion_unforced_m", "formation_time_0.1_s", "final_error_m")
     lines = [f"# Battery: seed {meta['seed']}, {s['scenarios']} scenarios", "",
              f"Flown with `{meta['command']}` in {meta['wall_s']:.0f} s wall "
              f"({meta['runner']}).", "",
@@ -859,7 +867,12 @@ def summary_markdown(s: Mapping, meta: Mapping) -> str:
              "- formation within 0.1 m (over the whole flight): "
              f"{_f(s['formed_0.1_pct'], '.1f')} %",
              f"- max stuck time: {_f(s['max_stuck_time_s'])} s",
-             f"- max peak excursion: {_f(s['max_peak_excursion_m'])} m"]
+             f"- max peak excursion: {_f(s['max_peak_excursion_m'])} m "
+             f"({s['excursion_over_3m']} above 3 m)",
+             f"- max displacement an obstacle forces: {_f(s['max_forced_excursion_m'])} m",
+             "- max peak excursion beyond the initial error and the forced displacement: "
+             f"{_f(s['max_peak_excursion_unforced_m'])} m "
+             f"({s['unforced_excursion_over_3m']} above 3 m)"]
     fw = s["firmware"]
     if fw["flown"]:
         lines.append(f"- firmware path (sensor noise on): {fw['flown']} flown, "

@@ -30,6 +30,13 @@ Definitions (the keys tools rely on are fixed by DESIGN.md, "Run folder"):
   Both null without ``v_W`` / ``v_t``.
 - ``peak_excursion_m``: ``max_{k, i} (e_form[k, i] - e_form[0, i])``, floored at 0: how far a
   vehicle is thrown beyond its initial slot error.
+- ``forced_excursion_m``: ``max_{k, i} b[k, i]``, the displacement from the slot an obstacle
+  forces: ``b[k, i] = max_m max(0, r_m + d_obs - ||s_i(k) - X_o,m(k)||)``, with
+  ``s_i = X_i - e_form_W,i`` the slot and ``d_obs`` the obstacle's danger radius (no point
+  outside every danger shell is nearer the slot than ``b``). 0 without obstacles.
+  ``peak_excursion_unforced_m``: ``max_{k, i} (e_form[k, i] - max(e_form[0, i], b[k, i]))``,
+  floored at 0: the excursion beyond both the initial error and what an obstacle forces at
+  that instant. Both null without ``p_W``/``e_form_W`` or the obstacles' radii.
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.errors import ConfigError
-from flightstack.telemetry import require, write_json
+from flightstack.telemetry import obstacles_of, require, write_json
 
 SCHEMA = 1
 METRICS_JSON = "metrics.json"
@@ -163,6 +170,33 @@ def peak_excursion(e_form: np.ndarray) -> float | None:
     return None if x is None else max(0.0, x)
 
 
+def forced_displacement(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                        d_obs: float) -> np.ndarray | None:
+    """``b`` (K, N): the distance from each slot to the nearest point outside every obstacle's
+    danger shell, ``max_m max(0, r_m + d_obs - ||s_i - X_o,m||)`` (0 where the slot is outside);
+    None without ``p_W``/``e_form_W`` or when an obstacle's radius is unknown."""
+    if "p_W" not in tel or "e_form_W" not in tel:
+        return None
+    slot = np.asarray(tel["p_W"], np.float64) - np.asarray(tel["e_form_W"], np.float64)
+    b = np.zeros(slot.shape[:2])
+    for centres, radius in obstacles_of(tel, meta):
+        if radius is None:
+            return None
+        dist = np.linalg.norm(slot - centres[:, None, :], axis=-1)
+        b = np.maximum(b, radius + d_obs - dist)
+    return b
+
+
+def peak_excursion_unforced(e_form: np.ndarray, b: np.ndarray | None) -> float | None:
+    """``max_{k,i} (e_form[k, i] - max(e_form[0, i], b[k, i]))`` floored at 0; None without
+    samples or ``b``."""
+    e = np.asarray(e_form, dtype=np.float64)
+    if b is None or e.shape[0] == 0:
+        return None
+    x = _nanmax(e - np.maximum(e[:1], b))
+    return None if x is None else max(0.0, x)
+
+
 def _peak_norm(tel: Mapping[str, np.ndarray], key: str) -> float | None:
     if key not in tel:
         return None
@@ -195,6 +229,7 @@ def compute_metrics(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -
         "uav_obstacle": _radius(meta, "danger_obstacle"),
     }
     collisions = {k: bool(np.any(d < danger[k])) for k, d in dist.items()}
+    forced = forced_displacement(tel, meta, danger["uav_obstacle"])
     first_collision = None
     for k, d in dist.items():
         hit = np.flatnonzero(np.any(d.reshape(t.shape[0], -1) < danger[k], axis=1))
@@ -230,6 +265,8 @@ def compute_metrics(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -
         "peak_command_force_N": _peak_norm(tel, "u_W"),
         "peak_command_torque_Nm": _peak_norm(tel, "tau_B"),
         "peak_excursion_m": peak_excursion(e_form),
+        "forced_excursion_m": None if forced is None else _nanmax(forced),
+        "peak_excursion_unforced_m": peak_excursion_unforced(e_form, forced),
         "stuck_time_s": None,
         "stuck_total_s": None,
         "observer_rms": {"force_N": _rms_norm(d_err), "torque_Nm": _rms_norm(tau_err)},

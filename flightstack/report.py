@@ -22,7 +22,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from flightstack.errors import ConfigError
-from flightstack.telemetry import load_telemetry, pair_list
+from flightstack.telemetry import load_telemetry, obstacles_of, pair_list
 
 DPI = 100
 AXES = ("x", "y", "z")
@@ -62,24 +62,6 @@ def _legend(ax: object, n_entries: int, outside: bool = False) -> None:
         return
     ax.legend(fontsize="small", ncol=max(1, (n_entries + 17) // 18), loc="upper left",
               bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
-
-
-def obstacles_of(tel: Mapping[str, np.ndarray],
-                 meta: Mapping[str, object]) -> list[tuple[np.ndarray, float | None]]:
-    """The obstacles of a run as ``[(centres (K, 3), radius or None), ...]``.
-
-    ``p_o`` is (K, 3) (one obstacle) or (K, M, 3) (M obstacles, M may be 0); radii come from
-    meta ``obstacle_radii_m`` (a list), else ``obstacle_radius_m`` (one radius for all).
-    """
-    if "p_o" not in tel:
-        return []
-    p_o = np.asarray(tel["p_o"], dtype=np.float64)
-    centres = [p_o] if p_o.ndim == 2 else [p_o[:, m, :] for m in range(p_o.shape[1])]
-    radii = meta.get("obstacle_radii_m")
-    if not isinstance(radii, (list, tuple)) or len(radii) != len(centres):
-        r = meta.get("obstacle_radius_m")
-        radii = [r] * len(centres)
-    return [(c, None if r is None else float(r)) for c, r in zip(centres, radii, strict=True)]
 
 
 def _swarm_limits(tel: Mapping[str, np.ndarray], pad: float) -> tuple[np.ndarray, np.ndarray]:

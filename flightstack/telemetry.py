@@ -247,3 +247,21 @@ def require(tel: Mapping[str, np.ndarray], keys: Iterable[str],
     for key in keys:
         if key not in tel:
             raise ConfigError(where, key, None, "series absent from telemetry")
+
+
+def obstacles_of(tel: Mapping[str, np.ndarray],
+                 meta: Mapping[str, object]) -> list[tuple[np.ndarray, float | None]]:
+    """The obstacles of a run as ``[(centres (K, 3), radius or None), ...]``.
+
+    ``p_o`` is (K, 3) (one obstacle) or (K, M, 3) (M obstacles, M may be 0); radii come from
+    meta ``obstacle_radii_m`` (a list), else ``obstacle_radius_m`` (one radius for all).
+    """
+    if "p_o" not in tel:
+        return []
+    p_o = np.asarray(tel["p_o"], dtype=np.float64)
+    centres = [p_o] if p_o.ndim == 2 else [p_o[:, m, :] for m in range(p_o.shape[1])]
+    radii = meta.get("obstacle_radii_m")
+    if not isinstance(radii, (list, tuple)) or len(radii) != len(centres):
+        r = meta.get("obstacle_radius_m")
+        radii = [r] * len(centres)
+    return [(c, None if r is None else float(r)) for c, r in zip(centres, radii, strict=True)]

@@ -413,3 +413,37 @@ def test_peak_command_force_and_torque_are_the_commanded_ones():
     assert m["peak_command_torque_Nm"] == pytest.approx(2.0, rel=1e-12)
     assert m["peak_force_N"] == pytest.approx(13.0, rel=1e-12)
     assert m["peak_torque_Nm"] == pytest.approx(1.0, rel=1e-12)
+
+
+def test_forced_and_unforced_excursion_against_the_obstacles_geometry():
+    """GIVEN a sphere (r = 1.5 m) sweeping along x through both UAVs' slots at the origin,
+    UAV 0 held exactly on the shell's edge (its error the forced b(t) = r + d - |x_o(t)|) and
+    thrown 0.4 m beyond it at one sample, UAV 1 at 0.2 m throughout WHEN metrics are computed
+    THEN the forced displacement is r + d at the crossing, the unforced excursion is UAV 0's
+    0.4 m, the raw excursion is r + d + 0.4 - 0.2; without the radius both are null."""
+    tel, meta = synthetic(n=2, duration=5.0)
+    t = tel["t"]
+    k_x = int(np.argmin(np.abs(t - 2.5)))
+    d_obs = RADII["danger_obstacle"]
+    x_o = t - t[k_x]                                      # the sphere's centre on the x axis
+    tel["p_o"] = np.stack([x_o, np.zeros_like(t), np.zeros_like(t)], axis=-1)
+    meta["obstacle_radii_m"] = [1.5]
+    b = np.clip(1.5 + d_obs - np.abs(x_o), 0.0, None)     # independent: |slot - X_o| = |x_o|
+    e = np.zeros((t.shape[0], 2))
+    e[:, 0] = np.maximum(0.2, b)
+    e[k_x, 0] += 0.4
+    e[:, 1] = 0.2
+    tel["e_form"] = e
+    tel["e_form_W"] = np.zeros((t.shape[0], 2, 3))
+    tel["e_form_W"][:, :, 1] = e                          # displaced along y, slot at 0
+    tel["p_W"] = tel["e_form_W"].copy()
+    m = compute_metrics(tel, meta)
+    assert m["forced_excursion_m"] == pytest.approx(1.5 + d_obs, abs=1e-12)
+    assert m["peak_excursion_unforced_m"] == pytest.approx(0.4, abs=1e-12)
+    assert m["peak_excursion_m"] == pytest.approx(1.5 + d_obs + 0.4 - 0.2, abs=1e-12)
+    # a slot that moves with the vehicle (no displacement) is never forced past its error
+    tel["p_W"] = tel["e_form_W"] + np.array([0.0, 0.0, 50.0])
+    assert compute_metrics(tel, meta)["forced_excursion_m"] == 0.0
+    del meta["obstacle_radii_m"]
+    m = compute_metrics(tel, meta)
+    assert m["forced_excursion_m"] is None and m["peak_excursion_unforced_m"] is None

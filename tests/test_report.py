@@ -152,7 +152,7 @@ def test_obstacles_accept_one_or_several_and_radii_from_meta():
     """GIVEN p_o as (K, 3) with obstacle_radius_m, (K, 2, 3) with obstacle_radii_m, (K, 2, 3)
     with only obstacle_radius_m, and (K, 0, 3) WHEN the obstacles are read THEN they come back
     with their radii (the list when it matches, else the single radius), none for M = 0."""
-    from flightstack.report import obstacles_of
+    from flightstack.telemetry import obstacles_of
 
     k = 10
     one = obstacles_of({"p_o": np.ones((k, 3))}, {"obstacle_radius_m": 2.2})
