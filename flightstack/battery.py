@@ -730,7 +730,8 @@ COLUMNS = ("name", "mode", "n", "graph", "leads", "shape", "leader", "obstacle",
            "disturbance", "duration_s", "min_uav_uav_m", "min_uav_leader_m",
            "min_uav_obstacle_m", "danger_margin_m", "danger_violation", "formation_time_0.1_s",
            "final_error_m", "peak_excursion_m", "forced_excursion_m",
-           "peak_excursion_unforced_m", "stuck_time_s", "stuck_total_s", "peak_command_force_N", "peak_force_N", "completed", "wall_s", "error", "file")
+           "peak_excursion_unforced_m", "stuck_time_s", "stuck_total_s", "peak_command_force_N",
+           "peak_force_N", "completed", "wall_s", "error", "file")
 
 
 def result_row(spec: Mapping, m: Mapping) -> dict:
