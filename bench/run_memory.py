@@ -8,7 +8,9 @@ Not a test. Run from the repository root, in a network namespace of its own::
 Starts ``python -m flightstack run --scenario S --duration D --no-plots`` (this tree, and the
 source tree ``TREE`` when given, one after the other), samples ``VmRSS`` of
 ``/proc/<pid>/status`` of every ``flightstack vehicle`` / ``flightstack sitl`` child every
-0.2 s, and prints each process's peak and their median per kind.
+0.1 s, and of the ``flightstack run`` parent itself (whose peak is its report step: gathering
+the records into ``telemetry.npz`` and ``metrics.json``), and prints each process's peak and
+their median per kind.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ def _kind(pid: int) -> str | None:
 
 
 def measure(tree: Path, scenario: str, duration: float) -> dict[str, list[float]]:
-    """Peak VmRSS [MB] of each vehicle and SITL process of one run with ``tree``."""
+    """Peak VmRSS [MB] of each vehicle and SITL process and of the parent of one run."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     work = Path(tempfile.mkdtemp(prefix="run-mem-"))
     cmd = [sys.executable, "-m", "flightstack", "run", "--scenario", scenario, "--duration",
@@ -70,7 +72,11 @@ def measure(tree: Path, scenario: str, duration: float) -> dict[str, list[float]
     p = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     peak: dict[int, int] = {}
     kinds: dict[int, str] = {}
+    kinds[p.pid] = "run"
     while p.poll() is None:
+        r = _rss_kb(p.pid)
+        if r is not None:
+            peak[p.pid] = max(peak.get(p.pid, 0), r)
         for c in _children(p.pid):
             k = kinds.get(c) or _kind(c)
             if k is None:
@@ -79,11 +85,11 @@ def measure(tree: Path, scenario: str, duration: float) -> dict[str, list[float]
             r = _rss_kb(c)
             if r is not None:
                 peak[c] = max(peak.get(c, 0), r)
-        time.sleep(0.2)
+        time.sleep(0.1)
     err = p.stderr.read().decode() if p.stderr else ""
     if p.returncode != 0:
         print(f"run with {tree} exited {p.returncode}: {err[-500:]}", file=sys.stderr)
-    out: dict[str, list[float]] = {"vehicle": [], "sitl": []}
+    out: dict[str, list[float]] = {"vehicle": [], "sitl": [], "run": []}
     for pid, kb in sorted(peak.items()):
         out[kinds[pid]].append(kb / 1024.0)
     return out
