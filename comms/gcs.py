@@ -19,12 +19,22 @@ of its frames passes.
 :meth:`GcsLink.sign_outgoing` makes the autopilot's packer sign everything it packs under the
 same state. The link's signing clock is the wall clock (10 us units since 2015-01-01 00:00 UTC,
 as the MAVLink signing spec advises and MAVProxy does), raised to it at every :meth:`poll`, so
-it never goes backwards across restarts while the system clock does not; it is not persisted.
+it never goes backwards across restarts while the system clock does not.
+
+With a ``clock_path`` the clock is also *persisted* (as an autopilot keeps it in its storage):
+written atomically at most every :data:`CLOCK_SAVE_PERIOD_S` of wall time while it moves, and
+when the link closes, as JSON ``{"timestamp": T, "key": FINGERPRINT}``. A link opened on that file
+under the same key refuses every frame whose timestamp is not above ``T + CLOCK_SAVE_MARGIN``
+(counted ``replayed``): a frame accepted before a restart, or captured up to then, cannot be
+replayed after it, not even once on a stream the restarted link has not heard (which the
+spec's one-minute rule alone would allow). A clock file of another key is ignored; a malformed
+one is a `ConfigError` (the link would otherwise lose its replay protection silently).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import socket
 import struct
@@ -50,6 +60,11 @@ SIGNING_UNITS_PER_S = 100_000
 #: A stream not heard before is accepted only if its timestamp is at most this much older than
 #: the link's clock (the spec's one minute, as pymavlink checks it), in signing units.
 NEW_STREAM_MAX_AGE = 60 * SIGNING_UNITS_PER_S
+#: The persisted clock is written at most this often (wall s) while it moves ...
+CLOCK_SAVE_PERIOD_S = 0.25
+#: ... so a restarted link refuses timestamps up to the stored one plus this (signing units):
+#: two periods, for frames accepted after the last write.
+CLOCK_SAVE_MARGIN = int(2 * CLOCK_SAVE_PERIOD_S * SIGNING_UNITS_PER_S)
 #: The outgoing link id (the vehicle has one link to ground stations).
 LINK_ID = 0
 #: pymavlink's BAD_DATA reason for a frame its signature check refused.
@@ -107,10 +122,15 @@ class _SigningParser(mav.MAVLink):
     """
 
     refusal = ""
+    #: timestamps up to this are refused on every stream (the persisted clock of a restart)
+    floor = -1
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
         stream = (msgbuf[-13], srcSystem, srcComponent)
         ts = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+        if ts <= self.floor:
+            self.refusal = "replayed"
+            return False
         seen = self.signing.stream_timestamps.get(stream)
         stale = ts <= seen if seen is not None else ts + NEW_STREAM_MAX_AGE < \
             self.signing.timestamp
@@ -129,7 +149,8 @@ class GcsLink:
 
     def __init__(self, vehicle_id: int, tlog_path: str | Path | None, *,
                  base_port: int = GCS_BASE_PORT, qgc_port: int | None = QGC_PORT,
-                 host: str = "127.0.0.1", key: GcsKey | None = None) -> None:
+                 host: str = "127.0.0.1", key: GcsKey | None = None,
+                 clock_path: str | Path | None = None) -> None:
         self.vehicle_id = vehicle_id
         self.port = base_port + vehicle_id
         self.host = host
@@ -142,12 +163,6 @@ class GcsLink:
         self.parser = _SigningParser(None)
         self.parser.robust_parsing = True
         self.key = key
-        if key is not None:
-            sg = self.parser.signing
-            sg.secret_key = key.secret
-            sg.link_id = LINK_ID
-            sg.allow_unsigned_callback = None   # no exception: every frame must be signed
-            self.tick()
         self.bad = 0
         self.received = 0
         self.sent = 0
@@ -155,6 +170,20 @@ class GcsLink:
         self.unsigned = 0
         self.bad_signature = 0
         self.replayed = 0
+        #: failed writes of the persisted clock (a full disk; the flight goes on)
+        self.clock_errors = 0
+        self.clock_path = Path(clock_path) if clock_path is not None and key is not None \
+            else None
+        self._clock_saved = -1
+        self._clock_saved_wall = 0.0
+        if key is not None:
+            sg = self.parser.signing
+            sg.secret_key = key.secret
+            sg.link_id = LINK_ID
+            sg.allow_unsigned_callback = None   # no exception: every frame must be signed
+            if self.clock_path is not None:
+                self._load_clock()
+            self.tick()
 
     def __enter__(self) -> GcsLink:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -166,6 +195,7 @@ class GcsLink:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.save_clock()
         if self.sock is not None:
             self.sock.close()
             self.sock = None
@@ -193,12 +223,64 @@ class GcsLink:
         now = signing_timestamp(time.time() if unix_s is None else unix_s)
         sg = self.parser.signing
         sg.timestamp = max(sg.timestamp, now)
+        self._save_clock()
+
+    def _load_clock(self) -> None:
+        """Refuse what the persisted clock of this key covers (see the module docstring)."""
+        p = self.clock_path
+        try:
+            raw = p.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(str(p), "signing clock", None, f"cannot read it: {e}") from None
+        try:
+            doc = json.loads(raw)
+            stamp, fingerprint = doc["timestamp"], doc["key"]
+            if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0 \
+                    or not isinstance(fingerprint, str):
+                raise ValueError("timestamp must be a non-negative integer, key a string")
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(str(p), "signing clock", None,
+                              f"not a signing clock file ({e}); delete it only if no "
+                              "replay protection across the restart is needed") from None
+        if fingerprint != self.key.fingerprint:
+            return
+        self.parser.floor = stamp + CLOCK_SAVE_MARGIN
+        sg = self.parser.signing
+        sg.timestamp = max(sg.timestamp, self.parser.floor + 1)
+
+    def save_clock(self) -> None:
+        """Write the persisted signing clock now if it moved (no-op without a clock file)."""
+        self._save_clock(force=True)
+
+    def _save_clock(self, force: bool = False) -> None:
+        """Write the signing clock (atomically) if it moved and, unless ``force``, the link is
+        open and the period has passed."""
+        if self.clock_path is None or (self.sock is None and not force):
+            return
+        stamp = int(self.parser.signing.timestamp)
+        wall = time.monotonic()
+        if stamp == self._clock_saved or (not force and
+                                          wall - self._clock_saved_wall < CLOCK_SAVE_PERIOD_S):
+            return
+        tmp = self.clock_path.with_name(self.clock_path.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps({"timestamp": stamp, "key": self.key.fingerprint}),
+                           encoding="utf-8")
+            os.replace(tmp, self.clock_path)
+        except OSError:
+            self.clock_errors += 1
+            return
+        self._clock_saved = stamp
+        self._clock_saved_wall = wall
 
     def counters(self) -> dict:
         """The link's receive counters (``vehicle_<i>.json`` ``gcs``)."""
         return {"received": self.received, "bad": self.bad, "peers_dropped": self.peers_dropped,
                 "signed": self.key is not None, "unsigned": self.unsigned,
-                "bad_signature": self.bad_signature, "replayed": self.replayed}
+                "bad_signature": self.bad_signature, "replayed": self.replayed,
+                "clock_errors": self.clock_errors}
 
     def send(self, data: bytes) -> None:
         """Send one packet to every known ground station (QGC's port until one talks to us)."""

@@ -231,7 +231,8 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         info["bus_mode"] = "file" if zenoh_config else (bus_mode or scn.firmware.bus_mode)
         needed = [j for j in range(n) if j != i]
         gcs = GcsLink(i, out / f"gcs_{i}.tlog", base_port=scn.firmware.gcs_base_port,
-                      qgc_port=scn.firmware.gcs_stream_port or None, key=signing)
+                      qgc_port=scn.firmware.gcs_stream_port or None, key=signing,
+                      clock_path=out / f"vehicle_{i}.signing")
         gcs.sign_outgoing(ap.mav)
         if signing:
             print(f"gcs: MAVLink 2 signing on (key {signing.fingerprint}): unsigned or badly "

@@ -6,6 +6,7 @@ of a bad key file. The flight with real MAVProxy is tests/test_gcs_mavproxy.py."
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import time
 
@@ -16,6 +17,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
 
 from comms.frames import LocalTangent  # noqa: E402
 from comms.gcs import (  # noqa: E402
+    CLOCK_SAVE_MARGIN,
+    CLOCK_SAVE_PERIOD_S,
     NEW_STREAM_MAX_AGE,
     GcsKey,
     GcsLink,
@@ -265,3 +268,61 @@ def test_scenario_gcs_key_is_relative_to_the_scenario(tmp_path, repo_root, capsy
     err = capsys.readouterr().err
     assert f"error: {d / 'keys' / 'gcs.key'}: gcs_key = " in err and "no such file" in err
     assert "Traceback" not in err
+
+
+def test_a_restarted_link_refuses_what_its_persisted_clock_covers(ap, tmp_path):
+    """GIVEN a link with the key and a clock file that accepted a signed arm command, and a
+    frame of another stream captured (never delivered) just before it closed
+    WHEN a link is opened again on the same clock file (the vehicle restarted)
+    THEN the replayed command and the captured frame are refused as replayed and not obeyed
+    although both are within the one-minute rule; a frame stamped after the restart passes.
+    Without the clock file (as before persistence) the same replays are accepted: the test
+    sees the difference; a clock file of another key is ignored; a malformed one is refused."""
+    clock = tmp_path / "vehicle_0.signing"
+    now = signing_timestamp(time.time())
+    first = _arm(_sender(KEY, timestamp=now))
+    captured = _arm(_sender(KEY, timestamp=now + 10, sysid=200))
+    link = GcsLink(0, None, key=KEY, clock_path=clock)
+    assert len(link.receive(first, GCS_ADDR)) == 1
+    link.save_clock()
+    stored = json.loads(clock.read_text())
+    assert stored["key"] == KEY.fingerprint and stored["timestamp"] >= now
+
+    again = GcsLink(0, None, key=KEY, clock_path=clock)
+    for data in (first, captured):
+        assert _obey(ap, again, data) == []
+    assert (again.replayed, again.bad_signature, again.unsigned) == (2, 0, 0)
+    assert not ap.armed
+    later = stored["timestamp"] + CLOCK_SAVE_MARGIN + 1
+    assert len(again.receive(_arm(_sender(KEY, timestamp=later)), GCS_ADDR)) == 1
+
+    fresh = GcsLink(0, None, key=KEY)                       # no persisted clock
+    assert len(fresh.receive(first, GCS_ADDR)) == 1
+    assert len(fresh.receive(captured, GCS_ADDR)) == 1
+    other = tmp_path / "other.signing"
+    other.write_text(json.dumps({"timestamp": stored["timestamp"], "key": OTHER.fingerprint}))
+    assert len(GcsLink(0, None, key=KEY, clock_path=other).receive(first, GCS_ADDR)) == 1
+    for bad in ("", "{\"timestamp\": -1, \"key\": \"x\"}", "[1, 2]", "{\"timestamp\": 1.5}"):
+        other.write_text(bad)
+        with pytest.raises(ConfigError, match="signing clock"):
+            GcsLink(0, None, key=KEY, clock_path=other)
+
+
+def test_the_clock_file_is_written_while_the_link_is_open(tmp_path):
+    """GIVEN an open link with a key and a clock file WHEN it polls and then closes THEN the
+    file holds the link's clock (written at most every CLOCK_SAVE_PERIOD_S while open, and on
+    close); without a key no file is written."""
+    clock = tmp_path / "c.signing"
+    link = GcsLink(0, None, key=KEY, clock_path=clock, base_port=0, qgc_port=None)
+    assert not clock.exists()                               # nothing written by a constructor
+    with link:
+        link.poll()
+        assert json.loads(clock.read_text())["timestamp"] == link.parser.signing.timestamp
+        time.sleep(CLOCK_SAVE_PERIOD_S + 0.05)
+        link.poll()
+        assert json.loads(clock.read_text())["timestamp"] == link.parser.signing.timestamp
+    assert json.loads(clock.read_text())["timestamp"] == link.parser.signing.timestamp
+    plain = tmp_path / "p.signing"
+    with GcsLink(0, None, clock_path=plain, base_port=0, qgc_port=None) as unsigned:
+        unsigned.poll()
+    assert not plain.exists()
