@@ -470,26 +470,34 @@ def _worker_draw(name: str) -> Path:
     return FIGURES[name][0](arrays, meta, out_dir / name)
 
 
-def _draw_parallel(names: list[str], arrays: Mapping[str, np.ndarray],
-                   meta: Mapping[str, object], out_dir: Path, workers: int) -> list[Path]:
-    """Draw ``names`` in ``workers`` forked processes (they inherit the arrays, nothing is
-    pickled but the names and paths); in FIGURES order."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+class PendingFigures:
+    """Figures being drawn by worker processes (:func:`start_figures`); :meth:`wait` returns
+    the files written, in FIGURES order."""
 
-    ctx = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(arrays, meta, out_dir)) as pool:
-        return list(pool.map(_worker_draw, names))
+    def __init__(self, pool: object | None, futures: list, paths: list[Path]) -> None:
+        self._pool = pool
+        self._futures = futures
+        self._paths = paths
+
+    def wait(self) -> list[Path]:
+        """Block until every figure is written (re-raising a worker's error); the files."""
+        if self._pool is None:
+            return self._paths
+        try:
+            return [f.result() for f in self._futures]
+        finally:
+            self._pool.shutdown()
+            self._pool = None
 
 
-def draw_figures(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
-                 out_dir: str | Path, workers: int | None = None) -> list[Path]:
-    """Draw every figure of :data:`FIGURES` whose series are present; return the files written.
-
-    ``workers`` (default :data:`REPORT_WORKERS`, at most ``os.cpu_count()``) processes draw one
-    figure each at a time; 1, a platform without ``fork`` or a daemonic process draws them here
-    one by one. The files are the same either way.
+def start_figures(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                  out_dir: str | Path, workers: int | None = None) -> PendingFigures:
+    """Start drawing every figure of :data:`FIGURES` whose series are present: in ``workers``
+    forked processes (default :data:`REPORT_WORKERS`, at most ``os.cpu_count()``; they inherit
+    the arrays, nothing is pickled but the names and paths), one figure per task, while the
+    caller goes on (``sim`` writes the telemetry meanwhile). 1, a platform without ``fork`` or
+    a daemonic process (a multiprocessing.Pool or Dask worker may not start children) draws
+    them here, one by one, before returning. The files are the same either way.
     """
     import multiprocessing
     import os
@@ -503,11 +511,22 @@ def draw_figures(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
     if workers is None:
         workers = min(REPORT_WORKERS, os.cpu_count() or 1)
     workers = min(workers, len(names))
-    # a daemonic process (a multiprocessing.Pool or Dask worker) may not start children
     if (workers > 1 and "fork" in multiprocessing.get_all_start_methods()
             and not multiprocessing.current_process().daemon):
-        return _draw_parallel(names, arrays, meta, out_dir, workers)
-    return [FIGURES[name][0](arrays, meta, out_dir / name) for name in names]
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = multiprocessing.get_context("fork")
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                   initializer=_worker_init, initargs=(arrays, meta, out_dir))
+        return PendingFigures(pool, [pool.submit(_worker_draw, n) for n in names], [])
+    return PendingFigures(None, [], [FIGURES[n][0](arrays, meta, out_dir / n) for n in names])
+
+
+def draw_figures(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
+                 out_dir: str | Path, workers: int | None = None) -> list[Path]:
+    """Draw every figure of :data:`FIGURES` whose series are present; return the files written
+    (:func:`start_figures`, waited for)."""
+    return start_figures(tel, meta, out_dir, workers).wait()
 
 
 def draw_report(run_dir: str | Path, workers: int | None = None) -> list[Path]:

@@ -63,8 +63,8 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     """
     from flightstack.gather import run_meta
     from flightstack.metrics import compute_metrics, write_metrics
-    from flightstack.report import draw_report
-    from flightstack.telemetry import save_telemetry
+    from flightstack.report import start_figures
+    from flightstack.telemetry import jsonable, save_telemetry
 
     if ideal_force:
         raise ConfigError("--ideal-force", "ideal_force", True,
@@ -84,11 +84,15 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     compile_and_fly = time.perf_counter() - t0
     meta = run_meta(scenario, {**info, "compile_s": compile_s,
                                "wall_with_compile_s": compile_and_fly}, "sim")
+    # the plots are drawn by worker processes while the telemetry is written, from the same
+    # arrays and the meta as meta.json will hold it (what `flightstack report DIR` reads)
+    pending = start_figures(tel, json.loads(json.dumps(jsonable(meta), allow_nan=False)),
+                            out) if plots else None
     save_telemetry(out, tel, meta, csv=csv)
     metrics = compute_metrics(tel, meta)
     metrics["completed"] = info["ok"]
     write_metrics(out, metrics)
-    if plots:
-        draw_report(out)
+    if pending is not None:
+        pending.wait()
     (out / "sim.log").write_text(json.dumps(info, indent=2) + "\n")
     return metrics
