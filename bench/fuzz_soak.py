@@ -108,10 +108,8 @@ def flight_t(out: Path) -> float:
 
 def gcs_pool(rng: random.Random, vehicle_id: int, count: int) -> list[bytes]:
     """Datagrams for vehicle ``vehicle_id``'s GCS port, each one the autopilot must refuse."""
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink.dialects.v20 import ardupilotmega as mav
-
     from comms.mavframe import DEFINITIONS
+    from comms.mavlink import mav
 
     tx = mav.MAVLink(None, srcSystem=255, srcComponent=190)
     me = vehicle_id + 1

@@ -41,11 +41,9 @@ import struct
 import time
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
-
-from flightstack.errors import ConfigError  # noqa: E402
-from flightstack.keyfile import read_hex_key  # noqa: E402
+from comms.mavlink import mav
+from flightstack.errors import ConfigError
+from flightstack.keyfile import read_hex_key
 
 GCS_BASE_PORT = 18570
 QGC_PORT = 14550

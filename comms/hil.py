@@ -16,16 +16,11 @@ every HIL_SENSOR with the same ``time_usec``.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-# ardupilotmega includes common and adds OBSTACLE_DISTANCE_3D (id 11037)
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402 - after MAVLINK20
-
-from comms.frames import (  # noqa: E402
+from comms.frames import (
     LocalTangent,
     accel_mg_from_a_B,
     deg_to_e7,
@@ -40,8 +35,9 @@ from comms.frames import (  # noqa: E402
     quat_NF_from_euler,
     velocity_ned_cm_s,
 )
-from comms.mavframe import MavStream  # noqa: E402
-from flightstack.euler import rotation_matrix  # noqa: E402
+from comms.mavframe import MavStream
+from comms.mavlink import mav
+from flightstack.euler import rotation_matrix
 
 #: HIL_SENSOR fields_updated bits: accel x/y/z (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
 #: pressure_alt (11), temperature (12). No airspeed sensor, so diff_pressure (10) is never set.

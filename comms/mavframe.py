@@ -22,11 +22,9 @@ to ``bad``; bytes that cannot start a frame add one per run of such bytes.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402 - after MAVLINK20
+from comms.mavlink import mav
 
 STX_V2 = 0xFD
 HEADER_LEN = 10

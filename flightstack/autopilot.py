@@ -19,15 +19,11 @@ from __future__ import annotations
 
 import enum
 import math
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
-
-from comms.frames import (  # noqa: E402
+from comms.frames import (
     LocalTangent,
     deg_to_e7,
     enu_to_ned,
@@ -38,6 +34,7 @@ from comms.frames import (  # noqa: E402
     quat_NF_from_euler,
     velocity_ned_cm_s,
 )
+from comms.mavlink import mav
 
 
 class Mode(enum.IntEnum):

@@ -7,19 +7,15 @@ parsed back, so the tests see exactly what goes over the wire.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
-
-from comms.frames import LocalTangent  # noqa: E402
-from flightstack.autopilot import DEFAULT_INTERVALS_US, Autopilot, Mode, Snapshot  # noqa: E402
-from flightstack.params import ParamTable, param_specs  # noqa: E402
+from comms.frames import LocalTangent
+from comms.mavlink import mav
+from flightstack.autopilot import DEFAULT_INTERVALS_US, Autopilot, Mode, Snapshot
+from flightstack.params import ParamTable, param_specs
 
 GCS = mav.MAVLink(None, srcSystem=255, srcComponent=190)
 

@@ -11,7 +11,6 @@ soak of a real flight is tests/test_fuzz_soak.py / bench/fuzz_soak.py.
 from __future__ import annotations
 
 import math
-import os
 import re
 import struct
 from types import SimpleNamespace
@@ -21,11 +20,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
-
-from comms.frames import LocalTangent  # noqa: E402
-from comms.hil import (  # noqa: E402
+from comms.frames import LocalTangent
+from comms.hil import (
     ACCEL_MAX_MS2,
     GYRO_MAX_RADS,
     JUMP_MAX_US,
@@ -42,7 +38,8 @@ from comms.hil import (  # noqa: E402
     ObstacleMsg,
     TruthMsg,
 )
-from comms.mavframe import DEFINITIONS, MavStream, frame_crc  # noqa: E402
+from comms.mavframe import DEFINITIONS, MavStream, frame_crc
+from comms.mavlink import mav
 
 TANGENT = LocalTangent(47.397742, 8.545594, 488.0)
 FUZZ = settings(max_examples=150, deadline=None,

@@ -4,22 +4,22 @@ comms.gcs.GcsLink + flightstack.autopilot.Autopilot served by the vehicle loop's
 
 from __future__ import annotations
 
-import os
 import socket
 import time
 
 import numpy as np
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
+from comms.frames import LocalTangent
+from comms.gcs import MAX_PEERS, GcsLink
+from comms.mavlink import mav
+from flightstack.autopilot import Autopilot, Mode, Snapshot
+from flightstack.params import ParamTable, param_specs
+from flightstack.vehicle import serve_gcs
 
-from comms.frames import LocalTangent  # noqa: E402
-from comms.gcs import MAX_PEERS, GcsLink  # noqa: E402
-from flightstack.autopilot import Autopilot, Mode, Snapshot  # noqa: E402
-from flightstack.params import ParamTable, param_specs  # noqa: E402
-from flightstack.vehicle import serve_gcs  # noqa: E402
+# isort: split
+# after comms.mavlink (MAVLINK20 set): pymavlink's ground-station client speaks MAVLink 2
+from pymavlink import mavutil
 
 pytestmark = [pytest.mark.mavlink]
 PORT = 18990

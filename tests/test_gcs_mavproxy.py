@@ -21,11 +21,9 @@ import time
 from pathlib import Path
 
 import pytest
-
-os.environ.setdefault("MAVLINK20", "1")   # the pymavlink clients below speak MAVLink 2
-
 from flights import kill_pids, paper_on_ports, pid_alive, wait_in_flight
 
+import comms.mavlink  # noqa: F401 - MAVLink 2 (MAVLINK20) for the pymavlink clients below
 from flightstack.params import ParamTable, load_params, param_specs
 from flightstack.scenario import load_scenario
 
@@ -233,7 +231,7 @@ def _intruder(port: int, secret: bytes | None):
 def _attack(c, value: float) -> None:
     """The commands a ground station flies with: HEARTBEAT, PARAM_SET, arm, SET_MODE HOLD,
     DO_SET_MODE HOLD."""
-    from pymavlink.dialects.v20 import ardupilotmega as mav
+    from comms.mavlink import mav
 
     c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
     c.mav.param_set_send(1, 1, b"POS_ETA1", value, mav.MAV_PARAM_TYPE_REAL32)
@@ -250,7 +248,7 @@ def test_signed_mavproxy_obeyed_unsigned_client_refused(signed_swarm):
     THEN the intruders get no answer at all and change nothing (counted unsigned and
     bad_signature), MAVProxy detects the vehicle and every command of its is ACCEPTED and
     obeyed; the vehicle's tlog shows every frame it sent signed."""
-    from pymavlink.dialects.v20 import ardupilotmega as mav
+    from comms.mavlink import mav
 
     tmp_path, out = signed_swarm
     port = SIGNED_PORTS[2]

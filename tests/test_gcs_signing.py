@@ -7,16 +7,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
-
-from comms.frames import LocalTangent  # noqa: E402
-from comms.gcs import (  # noqa: E402
+from comms.frames import LocalTangent
+from comms.gcs import (
     CLOCK_SAVE_MARGIN,
     CLOCK_SAVE_PERIOD_S,
     NEW_STREAM_MAX_AGE,
@@ -25,9 +21,10 @@ from comms.gcs import (  # noqa: E402
     read_gcs_key_file,
     signing_timestamp,
 )
-from flightstack.autopilot import Autopilot, Mode  # noqa: E402
-from flightstack.errors import ConfigError  # noqa: E402
-from flightstack.params import ParamTable, param_specs  # noqa: E402
+from comms.mavlink import mav
+from flightstack.autopilot import Autopilot, Mode
+from flightstack.errors import ConfigError
+from flightstack.params import ParamTable, param_specs
 
 KEY = GcsKey.from_passphrase("correct horse battery staple")
 OTHER = GcsKey.from_passphrase("another swarm")

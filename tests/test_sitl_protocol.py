@@ -7,7 +7,6 @@ sends HEARTBEAT, decodes what arrives with pymavlink and answers HIL_ACTUATOR_CO
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import socket
@@ -17,8 +16,7 @@ import time
 
 import pytest
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
+from comms.mavlink import mav
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow]
 

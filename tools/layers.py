@@ -6,7 +6,7 @@ the layers below, never above:
 0. ``kernel``     pure math, numpy only (kernel-compatible, compiled by numba)
 1. ``compile``    the kernel list and the numba compile step
 2. ``config``     scenario, vehicle file, expressions, parameters, errors, kernel parameters
-3. ``codec``      frames, MAVLink HIL codec, bus frame (bytes <-> values, no I/O)
+3. ``codec``      frames, MAVLink dialect and HIL codec, bus frame (bytes <-> values, no I/O)
 4. ``core``       the firmware and the simulator (each behind its codec, no I/O)
 5. ``process``    transports and process mains: Zenoh bus, UDP/TCP links, vehicle, SITL, router
 6. ``harness``    sim, replay, run, battery, report, metrics, gather, CLI
@@ -64,6 +64,7 @@ MODULES: dict[str, tuple[str, str | None]] = {
     # 3 codec
     "comms": ("codec", None),
     "comms.frames": ("codec", None),
+    "comms.mavlink": ("codec", None),
     "comms.mavframe": ("codec", None),
     "comms.hil": ("codec", None),
     "comms.busframe": ("codec", None),
