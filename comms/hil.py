@@ -479,3 +479,16 @@ def hil_command_from_speed(omega, omega_min: float, omega_max: float) -> np.ndar
 def speed_from_hil_command(c, omega_min: float, omega_max: float) -> np.ndarray:
     """Inverse of :func:`hil_command_from_speed` (clipped to [0, 1])."""
     return omega_min + np.clip(np.asarray(c, dtype=float), 0.0, 1.0) * (omega_max - omega_min)
+
+
+def hil_command_as_sent(omega, omega_min: float, omega_max: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The HIL motor command for rotor speed ``omega`` as the wire carries it, and the speed it
+    means: ``(controls, omega_sent)``.
+
+    ``controls`` is :func:`hil_command_from_speed` rounded to float32 (HIL_ACTUATOR_CONTROLS'
+    field type), as float64; ``omega_sent`` is :func:`speed_from_hil_command` of it, the rotor
+    speed the simulator's ESC model flies for that command (clipped to [0, 1] first).
+    """
+    controls = np.float32(hil_command_from_speed(omega, omega_min, omega_max)).astype(float)
+    return controls, speed_from_hil_command(controls, omega_min, omega_max)

@@ -37,7 +37,7 @@ from comms.hil import (
     LeaderMsg,
     ObstacleMsg,
     TruthMsg,
-    hil_command_from_speed,
+    hil_command_as_sent,
     speed_from_hil_command,
 )
 from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
@@ -483,9 +483,8 @@ class Firmware(ChunkedLog):
         #    disarmed: zero (the ESCs stop the rotors); armed in POSCTL: zero too (idle)
         valid = math.isfinite(float(out.omega_cmd.sum()))
         if self.armed and valid and self.mode != Mode.POSCTL:
-            controls = np.float32(hil_command_from_speed(out.omega_cmd, self.omega_min,
-                                                        self.omega_max)).astype(float)
-            self.omega_cmd = speed_from_hil_command(controls, self.omega_min, self.omega_max)
+            controls, self.omega_cmd = hil_command_as_sent(out.omega_cmd, self.omega_min,
+                                                           self.omega_max)
         elif self.armed and valid:
             controls = np.zeros(4)
             self.omega_cmd = speed_from_hil_command(controls, self.omega_min, self.omega_max)

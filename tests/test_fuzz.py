@@ -37,6 +37,9 @@ from comms.hil import (
     LeaderMsg,
     ObstacleMsg,
     TruthMsg,
+    hil_command_as_sent,
+    hil_command_from_speed,
+    speed_from_hil_command,
 )
 from comms.mavframe import DEFINITIONS, MavStream, frame_crc
 from comms.mavlink import mav
@@ -320,6 +323,26 @@ def test_sitl_decoder_flags_every_out_of_range_answer(frames):
             assert ok
     assert dec.refused == sum(not a.valid for a in answers)
     assert len(answers) + dec.heartbeats == len(frames)
+
+
+@FUZZ
+@given(omega=st.lists(st.floats(-2000.0, 5000.0), min_size=4, max_size=4),
+       omega_min=st.floats(0.0, 500.0), span=st.floats(1.0, 3000.0))
+def test_command_as_sent_is_the_speed_through_the_float32_wire(omega, omega_min, span):
+    """GIVEN rotor speeds (in range or not) and an ESC range WHEN the firmware's command is
+    made THEN ``hil_command_as_sent`` equals, bit for bit, the float32 rounding of
+    ``hil_command_from_speed`` and ``speed_from_hil_command`` of that; and for an in-range
+    command, the speed is what the SITL flies after the answer went through the wire."""
+    omega_max = omega_min + span
+    ref_c = np.float32(hil_command_from_speed(omega, omega_min, omega_max)).astype(float)
+    ref_w = speed_from_hil_command(ref_c, omega_min, omega_max)
+    c, w = hil_command_as_sent(omega, omega_min, omega_max)
+    assert c.dtype == np.float64 and w.dtype == np.float64
+    assert np.array_equal(c, ref_c) and np.array_equal(w, ref_w)
+    dec = ActuatorDecoder()
+    (m,) = dec.feed(ActuatorEncoder(0).actuators(1000, c, True))
+    if m.valid:
+        assert np.array_equal(speed_from_hil_command(m.controls[:4], omega_min, omega_max), w)
 
 
 @pytest.fixture(scope="module")
