@@ -54,6 +54,32 @@ def source_digest(mods: list[types.ModuleType]) -> str:
     return h.hexdigest()[:16]
 
 
+def _defined_functions(mods: list[types.ModuleType]) -> dict[tuple[str, str], types.FunctionType]:
+    """``{(module, name): function}`` of the functions each of ``mods`` defines (not the ones
+    it imports, not its classes)."""
+    funcs: dict[tuple[str, str], types.FunctionType] = {}
+    for m in mods:
+        for k, v in vars(m).items():
+            if isinstance(v, types.FunctionType) and v.__module__ == m.__name__:
+                funcs[(m.__name__, k)] = v
+    return funcs
+
+
+def _by_name(funcs: dict[tuple[str, str], object], names: list[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for (_, k), f in funcs.items():
+        if k in out:
+            raise ValueError(f"function name {k!r} defined twice in {names}")
+        out[k] = f
+    return out
+
+
+def plain_functions(names: list[str]) -> dict[str, object]:
+    """``{function_name: function}`` for every function defined in ``names``, not compiled: the
+    same names :func:`compile_modules` returns."""
+    return _by_name(_defined_functions([importlib.import_module(n) for n in names]), names)
+
+
 def compile_modules(names: list[str]) -> dict[str, object]:
     """Return ``{function_name: compiled_function}`` for every function defined in ``names``.
 
@@ -61,13 +87,9 @@ def compile_modules(names: list[str]) -> dict[str, object]:
     are returned, so callers need no second code path.
     """
     mods = [importlib.import_module(n) for n in names]
-    funcs: dict[tuple[str, str], types.FunctionType] = {}
-    for m in mods:
-        for k, v in vars(m).items():
-            if isinstance(v, types.FunctionType) and v.__module__ == m.__name__:
-                funcs[(m.__name__, k)] = v
+    funcs = _defined_functions(mods)
     if numba is None:
-        return {k: f for (_, k), f in funcs.items()}
+        return _by_name(funcs, names)
     new_globals = {m.__name__: dict(vars(m)) for m in mods}
     twin: dict[types.FunctionType, object] = {}
     # The cache locator is chosen when a function is decorated: point it at this digest's
@@ -85,12 +107,7 @@ def compile_modules(names: list[str]) -> dict[str, object]:
         for k, v in list(g.items()):
             if isinstance(v, types.FunctionType) and v in twin:
                 g[k] = twin[v]
-    out: dict[str, object] = {}
-    for (_, k), f in funcs.items():
-        if k in out:
-            raise ValueError(f"function name {k!r} defined twice in {names}")
-        out[k] = twin[f]
-    return out
+    return _by_name({key: twin[f] for key, f in funcs.items()}, names)
 
 
 class compile_progress:  # noqa: N801  (a context manager used like a function)

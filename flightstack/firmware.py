@@ -45,6 +45,7 @@ from flightstack.chunklog import ChunkedLog
 from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
+from flightstack.kernels import Kernel
 from flightstack.params import ParamTable, param_specs
 from flightstack.setup import vehicle_setup
 from mixers.airframe import PlantParams, PlantState
@@ -112,7 +113,7 @@ class LoopCounters:
 class Firmware(ChunkedLog):
     """Controller state of vehicle ``vehicle_id`` and its step (see the module docstring)."""
 
-    def __init__(self, scn, vehicle_id: int, kern: dict, *, noise: bool,
+    def __init__(self, scn, vehicle_id: int, kern: Kernel, *, noise: bool,
                  duration_s: float | None = None) -> None:
         built = vehicle_setup(scn, duration_s=duration_s)
         cfg = built   # the vehicle and grid fields (mass, inertia, g, dt_control, ...)
@@ -357,8 +358,8 @@ class Firmware(ChunkedLog):
             self.att_filter.update(imu.w_B, imu.f_B, imu.m_B, dt)
             Theta = self.att_filter.Theta
         # Theta_dot = W(Theta)^-1 w_B  (compiled twins of flightstack.estimator's helper)
-        Theta_dot = kern["solve3"](kern["euler_rate_matrix"](Theta), imu.w_B)
-        R_WB = kern["rotation_matrix"](Theta)
+        Theta_dot = kern.solve3(kern.euler_rate_matrix(Theta), imu.w_B)
+        R_WB = kern.rotation_matrix(Theta)
         f_W = R_WB @ imu.f_B
         # 2. position and velocity
         if self.fw.estimator == "truth" and self.truth is not None:
@@ -378,28 +379,28 @@ class Firmware(ChunkedLog):
             self.omega_est = self.omega_cmd + (self.omega_est - self.omega_cmd) * decay
         st1 = PlantState(p_W.reshape(1, 3), v_W.reshape(1, 3), Theta.reshape(1, 3),
                          Theta_dot.reshape(1, 3), self.omega_est.reshape(1, 4))
-        u_app, _T, _tauB = kern["applied_wrench"](st1, self.plant1)
-        tau_p = kern["tau_p_integrand"](st1, self.plant1)
+        u_app, _T, _tauB = kern.applied_wrench(st1, self.plant1)
+        tau_p = kern.tau_p_integrand(st1, self.plant1)
         # 4. observers
         # on the ground (disarmed, or idling in POSCTL) the observers do not integrate: the
         # ground's reaction is not a disturbance to carry into the takeoff
         grounded = not self.armed or self.mode == Mode.POSCTL
         if first or grounded:
-            self.fobs = kern["force_observer_init"](v_W.reshape(1, 3), np.zeros((1, 3)))
-            self.tobs = kern["torque_observer_init"](Theta.reshape(1, 3),
-                                                     Theta_dot.reshape(1, 3),
-                                                     self.plant1.inertia, np.zeros((1, 3)))
+            self.fobs = kern.force_observer_init(v_W.reshape(1, 3), np.zeros((1, 3)))
+            self.tobs = kern.torque_observer_init(Theta.reshape(1, 3),
+                                                  Theta_dot.reshape(1, 3),
+                                                  self.plant1.inertia, np.zeros((1, 3)))
             d_hat = np.zeros(3)
             tau_d_hat = np.zeros(3)
         else:
             int_tau_p = 0.5 * dt * (self.tau_p_prev + tau_p)
-            self.fobs, d1 = kern["force_observer_step"](self.fobs, v_W.reshape(1, 3),
-                                                        f_W.reshape(1, 3), u_app,
-                                                        self.plant1.mass, self.g,
-                                                        self.fobs_p, dt)
-            self.tobs, q1 = kern["torque_observer_step"](self.tobs, Theta.reshape(1, 3),
-                                                         Theta_dot.reshape(1, 3), int_tau_p,
-                                                         self.plant1.inertia, self.tobs_p, dt)
+            self.fobs, d1 = kern.force_observer_step(self.fobs, v_W.reshape(1, 3),
+                                                     f_W.reshape(1, 3), u_app,
+                                                     self.plant1.mass, self.g,
+                                                     self.fobs_p, dt)
+            self.tobs, q1 = kern.torque_observer_step(self.tobs, Theta.reshape(1, 3),
+                                                      Theta_dot.reshape(1, 3), int_tau_p,
+                                                      self.plant1.inertia, self.tobs_p, dt)
             d_hat, tau_d_hat = d1[0], q1[0]
             if self.lpf_wn > 0.0:
                 a = -math.expm1(-self.lpf_wn * dt)
@@ -459,11 +460,11 @@ class Firmware(ChunkedLog):
                 v_form = np.tile(v_t, (self.n, 1))
                 v_form[i] = v_W
                 vcfg = self.vcfg._replace(law=LAW_SOLO)
-            po = kern["vehicle_position_step"](p_apf, self.v_known, p_form, v_form, p_t,
-                                               v_t, a_t, self.obs, self.in_any,
-                                               self.in_obs, self.slide, self.r_all,
-                                               self.x_all, vcfg, self.apf, self.pos_p,
-                                               self.saf_p)
+            po = kern.vehicle_position_step(p_apf, self.v_known, p_form, v_form, p_t,
+                                            v_t, a_t, self.obs, self.in_any,
+                                            self.in_obs, self.slide, self.r_all,
+                                            self.x_all, vcfg, self.apf, self.pos_p,
+                                            self.saf_p)
             self.u_ff = po.u_ff_W
             self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
             self.slide = po.slide_axis
@@ -475,9 +476,9 @@ class Firmware(ChunkedLog):
             flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if po.in_any > 0.5 else 0)
             msg = NeighbourState(i, self.bus_seq, t, tuple(p_W), tuple(v_W), tuple(po.r),
                                  tuple(po.x), flags)
-        out = kern["vehicle_attitude_step"](self.u_ff, d_hat, Theta, Theta_dot, tau_d_hat,
-                                            self.filt_x, self.filt_xd, self.vcfg, self.att_p,
-                                            dt)
+        out = kern.vehicle_attitude_step(self.u_ff, d_hat, Theta, Theta_dot, tau_d_hat,
+                                         self.filt_x, self.filt_xd, self.vcfg, self.att_p,
+                                         dt)
         self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
         # 6. commands as the wire carries them (float32), and the rotor model's input;
         #    disarmed: zero (the ESCs stop the rotors); armed in POSCTL: zero too (idle)
@@ -540,7 +541,7 @@ class Firmware(ChunkedLog):
 class VehicleCore:
     """The firmware behind its HIL codec and its autopilot: bytes in, bytes and bus messages out."""
 
-    def __init__(self, scn, vehicle_id: int, kern: dict, *, noise: bool,
+    def __init__(self, scn, vehicle_id: int, kern: Kernel, *, noise: bool,
                  duration_s: float | None = None, wait_gcs: bool = False) -> None:
         sp = scn.sitl
         tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)

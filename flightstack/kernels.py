@@ -10,7 +10,7 @@ module imports no kernel.
 
 from __future__ import annotations
 
-import importlib
+from collections.abc import Callable
 
 from flightstack import accel
 
@@ -36,28 +36,49 @@ SIMULATOR_KERNEL_MODULES = ["sitl.dynamics", "flightstack.chain"]
 #: What the firmware compiles: everything but the simulator-side kernels.
 FIRMWARE_KERNEL_MODULES = [m for m in KERNEL_MODULES if m not in SIMULATOR_KERNEL_MODULES]
 
-_COMPILED: dict[tuple[str, ...], dict[str, object]] = {}
+
+class Kernel:
+    """The functions of kernel modules as attributes, frozen: ``kern.solve3(A, b)``.
+
+    What :func:`kernel` and :func:`firmware_kernel` return. Compiled or plain, it holds the same
+    names: the functions the modules define (not the NamedTuple classes, not what a module
+    imports from another). :meth:`functions` gives them as a ``{name: function}`` dict.
+    """
+
+    def __init__(self, functions: dict[str, Callable]) -> None:
+        for name, f in functions.items():
+            if hasattr(Kernel, name):
+                raise ValueError(f"kernel function {name!r} hides Kernel.{name}")
+            object.__setattr__(self, name, f)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"a Kernel is frozen (cannot set {name!r})")
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"a Kernel is frozen (cannot delete {name!r})")
+
+    def functions(self) -> dict[str, Callable]:
+        """``{name: function}`` (a copy)."""
+        return dict(vars(self))
+
+    def __repr__(self) -> str:
+        return f"Kernel({len(vars(self))} functions)"
 
 
-def _plain(names: list[str]) -> dict[str, object]:
-    out: dict[str, object] = {}
-    for name in names:
-        m = importlib.import_module(name)
-        out.update({k: v for k, v in vars(m).items() if callable(v)})
-    return out
+_COMPILED: dict[tuple[str, ...], Kernel] = {}
 
 
-def kernel(compiled: bool = True, modules: list[str] | None = None) -> dict[str, object]:
+def kernel(compiled: bool = True, modules: list[str] | None = None) -> Kernel:
     """The functions of ``modules`` (default: all), compiled (cached on disk by numba) or plain."""
     names = list(KERNEL_MODULES if modules is None else modules)
     if not compiled:
-        return _plain(names)
+        return Kernel(accel.plain_functions(names))
     key = tuple(names)
     if key not in _COMPILED:
-        _COMPILED[key] = accel.compile_modules(names)
+        _COMPILED[key] = Kernel(accel.compile_modules(names))
     return _COMPILED[key]
 
 
-def firmware_kernel(compiled: bool = True) -> dict[str, object]:
+def firmware_kernel(compiled: bool = True) -> Kernel:
     """The firmware's kernels (:data:`FIRMWARE_KERNEL_MODULES`), compiled or plain."""
     return kernel(compiled, FIRMWARE_KERNEL_MODULES)

@@ -35,7 +35,7 @@ def compiling(show: bool = True):
 
     if not show:
         return contextlib.nullcontext()
-    return accel.compile_progress(kernel(True))
+    return accel.compile_progress(kernel(True).functions())
 
 
 def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compiled=True):
@@ -45,8 +45,8 @@ def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compi
     tel = alloc_telemetry(b.n_log, b.state0.p_W.shape[0], b.traj.obs.shape[1])
     k = kernel(compiled)
     t0 = time.perf_counter()
-    _, n_done, ok = k["fly"](b.state0, b.cfg, b.traj, b.plant, b.apf, b.fobs, b.tobs, b.pos,
-                             b.att, b.saf, b.airframe[0], b.airframe[1], b.airframe[2], tel)
+    _, n_done, ok = k.fly(b.state0, b.cfg, b.traj, b.plant, b.apf, b.fobs, b.tobs, b.pos,
+                          b.att, b.saf, b.airframe[0], b.airframe[1], b.airframe[2], tel)
     wall = time.perf_counter() - t0
     out = {name: np.asarray(getattr(tel, name))[:n_done] for name in tel._fields}
     info.update({"wall_s": wall, "ok": bool(ok), "n_logged": int(n_done),

@@ -108,7 +108,7 @@ class World(ChunkedLog):
         k = self.k
         st = self.state
         d_W, _tau_d = self._disturbance_now()
-        f_W = self.kern["specific_force_W"](st, d_W, self.plant)
+        f_W = self.kern.specific_force_W(st, d_W, self.plant)
         if self.ground:
             f_W = self._ground_reaction(st, f_W, self.plant.g)
             # the touchdown's impulse, spread over the step that absorbed it (an accelerometer
@@ -119,13 +119,13 @@ class World(ChunkedLog):
         p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
         obs = self.traj.obs[k]
         if world:   # distances to each obstacle's surface, as the APF measures them
-            d_obs = self.kern["obstacle_surface_distances"](st.p_W, obs)
+            d_obs = self.kern.obstacle_surface_distances(st.p_W, obs)
         g_W = np.array([0.0, 0.0, self.plant.g])
         out = []
         for i in range(self.n):
             Theta = st.Theta[i].copy()
-            R_WB = self.kern["rotation_matrix"](Theta)
-            w_B = self.kern["euler_rate_matrix"](Theta) @ st.Theta_dot[i]
+            R_WB = self.kern.rotation_matrix(Theta)
+            w_B = self.kern.euler_rate_matrix(Theta) @ st.Theta_dot[i]
             suite = self.suites[i]
             imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
             fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
@@ -144,7 +144,7 @@ class World(ChunkedLog):
         j = self.n_logged
         st = self.state
         d_W, tau_d = self._disturbance_now()
-        u_app, T_app, tauB_app = self.kern["applied_wrench"](st, self.plant)
+        u_app, T_app, tauB_app = self.kern.applied_wrench(st, self.plant)
         lg = self.log
         lg["t"][j] = self.t
         lg["p_W"][j] = st.p_W
@@ -184,8 +184,8 @@ class World(ChunkedLog):
             q0[:] = self.traj.taud_half[b]
             qm[:] = self.traj.taud_half[b + 1]
             q1[:] = self.traj.taud_half[b + 2]
-            state = self.kern["plant_rk4_step"](state, omega_cmd, d0, dm, d1, q0, qm, q1,
-                                                self.plant, hp)
+            state = self.kern.plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1,
+                                             self.plant, hp)
         if not np.all(np.isfinite(state.p_W)):
             return False
         if self.ground:
