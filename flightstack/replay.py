@@ -28,18 +28,43 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
     # the vehicles' sensors are as noisy as the SITL makes them
     vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=sitl.world.noise)
                 for i in range(sitl.n)]
+
+    def tick(s: SitlCore) -> None:
+        if s.world.k % 500 == 0:
+            progress(s.world.t)
+
+    t0 = time.perf_counter()
+    ok = lockstep(sitl, vehicles, tick=tick if progress is not None else None)
+    info = {"wall_s": time.perf_counter() - t0, "ok": ok, "t_end_s": sitl.world.t}
+    return sitl, vehicles, info
+
+
+def lockstep(sitl: SitlCore, vehicles: list[VehicleCore], *, tick=None, before=None,
+             after=None) -> bool:
+    """Fly ``sitl`` and ``vehicles`` in lockstep, in memory, until the SITL is done (the loop of
+    :func:`replay`); False when the world could not go on.
+
+    Each world step: ``tick(sitl)``, then the SITL's bytes of the step to every vehicle; per
+    IMU sample of vehicle ``i`` (``v = vehicles[i]``): ``before(i, v, imu)``, its step with the
+    bus messages of the previous position step (encoded and decoded under a key drawn here),
+    ``after(i, v, imu, res)`` (``res`` the step's :class:`~flightstack.firmware.StepOut`); then
+    the plants advance with the answers.
+    """
+    n = len(vehicles)
     key = BusKey.generate()
-    epochs = [new_epoch() for _ in range(sitl.n)]
+    epochs = [new_epoch() for _ in range(n)]
     prev: dict[int, bytes] = {}
     accepted: dict[int, object] = {}   # sender -> its last accepted NeighbourState
-    t0 = time.perf_counter()
-    ok = True
     while True:
+        if tick is not None:
+            tick(sitl)
         out_bytes = sitl.begin_step()
         new: dict[int, bytes] = {}
         for i, v in enumerate(vehicles):
             imus = v.feed(out_bytes[i])
             for imu in imus:
+                if before is not None:
+                    before(i, v, imu)
                 pos_step = v.firmware.is_position_step
                 neigh = {}
                 if pos_step:
@@ -53,20 +78,17 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
                         if j in accepted:
                             neigh[j] = accepted[j]
                 res = v.step(imu, neigh)
+                if after is not None:
+                    after(i, v, imu, res)
                 if res.publish is not None:
                     new[i] = encode_state(res.publish, key, epochs[i])
                 sitl.take_actuators(i, res.actuator_bytes)
         if new:
             prev = new
-        if progress is not None and sitl.world.k % 500 == 0:
-            progress(sitl.world.t)
         if sitl.done:
-            break
+            return True
         if not sitl.end_step():
-            ok = False
-            break
-    info = {"wall_s": time.perf_counter() - t0, "ok": ok, "t_end_s": sitl.world.t}
-    return sitl, vehicles, info
+            return False
 
 
 def collect(scn, sitl: SitlCore, vehicles, info: dict, mode: str, wall_s: float) -> tuple:

@@ -198,36 +198,30 @@ def test_sys_status_health_is_honest(ap):
 def test_param_set_changes_the_law_from_the_next_step(paper_scenario):
     """GIVEN two identical firmware replays WHEN one gets POS_ETA1 = 4 through the autopilot at
     step 100 THEN both agree up to that step and differ from the step after (the law uses it)."""
-    from comms.busframe import BusKey, decode_state, encode_state
     from flightstack.firmware import VehicleCore
+    from flightstack.replay import lockstep
     from flightstack.sim import kernel
     from sitl.core import SitlCore
 
     kern = kernel(True)
-    key = BusKey.generate()
 
     def fly(set_at):
         sitl = SitlCore(paper_scenario, duration_s=0.4, noise=False)
         cores = [VehicleCore(paper_scenario, i, kern, duration_s=0.4, noise=False)
                  for i in range(4)]
-        prev, u = {}, []
-        while True:
-            outs = sitl.begin_step()
-            new = {}
-            for i, v in enumerate(cores):
-                for imu in v.feed(outs[i]):
-                    if i == 0 and v.firmware.k == set_at:
-                        v.autopilot.handle(wire(mav.MAVLink_param_set_message(
-                            1, 1, b"POS_ETA1", 4.0, mav.MAV_PARAM_TYPE_REAL32)), 0.0)
-                    res = v.step(imu, {j: decode_state(b, key).msg for j, b in prev.items()
-                                        if j != i})
-                    new[i] = encode_state(res.publish, key, 1)
-                    sitl.take_actuators(i, res.actuator_bytes)
-                    if i == 0:
-                        u.append(v.firmware.u_ff.copy())
-            prev = new
-            if sitl.done or not sitl.end_step():
-                return np.array(u), cores[0].firmware
+        u = []
+
+        def before(i, v, imu):
+            if i == 0 and v.firmware.k == set_at:
+                v.autopilot.handle(wire(mav.MAVLink_param_set_message(
+                    1, 1, b"POS_ETA1", 4.0, mav.MAV_PARAM_TYPE_REAL32)), 0.0)
+
+        def after(i, v, imu, res):
+            if i == 0:
+                u.append(v.firmware.u_ff.copy())
+
+        lockstep(sitl, cores, before=before, after=after)
+        return np.array(u), cores[0].firmware
 
     u_ref, _ = fly(-1)
     u_set, fw = fly(100)
@@ -241,13 +235,12 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
     WHEN vehicle 1 is armed and commanded to take off to 3 m, then to land
     THEN it climbs to 3 m (within 0.3 m after 9 s) while the others stay on the ground with
     their rotors stopped, and after landing it is back on the ground and has disarmed itself."""
-    from comms.busframe import BusKey, decode_state, encode_state
     from flightstack.firmware import VehicleCore
+    from flightstack.replay import lockstep
     from flightstack.sim import kernel
     from sitl.core import SitlCore
 
     kern = kernel(True)
-    key = BusKey.generate()
     sitl = SitlCore(paper_scenario, duration_s=30.0, noise=False, ground=True)
     cores = [VehicleCore(paper_scenario, i, kern, duration_s=30.0, noise=False, wait_gcs=True)
              for i in range(4)]
@@ -258,8 +251,9 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
         return back(ap, ap.handle(wire(mav.MAVLink_command_long_message(1, 1, c, 0, *p)),
                                   sitl.world.t))[0].result
 
-    prev, z_at = {}, {}
-    while not sitl.done:
+    z_at = {}
+
+    def tick(sitl):
         t = sitl.world.t
         if abs(t - 1.0) < 1e-9:
             assert cmd(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
@@ -275,17 +269,12 @@ def test_takeoff_hold_land_on_the_ground_plane(paper_scenario):
         for mark in (10.0, 11.9, 29.9):
             if abs(t - mark) < 1e-9:
                 z_at[mark] = sitl.world.state.p_W[:, 2].copy()
-        outs = sitl.begin_step()
-        new = {}
-        for i, v in enumerate(cores):
-            for imu in v.feed(outs[i]):
-                res = v.step(imu, {j: decode_state(b, key).msg for j, b in prev.items()
-                                        if j != i})
-                new[i] = encode_state(res.publish, key, 1)
-                sitl.take_actuators(i, res.actuator_bytes)
-                v.autopilot.watch(v.snapshot(imu.t_usec, 0.0))   # as the vehicle loop does
-        prev = new
-        assert sitl.end_step()
+
+    def after(i, v, imu, res):
+        v.autopilot.watch(v.snapshot(imu.t_usec, 0.0))   # as the vehicle loop does
+
+    assert lockstep(sitl, cores, tick=tick, after=after)
+    assert set(z_at) == {10.0, 11.9, 29.9}
     assert abs(z_at[10.0][0] - 3.0) < 0.3 and abs(z_at[11.9][0] - 3.0) < 0.3
     assert np.all(z_at[10.0][1:] == 0.0) and np.all(sitl.world.state.omega[1:] < 1.0)
     # the accelerometer reads the ground's reaction (+g up): the grounded vehicles' estimates
