@@ -7,6 +7,7 @@ breach; and the firmware imports and builds for the paper scenario with ``sitl``
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -145,3 +146,30 @@ def test_architecture_doc_has_the_current_import_graph():
     doc = (REPO / "docs" / "architecture.md").read_text()
     assert import_graph.text() in doc
     assert import_graph.mermaid() in doc
+
+
+def _doc_layer_table(doc: str) -> dict[str, set[str]]:
+    """``{layer: modules named in its row}`` of the layer table in docs/architecture.md
+    (``pkg.{a, b}`` and ``pkg.mod`` in backticks)."""
+    rows: dict[str, set[str]] = {}
+    for line in doc.splitlines():
+        m = re.match(r"\| \d (\w+) \|", line)
+        if not m:
+            continue
+        names = {f"{pkg}.{x.strip()}" for pkg, body in re.findall(r"`(\w+)\.\{([^}]*)\}`", line)
+                 for x in body.split(",")}
+        names |= set(re.findall(r"`(\w+(?:\.\w+)+)`", line))
+        rows[m.group(1)] = names
+    return rows
+
+
+def test_architecture_doc_layer_table_lists_every_module_in_its_layer():
+    """GIVEN the layer table of docs/architecture.md WHEN each row's modules are read THEN they
+    are exactly the modules tools/layers.py puts in that layer (packages aside), so a new
+    module cannot be left out of the doc."""
+    rows = _doc_layer_table((REPO / "docs" / "architecture.md").read_text())
+    assert list(rows) == list(layers.LAYER_NAMES)
+    for layer in layers.LAYER_NAMES:
+        want = {m for m, (lay, _) in layers.MODULES.items()
+                if lay == layer and m not in layers.PACKAGES}
+        assert rows[layer] == want, layer
