@@ -3,12 +3,16 @@ compiled or plain (docs/architecture.md "Layers": the compile layer)."""
 
 from __future__ import annotations
 
+import re
 import types
+from pathlib import Path
 
 import pytest
 
 from flightstack import accel
 from flightstack.kernels import FIRMWARE_KERNEL_MODULES, KERNEL_MODULES, Kernel, kernel
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("modules", [KERNEL_MODULES, FIRMWARE_KERNEL_MODULES],
@@ -50,3 +54,28 @@ def test_a_kernel_is_frozen_and_attribute_only():
         kern["solve3"]  # noqa: B018
     with pytest.raises(ValueError, match="functions"):
         Kernel({"functions": len})
+
+
+#: caller file -> (the name its kernel goes by, the modules of that kernel)
+CALLERS = {
+    "flightstack/firmware.py": ("kern", FIRMWARE_KERNEL_MODULES),
+    "sitl/world.py": ("self.kern", KERNEL_MODULES),
+    "flightstack/sim.py": ("k", KERNEL_MODULES),
+}
+
+
+def kernel_calls(source: str, var: str) -> set[str]:
+    """The attributes called on ``var`` in ``source`` (``var.name(``)."""
+    return set(re.findall(rf"(?<![\w.]){re.escape(var)}\.(\w+)\(", source))
+
+
+@pytest.mark.parametrize("path", sorted(CALLERS))
+def test_every_kernel_function_a_caller_names_exists(path):
+    """GIVEN a module that calls kernel functions WHEN its ``kern.name(`` calls are read from
+    the source THEN there are some and each names a function of the kernel it is given (the
+    firmware's: no plant), so a misspelt or missing kernel fails here, not in flight."""
+    var, modules = CALLERS[path]
+    called = kernel_calls((REPO / path).read_text(), var)
+    assert called
+    missing = called - set(kernel(False, modules).functions())
+    assert missing == set(), missing
