@@ -11,7 +11,6 @@ soak of a real flight is tests/test_fuzz_soak.py / bench/fuzz_soak.py.
 from __future__ import annotations
 
 import math
-import os
 import re
 import struct
 from types import SimpleNamespace
@@ -21,11 +20,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import ardupilotmega as mav  # noqa: E402
-
-from comms.frames import LocalTangent  # noqa: E402
-from comms.hil import (  # noqa: E402
+from comms.frames import LocalTangent
+from comms.hil import (
     ACCEL_MAX_MS2,
     GYRO_MAX_RADS,
     JUMP_MAX_US,
@@ -41,8 +37,12 @@ from comms.hil import (  # noqa: E402
     LeaderMsg,
     ObstacleMsg,
     TruthMsg,
+    hil_command_as_sent,
+    hil_command_from_speed,
+    speed_from_hil_command,
 )
-from comms.mavframe import DEFINITIONS, MavStream, frame_crc  # noqa: E402
+from comms.mavframe import DEFINITIONS, MavStream, frame_crc
+from comms.mavlink import mav
 
 TANGENT = LocalTangent(47.397742, 8.545594, 488.0)
 FUZZ = settings(max_examples=150, deadline=None,
@@ -323,6 +323,26 @@ def test_sitl_decoder_flags_every_out_of_range_answer(frames):
             assert ok
     assert dec.refused == sum(not a.valid for a in answers)
     assert len(answers) + dec.heartbeats == len(frames)
+
+
+@FUZZ
+@given(omega=st.lists(st.floats(-2000.0, 5000.0), min_size=4, max_size=4),
+       omega_min=st.floats(0.0, 500.0), span=st.floats(1.0, 3000.0))
+def test_command_as_sent_is_the_speed_through_the_float32_wire(omega, omega_min, span):
+    """GIVEN rotor speeds (in range or not) and an ESC range WHEN the firmware's command is
+    made THEN ``hil_command_as_sent`` equals, bit for bit, the float32 rounding of
+    ``hil_command_from_speed`` and ``speed_from_hil_command`` of that; and for an in-range
+    command, the speed is what the SITL flies after the answer went through the wire."""
+    omega_max = omega_min + span
+    ref_c = np.float32(hil_command_from_speed(omega, omega_min, omega_max)).astype(float)
+    ref_w = speed_from_hil_command(ref_c, omega_min, omega_max)
+    c, w = hil_command_as_sent(omega, omega_min, omega_max)
+    assert c.dtype == np.float64 and w.dtype == np.float64
+    assert np.array_equal(c, ref_c) and np.array_equal(w, ref_w)
+    dec = ActuatorDecoder()
+    (m,) = dec.feed(ActuatorEncoder(0).actuators(1000, c, True))
+    if m.valid:
+        assert np.array_equal(speed_from_hil_command(m.controls[:4], omega_min, omega_max), w)
 
 
 @pytest.fixture(scope="module")
