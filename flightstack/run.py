@@ -7,7 +7,7 @@ children only load them. Progress (simulated time, real-time factor, ETA) is rea
 
 Before anything starts: the run folder must be writable, the ports distinct (else exit 2) and free
 (else exit 1, naming the port: another run on the same ports? ``--instance K``), the machine must
-have the memory for N vehicle processes (estimate :data:`VEHICLE_RSS_MB`).
+have the memory for N vehicle processes and the report step (:func:`memory_need_mb`).
 
 Stopping (docs/reliability.md): each child runs in its own process group (a terminal's Ctrl-C
 reaches only this process, which forwards one SIGINT), asks the kernel for SIGTERM when this
@@ -49,8 +49,14 @@ EXIT_FAILED = 1
 #: numba's loaded kernels, pymavlink, Zenoh. 240 MB with filterpy and scipy, ~195 MB without
 #: them (bench/run_memory.py); the figure with a margin.
 VEHICLE_RSS_MB = 240.0
-#: The SITL (measured 181 MB) and this process (estimated like a vehicle) [MB].
-BASE_RSS_MB = 450.0
+#: The SITL [MB] (measured 171-190 MB, bench/run_memory.py).
+SITL_RSS_MB = 200.0
+#: This process before its report step [MB] (measured 285 MB after a 20 s flight of 4 vehicles,
+#: 303 MB after 60 s: 276 MB extrapolated to none) ...
+RUN_RSS_MB = 300.0
+#: ... and what its report step (the records gathered into telemetry.npz, metrics, the plots'
+#: forked workers) adds per vehicle and logged sample [MB]: measured 1.1 kB (docs/reliability.md).
+REPORT_MB_PER_VEHICLE_SAMPLE = 2.0 / 1024
 
 #: Signals that stop a run (SIGINT: Ctrl-C; SIGTERM: kill, systemd; SIGHUP: the terminal closed).
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -187,17 +193,32 @@ def _mem_available_mb() -> float | None:
     return None
 
 
-def _check_memory(scn, n: int) -> None:
-    """Refuse a swarm whose processes would not fit in the memory available now."""
+def memory_need_mb(n: int, samples: int) -> float:
+    """Resident memory a run of ``n`` vehicles and ``samples`` logged samples needs [MB]: in
+    flight the SITL, the vehicles and this process; at the report step (the children gone) this
+    process with the gathered telemetry, which grows with ``n * samples``."""
+    flight = SITL_RSS_MB + n * VEHICLE_RSS_MB
+    report = n * samples * REPORT_MB_PER_VEHICLE_SAMPLE
+    return RUN_RSS_MB + max(flight, report)
+
+
+def _check_memory(scn, n: int, duration: float) -> None:
+    """Refuse a swarm (or a flight) whose processes would not fit in the memory available now."""
     avail = _mem_available_mb()
-    need = BASE_RSS_MB + n * VEHICLE_RSS_MB
+    samples = int(duration / scn.timing.dt_log_s) + 2
+    need = memory_need_mb(n, samples)
     if avail is not None and need > avail:
-        most = max(0, int((avail - BASE_RSS_MB) // VEHICLE_RSS_MB))
+        most = 0
+        while most < 4096 and memory_need_mb(most + 1, samples) <= avail:
+            most += 1
         raise ConfigError(scn.path, "vehicles.mass_kg", f"{n} vehicles",
-                          f"{n} vehicle processes need about {need / 1024:.1f} GB "
-                          f"({VEHICLE_RSS_MB:g} MB each + {BASE_RSS_MB:g} MB for the SITL and "
-                          f"run, measured), but only {avail / 1024:.1f} GB is available "
-                          f"(MemAvailable); this machine holds about {most}")
+                          f"{n} vehicles for {duration:g} s need about {need / 1024:.1f} GB "
+                          f"(in flight {VEHICLE_RSS_MB:g} MB per vehicle + "
+                          f"{SITL_RSS_MB + RUN_RSS_MB:g} MB for the SITL and run; the report "
+                          f"step {REPORT_MB_PER_VEHICLE_SAMPLE * 1024:g} kB per vehicle and "
+                          f"logged sample: measured), but only {avail / 1024:.1f} GB is "
+                          f"available (MemAvailable); this machine holds about {most} for "
+                          f"{duration:g} s")
 
 
 def _disk_need_bytes(scn, n: int, duration: float) -> int:
@@ -365,7 +386,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     if gcs_key is not None:
         gcs_key = str(Path(gcs_key).resolve())
         read_gcs_key_file(gcs_key)   # refused here, before any process starts
-    _check_memory(scn, n)
+    _check_memory(scn, n, duration)
     free = shutil.disk_usage(out).free
     need = _disk_need_bytes(scn, n, duration)
     if free < need:
