@@ -202,10 +202,15 @@ def memory_need_mb(n: int, samples: int) -> float:
     return RUN_RSS_MB + max(flight, report)
 
 
+def _logged_samples(scn, duration: float) -> int:
+    """Samples each vehicle logs in a flight of ``duration`` s (both ends, one spare)."""
+    return int(duration / scn.timing.dt_log_s) + 2
+
+
 def _check_memory(scn, n: int, duration: float) -> None:
     """Refuse a swarm (or a flight) whose processes would not fit in the memory available now."""
     avail = _mem_available_mb()
-    samples = int(duration / scn.timing.dt_log_s) + 2
+    samples = _logged_samples(scn, duration)
     need = memory_need_mb(n, samples)
     if avail is not None and need > avail:
         most = 0
@@ -223,7 +228,7 @@ def _check_memory(scn, n: int, duration: float) -> None:
 
 def _disk_need_bytes(scn, n: int, duration: float) -> int:
     """A generous estimate of the run folder's size [bytes]: the records, telemetry.npz/.csv."""
-    samples = int(duration / scn.timing.dt_log_s) + 2
+    samples = _logged_samples(scn, duration)
     per_sample = n * 250 * (8 * 3 + 14)   # ~250 values per vehicle: records, npz, csv text
     return samples * per_sample + 8 * 2**20
 

@@ -64,7 +64,7 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     from flightstack.gather import run_meta
     from flightstack.metrics import compute_metrics, write_metrics
     from flightstack.report import start_figures
-    from flightstack.telemetry import jsonable, save_telemetry
+    from flightstack.telemetry import as_stored, save_telemetry
 
     if ideal_force:
         raise ConfigError("--ideal-force", "ideal_force", True,
@@ -86,7 +86,7 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
                                "wall_with_compile_s": compile_and_fly}, "sim")
     # the plots are drawn by worker processes while the telemetry is written, from the same
     # arrays and the meta as meta.json will hold it (what `flightstack report DIR` reads)
-    pending = start_figures(tel, json.loads(json.dumps(jsonable(meta), allow_nan=False)),
+    pending = start_figures(tel, as_stored(meta),
                             out) if plots else None
     save_telemetry(out, tel, meta, csv=csv)
     metrics = compute_metrics(tel, meta)

@@ -118,10 +118,20 @@ def jsonable(x: object) -> object:
     return x
 
 
+def _json_text(obj: object) -> str:
+    return json.dumps(jsonable(obj), indent=2, allow_nan=False)
+
+
+def as_stored(obj: object) -> object:
+    """``obj`` as :func:`write_json` stores it and ``json.load`` reads it back (NaN/inf as
+    None, numpy scalars as Python numbers, tuples as lists, paths as strings)."""
+    return json.loads(_json_text(obj))
+
+
 def write_json(path: Path, obj: object) -> Path:
     """Write ``obj`` as indented JSON with ``allow_nan=False`` (NaN/inf written as null)."""
     path = Path(path)
-    path.write_text(json.dumps(jsonable(obj), indent=2, allow_nan=False) + "\n")
+    path.write_text(_json_text(obj) + "\n")
     return path
 
 

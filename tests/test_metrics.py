@@ -447,3 +447,14 @@ def test_forced_and_unforced_excursion_against_the_obstacles_geometry():
     del meta["obstacle_radii_m"]
     m = compute_metrics(tel, meta)
     assert m["forced_excursion_m"] is None and m["peak_excursion_unforced_m"] is None
+
+
+def test_as_stored_is_what_write_json_puts_on_disk(tmp_path):
+    from pathlib import Path
+
+    from flightstack.telemetry import as_stored, write_json
+    obj = {"a": np.float64(np.nan), "b": (1, np.int64(2)), "c": Path("x/y"),
+           "d": np.bool_(True), "e": [np.inf, -1.5]}
+    stored = as_stored(obj)
+    assert stored == json.loads(write_json(tmp_path / "o.json", obj).read_text())
+    assert stored == {"a": None, "b": [1, 2], "c": "x/y", "d": True, "e": [None, -1.5]}
