@@ -49,7 +49,12 @@ from flightstack.position_law import (
     q_term_rate,
     remark4_sat,
 )
-from flightstack.safety import blocking_direction, escape_acceleration, safe_acceleration
+from flightstack.safety import (
+    blocking_direction,
+    escape_acceleration,
+    projected_slot,
+    safe_acceleration,
+)
 from mixers.allocation import speeds_from_wrench
 
 #: Codes of the two distributed laws (kernel functions take ints, not strings).
@@ -239,8 +244,23 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
     in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
                                       apf_p.delta_leader, apf_p.delta_obs, prev_any, prev_obs,
                                       pos_p.hysteresis)
-    terms = local_formation_terms(i, p_form, v_form, p_t, v_t, a_t, cfg.h, cfg.H, gF[i], gT[i],
-                                  gO[i], dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i], pos_p)
+    h_form = cfg.h
+    p_slot = p_t + cfg.h[i]
+    v_slot = v_t.copy()
+    projected = saf_p.enabled and pos_p.slot_surface and saf_p.p_clear > 0.0
+    if projected:
+        # Extension P: the slot moved out of the obstacles' fields, s' = s + shift; the
+        # own-slot surface (Extension F) then reads e = X_i - s', e_dot = X_dot_i - s'_dot
+        shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, obs, saf_p)
+        h_form = cfg.h.copy()
+        h_form[i] = cfg.h[i] + shift
+        v_form = v_form.copy()
+        v_form[i] = v_form[i] - shift_rate
+        p_slot = p_slot + shift
+        v_slot = v_slot + shift_rate
+    terms = local_formation_terms(i, p_form, v_form, p_t, v_t, a_t, h_form, cfg.H, gF[i],
+                                  gT[i], gO[i], dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i],
+                                  pos_p)
     if pos_p.slot_surface:
         # Extension F: the term is (H (x) I3) f(e_w) for the swarm, so [H^-1 (H f)]_i = f_i
         # exactly, for every law: no exchange and no sweep
@@ -268,11 +288,11 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
         if engaged < 0.5:
             # outside every field, but a body across the path to the slot within the safety
             # filter's reach holds the vehicle off: slide round that body
-            n_b, engaged = blocking_direction(i, p_W, p_t + cfg.h[i], p_t, obs, apf_p.d_uav,
+            n_b, engaged = blocking_direction(i, p_W, p_slot, p_t, obs, apf_p.d_uav,
                                               apf_p.d_leader, apf_p.d_obs,
                                               apf_p.delta_uav, saf_p)
             grad_i = n_b
-        a_esc, slide_axis = escape_acceleration(p_W[i], v_W[i], p_t + cfg.h[i], v_t, grad_i,
+        a_esc, slide_axis = escape_acceleration(p_W[i], v_W[i], p_slot, v_slot, grad_i,
                                                 engaged, a_nom, slide_prev, saf_p)
         a_nom = a_nom + a_esc
         # Extension S: the closest acceleration whose closing speeds can still be braked
@@ -282,7 +302,9 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
         u_ff = cfg.mass * a_s
         u_ff[2] += cfg.mass * cfg.g
     U = apf_potential(p_W, p_t, obs, apf_p)
-    return PositionStepOutput(u_ff, in_any[i], in_obs[i], terms.r, x_i, terms.e_w,
+    # the formation error as flown is to the slot itself (not the projected one)
+    e_w = p_W[i] - p_t - cfg.h[i]
+    return PositionStepOutput(u_ff, in_any[i], in_obs[i], terms.r, x_i, e_w,
                               terms.sigma, U, n_active, h_min, slide_axis)
 
 

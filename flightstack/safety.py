@@ -68,11 +68,18 @@ class SafetyParams(NamedTuple):
     k_escape: float
     #: Hildreth sweeps of the quadratic programme
     iters: int
+    #: Extension P: clearance of the projected slot from an obstacle's surface, m (its sensing
+    #: radius + the switch hysteresis + a little; <= 0 = off)
+    p_clear: float
+    #: Extension P: weight of the vehicle's own side in the push-out direction (0..1)
+    p_bias: float
+    #: Extension P: bound on the projected slot's speed relative to the slot, m/s
+    p_rate_max: float
 
 
 def safety_params_off():
     """Extensions S and D disabled (the literal variant)."""
-    return SafetyParams(False, 1.0, 0.1, 1.0, 0.0, 0.0, np.inf, 0.0, 0.5, 0.0, 1)
+    return SafetyParams(False, 1.0, 0.1, 1.0, 0.0, 0.0, np.inf, 0.0, 0.5, 0.0, 1, 0.0, 0.0, 0.0)
 
 
 def brake_speed(gap, a_b, t_react):
@@ -371,3 +378,84 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axi
         out[c] = w * (sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
                       - (a_nom[c] - a_along * gh[c]))
     return out, axis
+
+
+def _push_out(s, p_i, v_hat, c, big_r, bias):
+    """The slot ``s`` moved out of one obstacle's shell (centre ``c``, radius ``big_r``) along
+    a direction normal to ``v_hat`` (Extension P, :func:`projected_slot`); ``s`` itself when it
+    lies outside."""
+    d = s - c
+    d_n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    if d_n >= big_r:
+        return s.copy()
+    # d_perp = d - (d . v) v: the slot's offset across its motion relative to the body
+    a = d[0] * v_hat[0] + d[1] * v_hat[1] + d[2] * v_hat[2]
+    w = d - a * v_hat
+    x = p_i - c
+    ax = x[0] * v_hat[0] + x[1] * v_hat[1] + x[2] * v_hat[2]
+    x_perp = x - ax * v_hat
+    x_n = np.sqrt(x_perp[0] ** 2 + x_perp[1] ** 2 + x_perp[2] ** 2)
+    if x_n > 1e-9:
+        # the vehicle's own side, fading out at the shell: w = d_perp + b (R - |d|) x_perp/|x_perp|
+        w = w + bias * (big_r - d_n) / x_n * x_perp
+    w_n = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    if w_n < 1e-9 and x_n > 1e-9:
+        # slot on the line of motion through the centre: the vehicle's side
+        w = x_perp.copy()
+        w_n = x_n
+    if w_n < 1e-9:
+        # and the vehicle on that line too: a fixed perpendicular
+        w = np.array([v_hat[1], -v_hat[0], 0.0])
+        if w[0] * w[0] + w[1] * w[1] < 1e-6:
+            w = np.array([1.0, 0.0, 0.0])
+        w_n = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    nh = w / w_n
+    p = d[0] * nh[0] + d[1] * nh[1] + d[2] * nh[2]
+    # k >= 0 with |d + k n| = R:  k = -p + sqrt(R^2 - |d|^2 + p^2)
+    k = -p + np.sqrt(big_r * big_r - d_n * d_n + p * p)
+    return s + k * nh
+
+
+def _projected(s, p_i, v_hat, obs, clear, bias):
+    out = s.copy()
+    for _sweep in range(2):
+        for m in range(obs.shape[0]):
+            out = _push_out(out, p_i, v_hat, obs[m, :3], obs[m, 3] + clear, bias)
+    return out
+
+
+def projected_slot(p_i, v_i, p_slot, v_slot, obs, sp):
+    """Extension P: the slot a vehicle tracks, moved out of every obstacle's field before the
+    obstacle reaches it (docs/equations.md, section 5).
+
+    Where the slot ``p_slot`` lies inside the shell of radius ``r_m + sp.p_clear`` round
+    obstacle m (``obs`` (M, 4): centre, radius), it is pushed out along a direction ``n``
+    across its motion: ``s' = s + k n``, ``|s' - c| = R``, ``k = -p + sqrt(R^2 - |d|^2 + p^2)``
+    (``d = s - c``, ``p = d . n``); ``n`` is the unit of the slot's offset across its velocity
+    ``d - (d . v) v`` (``v = v_slot / max(|v_slot|, 0.5)``, the body taken at rest) plus
+    ``sp.p_bias (R - |d|)`` towards the vehicle's own side. ``k = 0`` on the shell, so ``s'``
+    is continuous where the slot enters, and sliding over the shell on one side it never jumps
+    to the other (a nearest-point projection flips across the body when the slot runs through
+    its centre). ``s' = s`` where no shell holds the slot, and when ``sp.p_clear <= 0``.
+
+    Returns ``(shift (3,), shift_rate (3,))``: ``s' - s`` and its rate along the slot's and the
+    vehicle's motion (a forward difference over 10 ms, bounded to ``sp.p_rate_max``).
+    """
+    shift = np.zeros(3)
+    rate = np.zeros(3)
+    if sp.p_clear <= 0.0 or obs.shape[0] == 0:
+        return shift, rate
+    v_n = np.sqrt(v_slot[0] ** 2 + v_slot[1] ** 2 + v_slot[2] ** 2)
+    v_hat = v_slot / max(v_n, 0.5)
+    shift = _projected(p_slot, p_i, v_hat, obs, sp.p_clear, sp.p_bias) - p_slot
+    if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
+        return shift, rate
+    eps = 0.01
+    s2 = p_slot + eps * v_slot
+    # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, the bodies taken at rest
+    rate = ((_projected(s2, p_i + eps * v_i, v_hat, obs, sp.p_clear, sp.p_bias) - s2)
+            - shift) / eps
+    r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
+    if r_n > sp.p_rate_max:
+        rate = rate * (sp.p_rate_max / r_n)
+    return shift, rate

@@ -314,6 +314,10 @@ class EngineeredParams:
                                   doc="deadlock escape acts beyond this formation error")
     escape_gain: float = param(default=2.0, unit="1/s", ge=0.0,
                                doc="deadlock escape: gain of the tangential velocity command")
+    slot_projection: bool = param(default=True,
+                                  doc="Extension P: a slot inside an obstacle's field is "
+                                  "tracked pushed out of it, across its motion, before the "
+                                  "obstacle reaches the UAV")
 
 
 @dataclass(frozen=True)

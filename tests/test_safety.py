@@ -12,11 +12,14 @@ from flightstack.safety import (
     blocking_direction,
     brake_speed,
     escape_acceleration,
+    projected_slot,
     qp_halfspaces,
     safe_acceleration,
 )
 
-SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200)
+SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200, 0.0, 0.0, 0.0)
+#: Extension P on: the projected slot 2.8 m beyond an obstacle's surface
+SPP = SP._replace(p_clear=2.8, p_bias=0.5, p_rate_max=1e9)
 Z3 = np.zeros(3)
 
 
@@ -270,3 +273,60 @@ def test_escape_axis_is_committed_under_a_body_its_slot_passes_through():
     # outside a field or at the slot the axis is dropped
     _, gone = escape_acceleration(p_i, np.zeros(3), slot, np.zeros(3), grad, 0.0, Z3, axis, SP)
     assert np.all(gone == 0.0)
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_projected_slot_lies_on_the_shell_and_is_the_slot_outside(seed):
+    """GIVEN a random obstacle, slot, slot velocity and vehicle WHEN the slot is projected
+    THEN inside the shell the projected slot is on it (|s' - c| = r + p_clear), outside it is
+    the slot itself (shift and rate 0); everything finite."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-5, 5, 3)
+    r = rng.uniform(0.5, 2.5)
+    big_r = r + SPP.p_clear
+    s = c + _unit(rng.normal(size=3)) * rng.uniform(0.0, 1.5) * big_r
+    v_s = rng.normal(size=3) * rng.choice([0.0, 0.1, 2.0])
+    p_i = c + _unit(rng.normal(size=3)) * rng.uniform(0.0, 2.0) * big_r
+    obs = np.array([[*c, r]])
+    shift, rate = projected_slot(p_i, rng.normal(size=3), s, v_s, obs, SPP)
+    assert np.all(np.isfinite(shift)) and np.all(np.isfinite(rate))
+    if np.linalg.norm(s - c) >= big_r:
+        assert not shift.any() and not rate.any()
+    else:
+        np.testing.assert_allclose(np.linalg.norm(s + shift - c), big_r, rtol=1e-9)
+
+
+def test_projected_slot_is_continuous_and_keeps_one_side_through_the_centre():
+    """GIVEN a slot running straight through a static sphere's centre at 2 m/s, its vehicle
+    on the shell beside it WHEN the projected slot is followed along the pass THEN it starts
+    and ends at the slot; no step jumps across the body: each moves it by at most the circle's
+    own steepest rise at the entry, sqrt(2 R |v| dt) + |v| dt (0.44 m at 10 ms, where a flip
+    to the other side would move it 2R = 9.6 m); it stays on the vehicle's side with a peak
+    shift of R (the slot at the centre); inside, the rate is the derivative of the shift."""
+    c = np.array([0.0, 0.0, 5.0])
+    obs = np.array([[*c, 2.0]])
+    big_r = 2.0 + SPP.p_clear
+    v_s = np.array([2.0, 0.0, 0.0])
+    dt = 0.01
+    t = np.arange(-1.6 * big_r / 2.0, 1.6 * big_r / 2.0, dt)
+    side = np.array([0.0, 1.0, 0.0])
+    p_i = c + big_r * side
+    shifts = np.array([projected_slot(p_i, Z3, c + v_s * tk, v_s, obs, SPP)[0] for tk in t])
+    rates = np.array([projected_slot(p_i, Z3, c + v_s * tk, v_s, obs, SPP)[1] for tk in t])
+    sp = c + v_s * t[:, None] + shifts
+    assert not shifts[0].any() and not shifts[-1].any()
+    assert np.all(np.linalg.norm(sp - c, axis=1) >= big_r - 1e-9)
+    step = np.linalg.norm(np.diff(sp, axis=0), axis=1)
+    assert step.max() <= np.sqrt(2 * big_r * 2.0 * dt) + 2.0 * dt
+    moved = np.linalg.norm(shifts, axis=1) > 0
+    assert np.all(shifts[moved] @ side > 0.0)
+    np.testing.assert_allclose(np.linalg.norm(shifts, axis=1).max(), big_r, rtol=1e-3)
+    # the rate against a central difference of the shifts where the profile is smooth
+    inner = np.flatnonzero(np.abs(2.0 * t) < 0.8 * big_r)[1:-1]
+    central = (shifts[inner + 1] - shifts[inner - 1]) / (2 * dt)
+    np.testing.assert_allclose(rates[inner], central, atol=0.05)
