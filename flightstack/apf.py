@@ -23,7 +23,8 @@ grad_{X_o} U           :func:`apf_gradient_obstacle` (Eq. (18))
 =====================  =================================================================
 
 Obstacles. The paper has one moving sphere; here a scenario has any number M >= 0 of spheres,
-passed as ``obs`` (M, 4): rows ``[x, y, z, radius]`` (world frame, m). Every field of Eq. (10)
+passed as ``obs`` (M, 4): rows ``[x, y, z, radius]`` (world frame, m; a row may carry the
+obstacle's velocity in columns 4:7, which only Extension P reads). Every field of Eq. (10)
 sums over them: U_io is the sum of one term per obstacle, each using the distance to that
 sphere's *surface*, ``s = ||X_i - X_o|| - r_o`` (measured to the centre, no UAV of the paper's
 Section 5 ever enters the field: docs/equations.md). By the chain rule its gradient is

@@ -39,11 +39,14 @@ class Setup(NamedTuple):
 
 
 def obstacle_grid(scn, t: np.ndarray) -> np.ndarray:
-    """Every obstacle of ``scn`` at times ``t``: (len(t), M, 4), rows [x, y, z, radius]."""
-    out = np.zeros((t.shape[0], len(scn.obstacles), 4))
+    """Every obstacle of ``scn`` at times ``t``: (len(t), M, 7), rows [x, y, z, radius, vx, vy,
+    vz] (the velocity a backward difference over ``LEADER_DIFF_S``, as the leader's; the APF
+    reads the first four columns, Extension P the velocity)."""
+    out = np.zeros((t.shape[0], len(scn.obstacles), 7))
     for m, ob in enumerate(scn.obstacles):
         out[:, m, :3] = eval3(ob.position_m, t)
         out[:, m, 3] = ob.radius_m
+        out[:, m, 4:] = (out[:, m, :3] - eval3(ob.position_m, t - LEADER_DIFF_S)) / LEADER_DIFF_S
     return out
 
 

@@ -31,7 +31,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients, apf_potential
+from flightstack.apf import (
+    APFParams,
+    apf_distances,
+    apf_gradient_rates,
+    apf_gradients,
+    apf_potential,
+)
 from flightstack.attitude_law import (
     attitude_law,
     command_filter_step,
@@ -234,6 +240,12 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
     i = cfg.i
     n = p_W.shape[0]
     zero3 = np.zeros(3)
+    projected = saf_p.enabled and pos_p.slot_surface and saf_p.p_slack > 0.0
+    if projected and saf_p.p_band > 0.0 and apf_p.d_obs + saf_p.p_band < apf_p.delta_obs:
+        # Extension P: the obstacle field reaches p_band beyond its danger radius
+        apf_p = APFParams(apf_p.d_uav, apf_p.delta_uav, apf_p.kappa_uav, apf_p.d_leader,
+                          apf_p.delta_leader, apf_p.kappa_leader, apf_p.d_obs,
+                          apf_p.d_obs + saf_p.p_band, apf_p.kappa_obs)
     gF, gT, gO = apf_gradients(p_W, p_t, obs, apf_p)
     dgF, dgT, dgO = apf_gradient_rates(p_W, v_W, p_t, v_t, obs, zero3, apf_p)
     d_uav, d_lead, d_obs = apf_distances(p_W, p_t, obs)
@@ -247,11 +259,13 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
     h_form = cfg.h
     p_slot = p_t + cfg.h[i]
     v_slot = v_t.copy()
-    projected = saf_p.enabled and pos_p.slot_surface and saf_p.p_clear > 0.0
     if projected:
-        # Extension P: the slot moved out of the obstacles' fields, s' = s + shift; the
-        # own-slot surface (Extension F) then reads e = X_i - s', e_dot = X_dot_i - s'_dot
-        shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, obs, saf_p)
+        # Extension P: the slot moved out of the obstacles' fields and the switch's
+        # hysteresis, s' = s + shift; the own-slot surface (Extension F) then reads
+        # e = X_i - s', e_dot = X_dot_i - s'_dot
+        clear = apf_p.delta_obs + pos_p.hysteresis + saf_p.p_slack
+        shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, cfg.h[i], obs,
+                                           clear, saf_p)
         h_form = cfg.h.copy()
         h_form[i] = cfg.h[i] + shift
         v_form = v_form.copy()

@@ -57,6 +57,10 @@ DT_MIN_S = 0.0002
 DT_MAX_S = 0.02
 #: Obstacle position used when none is sensed: far beyond every sensing radius.
 NO_OBSTACLE_W = np.array([1.0e6, 1.0e6, 1.0e6])
+#: Baseline of the differenced obstacle velocity, s; a gap in the fixes longer than the stale
+#: time restarts it
+OBSTACLE_VEL_BASE_S = 0.1
+OBSTACLE_VEL_STALE_S = 0.5
 
 #: Per-vehicle channels the firmware records at every telemetry sample.
 FIRMWARE_FIELDS = ("t", "Theta_d", "u_W", "thrust_cmd", "tau_B", "omega_cmd", "rotor_sat",
@@ -179,13 +183,17 @@ class Firmware(ChunkedLog):
         self.k = 0
         self.truth: TruthMsg | None = None
         self.leader: LeaderMsg | None = None
-        # the obstacles the vehicle has sensed (rows [x, y, z, radius]; the scenario gives the
-        # radius of each obstacle id, OBSTACLE_DISTANCE_3D its centre); unseen ones far away
-        self.obs = np.zeros((len(scn.obstacles), 4))
+        # the obstacles the vehicle has sensed (rows [x, y, z, radius, vx, vy, vz]; the scenario
+        # gives the radius of each obstacle id, OBSTACLE_DISTANCE_3D its centre, the velocity
+        # is differenced over fixes >= OBSTACLE_VEL_BASE_S apart); unseen ones far away, at rest
+        self.obs = np.zeros((len(scn.obstacles), 7))
         for m, ob in enumerate(scn.obstacles):
             self.obs[m, :3] = NO_OBSTACLE_W
             self.obs[m, 3] = ob.radius_m
         self.obstacle_t = np.full(len(scn.obstacles), -1.0)
+        #: per obstacle, the fix its velocity is differenced from (time, centre)
+        self.obstacle_ref_t = np.full(len(scn.obstacles), -1.0)
+        self.obstacle_ref_p = np.zeros((len(scn.obstacles), 3))
         self.gps_pending: GpsMsg | None = None
         self.counters = LoopCounters()
         #: per neighbour: "fresh" | "stale" | "lost", and the transitions as events
@@ -312,8 +320,24 @@ class Firmware(ChunkedLog):
             self.leader = m
         elif isinstance(m, ObstacleMsg):
             if 0 <= m.obstacle_id < self.obs.shape[0]:
-                self.obs[m.obstacle_id, :3] = m.p_W
-                self.obstacle_t[m.obstacle_id] = m.t_s
+                self._obstacle_fix(m.obstacle_id, m.t_s, m.p_W)
+
+    def _obstacle_fix(self, j: int, t_s: float, p_W: np.ndarray) -> None:
+        """Obstacle ``j`` seen at ``p_W`` at ``t_s``: its centre, and its velocity as the
+        difference from the fix at least ``OBSTACLE_VEL_BASE_S`` older (the 1 ms stamps of
+        OBSTACLE_DISTANCE_3D would make a difference of consecutive fixes ~25 % wrong)."""
+        self.obs[j, :3] = p_W
+        self.obstacle_t[j] = t_s
+        t_ref = self.obstacle_ref_t[j]
+        if t_ref < 0.0 or t_s - t_ref > OBSTACLE_VEL_STALE_S:
+            # first fix, or out of sight for a while: no velocity yet
+            self.obs[j, 4:] = 0.0
+            self.obstacle_ref_t[j] = t_s
+            self.obstacle_ref_p[j] = p_W
+        elif t_s - t_ref >= OBSTACLE_VEL_BASE_S:
+            self.obs[j, 4:] = (p_W - self.obstacle_ref_p[j]) / (t_s - t_ref)
+            self.obstacle_ref_t[j] = t_s
+            self.obstacle_ref_p[j] = p_W
 
     def _leader_at(self, t: float):
         ld = self.leader

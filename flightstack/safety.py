@@ -68,18 +68,24 @@ class SafetyParams(NamedTuple):
     k_escape: float
     #: Hildreth sweeps of the quadratic programme
     iters: int
-    #: Extension P: clearance of the projected slot from an obstacle's surface, m (its sensing
-    #: radius + the switch hysteresis + a little; <= 0 = off)
-    p_clear: float
+    #: Extension P: the projected slot lies this far beyond an obstacle's field and the
+    #: switch's hysteresis, m (<= 0 = off)
+    p_slack: float
+    #: Extension P: the obstacle field's reach beyond its danger radius while P is on, m
+    #: (capped at the sensing radius; <= 0 = the sensing radius)
+    p_band: float
     #: Extension P: weight of the vehicle's own side in the push-out direction (0..1)
     p_bias: float
     #: Extension P: bound on the projected slot's speed relative to the slot, m/s
     p_rate_max: float
+    #: Extension P: look-ahead, s: the slot is pushed out for its closest approach this soon
+    p_horizon: float
 
 
 def safety_params_off():
     """Extensions S and D disabled (the literal variant)."""
-    return SafetyParams(False, 1.0, 0.1, 1.0, 0.0, 0.0, np.inf, 0.0, 0.5, 0.0, 1, 0.0, 0.0, 0.0)
+    return SafetyParams(False, 1.0, 0.1, 1.0, 0.0, 0.0, np.inf, 0.0, 0.5, 0.0, 1, 0.0, 0.0, 0.0,
+                        0.0, 0.0)
 
 
 def brake_speed(gap, a_b, t_react):
@@ -380,24 +386,42 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axi
     return out, axis
 
 
-def _push_out(s, p_i, v_hat, c, big_r, bias):
+def _push_out(s, p_i, v_rel, c, big_r, bias, lean, horizon):
     """The slot ``s`` moved out of one obstacle's shell (centre ``c``, radius ``big_r``) along
-    a direction normal to ``v_hat`` (Extension P, :func:`projected_slot`); ``s`` itself when it
-    lies outside."""
+    a direction normal to its motion ``v_rel`` relative to the body, far enough for where the
+    slot will be at its closest approach within ``horizon`` s (Extension P,
+    :func:`projected_slot`); ``s`` itself when neither is inside. ``lean`` (3,): the side
+    taken when neither the slot nor the vehicle is off the line of motion through the centre."""
     d = s - c
-    d_n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    if d_n >= big_r:
+    v_n = np.sqrt(v_rel[0] ** 2 + v_rel[1] ** 2 + v_rel[2] ** 2)
+    v_hat = v_rel / max(v_n, 0.5)
+    # the look-ahead: d* = d + t* v_rel, t* = clip(-(d . v_rel) / |v_rel|^2, 0, horizon)
+    t_la = 0.0
+    if v_n > 1e-6:
+        t_la = min(max(-(d[0] * v_rel[0] + d[1] * v_rel[1] + d[2] * v_rel[2]) / (v_n * v_n),
+                       0.0), horizon)
+    d_la = d + t_la * v_rel
+    la_n = np.sqrt(d_la[0] ** 2 + d_la[1] ** 2 + d_la[2] ** 2)
+    if la_n >= big_r:
         return s.copy()
+    d_n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
     # d_perp = d - (d . v) v: the slot's offset across its motion relative to the body
     a = d[0] * v_hat[0] + d[1] * v_hat[1] + d[2] * v_hat[2]
     w = d - a * v_hat
     x = p_i - c
     ax = x[0] * v_hat[0] + x[1] * v_hat[1] + x[2] * v_hat[2]
     x_perp = x - ax * v_hat
+    al = lean[0] * v_hat[0] + lean[1] * v_hat[1] + lean[2] * v_hat[2]
+    l_perp = lean - al * v_hat
+    l_n = np.sqrt(l_perp[0] ** 2 + l_perp[1] ** 2 + l_perp[2] ** 2)
+    if l_n > 1e-9:
+        # the vehicle's side, leaning LEAN_M towards the outside of the formation: a tie-break
+        # that holds while the vehicle is within a few decimetres of the line
+        x_perp = x_perp + (LEAN_M / l_n) * l_perp
     x_n = np.sqrt(x_perp[0] ** 2 + x_perp[1] ** 2 + x_perp[2] ** 2)
     if x_n > 1e-9:
-        # the vehicle's own side, fading out at the shell: w = d_perp + b (R - |d|) x_perp/|x_perp|
-        w = w + bias * (big_r - d_n) / x_n * x_perp
+        # the vehicle's own side, fading out at the shell: w = d_perp + b (R - |d*|) x_perp/|.|
+        w = w + bias * (big_r - la_n) / x_n * x_perp
     w_n = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     if w_n < 1e-9 and x_n > 1e-9:
         # slot on the line of motion through the centre: the vehicle's side
@@ -410,50 +434,78 @@ def _push_out(s, p_i, v_hat, c, big_r, bias):
             w = np.array([1.0, 0.0, 0.0])
         w_n = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
     nh = w / w_n
-    p = d[0] * nh[0] + d[1] * nh[1] + d[2] * nh[2]
-    # k >= 0 with |d + k n| = R:  k = -p + sqrt(R^2 - |d|^2 + p^2)
-    k = -p + np.sqrt(big_r * big_r - d_n * d_n + p * p)
+    # k >= 0 with |d* + k n| = R:  k = -p + sqrt(R^2 - |d*|^2 + p^2),  p = d* . n
+    p = d_la[0] * nh[0] + d_la[1] * nh[1] + d_la[2] * nh[2]
+    k = -p + np.sqrt(big_r * big_r - la_n * la_n + p * p)
+    if d_n < big_r:
+        # and at least out of the shell now
+        p = d[0] * nh[0] + d[1] * nh[1] + d[2] * nh[2]
+        k = max(k, -p + np.sqrt(big_r * big_r - d_n * d_n + p * p))
     return s + k * nh
 
 
-def _projected(s, p_i, v_hat, obs, clear, bias):
+#: Extension P: the lean of the vehicle's side towards the outside of the formation, m
+LEAN_M = 0.5
+
+
+def _obstacle_velocity(obs, m):
+    """Obstacle m's velocity: columns 4:7 of ``obs`` when it has them, else at rest."""
+    v = np.zeros(3)
+    if obs.shape[1] >= 7:
+        v[0] = obs[m, 4]
+        v[1] = obs[m, 5]
+        v[2] = obs[m, 6]
+    return v
+
+
+def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon):
+    """The slot ``s`` (velocity ``v_s``) pushed out of every shell, the obstacles advanced by
+    ``dt`` along their velocities."""
     out = s.copy()
     for _sweep in range(2):
         for m in range(obs.shape[0]):
-            out = _push_out(out, p_i, v_hat, obs[m, :3], obs[m, 3] + clear, bias)
+            v_o = _obstacle_velocity(obs, m)
+            out = _push_out(out, p_i, v_s - v_o, obs[m, :3] + dt * v_o, obs[m, 3] + clear,
+                            bias, lean, horizon)
     return out
 
 
-def projected_slot(p_i, v_i, p_slot, v_slot, obs, sp):
+def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp):
     """Extension P: the slot a vehicle tracks, moved out of every obstacle's field before the
     obstacle reaches it (docs/equations.md, section 5).
 
-    Where the slot ``p_slot`` lies inside the shell of radius ``r_m + sp.p_clear`` round
-    obstacle m (``obs`` (M, 4): centre, radius), it is pushed out along a direction ``n``
-    across its motion: ``s' = s + k n``, ``|s' - c| = R``, ``k = -p + sqrt(R^2 - |d|^2 + p^2)``
-    (``d = s - c``, ``p = d . n``); ``n`` is the unit of the slot's offset across its velocity
-    ``d - (d . v) v`` (``v = v_slot / max(|v_slot|, 0.5)``, the body taken at rest) plus
-    ``sp.p_bias (R - |d|)`` towards the vehicle's own side. ``k = 0`` on the shell, so ``s'``
-    is continuous where the slot enters, and sliding over the shell on one side it never jumps
-    to the other (a nearest-point projection flips across the body when the slot runs through
-    its centre). ``s' = s`` where no shell holds the slot, and when ``sp.p_clear <= 0``.
+    Where the slot ``p_slot`` lies inside the shell of radius ``r_m + clear`` round
+    obstacle m (``obs`` (M, 4) or (M, 7): centre, radius, and the velocity the vehicle
+    estimates, at rest without it), it is pushed out along a direction ``n`` across its motion
+    relative to the body: ``s' = s + k n``, ``|s' - c| = R``, ``k = -p + sqrt(R^2 - |d|^2 +
+    p^2)`` (``d = s - c``, ``p = d . n``); ``n`` is the unit of the slot's offset across that
+    motion ``d - (d . v) v`` (``v = (v_slot - v_o) / max(|v_slot - v_o|, 0.5)``) plus
+    ``sp.p_bias (R - |d|)`` towards the vehicle's own side, which leans ``LEAN_M`` towards
+    the outside of the formation (``h_i``, the slot's offset from the leader, across the
+    motion): a slot running straight through the centre under a vehicle on the same line
+    goes round on the outside, not on whichever side noise puts the vehicle. ``k = 0`` on the
+    shell, so ``s'`` is continuous where the slot enters, and sliding over the shell on one side
+    it never jumps to the other (a nearest-point projection flips across the body when the
+    slot runs through its centre). ``s' = s`` where no shell holds the slot, and when
+    ``clear <= 0``.
 
-    Returns ``(shift (3,), shift_rate (3,))``: ``s' - s`` and its rate along the slot's and the
-    vehicle's motion (a forward difference over 10 ms, bounded to ``sp.p_rate_max``).
+    Returns ``(shift (3,), shift_rate (3,))``: ``s' - s`` and its rate along the slot's, the
+    vehicle's and the obstacles' motion (a forward difference over 10 ms, bounded to
+    ``sp.p_rate_max``).
     """
     shift = np.zeros(3)
     rate = np.zeros(3)
-    if sp.p_clear <= 0.0 or obs.shape[0] == 0:
+    if clear <= 0.0 or obs.shape[0] == 0:
         return shift, rate
-    v_n = np.sqrt(v_slot[0] ** 2 + v_slot[1] ** 2 + v_slot[2] ** 2)
-    v_hat = v_slot / max(v_n, 0.5)
-    shift = _projected(p_slot, p_i, v_hat, obs, sp.p_clear, sp.p_bias) - p_slot
+    shift = _projected(p_slot, v_slot, p_i, obs, 0.0, clear, sp.p_bias, h_i,
+                       sp.p_horizon) - p_slot
     if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
         return shift, rate
     eps = 0.01
     s2 = p_slot + eps * v_slot
-    # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, the bodies taken at rest
-    rate = ((_projected(s2, p_i + eps * v_i, v_hat, obs, sp.p_clear, sp.p_bias) - s2)
+    # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, slot, vehicle and bodies moved
+    rate = ((_projected(s2, v_slot, p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
+                        sp.p_horizon) - s2)
             - shift) / eps
     r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
     if r_n > sp.p_rate_max:

@@ -318,6 +318,13 @@ class EngineeredParams:
                                   doc="Extension P: a slot inside an obstacle's field is "
                                   "tracked pushed out of it, across its motion, before the "
                                   "obstacle reaches the UAV")
+    obstacle_band_m: float = param(default=0.5, unit="m", ge=0.0,
+                                   doc="Extension P: with slot_projection, the obstacle field "
+                                   "reaches this far beyond the danger radius (capped at the "
+                                   "sensing radius; 0 = the sensing radius)")
+    projection_horizon_s: float = param(default=1.5, unit="s", ge=0.0, le=10.0,
+                                        doc="Extension P: the slot is pushed out for where it "
+                                        "will pass the obstacle this far ahead (0 = now)")
 
 
 @dataclass(frozen=True)

@@ -80,9 +80,6 @@ def safety_params(scn, cfg, att) -> object:
     anything with ``mass`` and ``thrust_max``.
     """
     en = scn.engineered
-    # Extension P: the projected slot just outside an obstacle's field and its hysteresis
-    p_clear = (scn.apf.sensing_obstacle_m + en.hysteresis + PROJECTION_SLACK_M
-               if en.slot_projection else 0.0)
     g = float(scn.g)
     m_max = float(np.max(cfg.mass))
     capacity = min(g * math.tan(att.tilt_max), cfg.thrust_max / m_max - g, g - att.ua3_min)
@@ -93,7 +90,9 @@ def safety_params(scn, cfg, att) -> object:
     return SafetyParams(en.safety_filter, en.brake_frac * capacity, en.t_react_s, en.gamma,
                         en.safety_margin_m, math.sqrt(3.0) * obstacle_speed_bound(scn),
                         capacity * en.accel_max_frac, en.slide_mps, en.escape_error_m,
-                        en.escape_gain, 60, p_clear, PROJECTION_BIAS, 2.0 * en.slide_mps)
+                        en.escape_gain, 60, PROJECTION_SLACK_M if en.slot_projection else 0.0,
+                        PROJECTION_BIAS, 2.0 * en.slide_mps, en.obstacle_band_m,
+                        en.projection_horizon_s)
 
 
 def vehicle_setup(scn, *, duration_s=None, dt_control_s=None, variant=None) -> VehicleSetup:

@@ -85,3 +85,25 @@ def test_stale_within_3_periods_then_lost_then_recovered(paper_scenario):
     np.testing.assert_array_equal(known[CUT[0] + bound + 10], known[CUT[0] + bound + 100])
     for c in cores:
         assert np.isfinite(c.firmware.firmware_log()["u_W"]).all()
+
+
+def test_obstacle_velocity_is_differenced_from_the_fixes(paper_scenario):
+    """GIVEN OBSTACLE_DISTANCE_3D fixes every 2 ms on 1 ms stamps of a body moving at
+    (1, -0.5, 0.2) m/s WHEN the firmware takes them THEN its obstacle row holds the latest
+    centre and a velocity within 2 % (a difference of consecutive fixes would be 25 % off);
+    after a 1 s gap in the fixes the velocity restarts from zero (no stale difference)."""
+    from comms.hil import ObstacleMsg
+    from flightstack.firmware import VehicleCore
+    from flightstack.kernels import firmware_kernel
+
+    fw = VehicleCore(paper_scenario, 0, firmware_kernel(False), duration_s=0.1,
+                     noise=False).firmware
+    v = np.array([1.0, -0.5, 0.2])
+    p0 = np.array([10.0, 5.0, 3.0])
+    for k in range(200):
+        t = round(0.002 * k + 0.0007, 3)          # the message's millisecond stamp
+        fw.on_message(ObstacleMsg(t, p0 + v * (0.002 * k + 0.0007), 0))
+    np.testing.assert_allclose(fw.obs[0, :3], p0 + v * (0.002 * 199 + 0.0007))
+    np.testing.assert_allclose(fw.obs[0, 4:], v, rtol=0.02)
+    fw.on_message(ObstacleMsg(1.5, p0 + v * 1.5, 0))
+    assert not fw.obs[0, 4:].any()

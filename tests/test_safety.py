@@ -17,9 +17,11 @@ from flightstack.safety import (
     safe_acceleration,
 )
 
-SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200, 0.0, 0.0, 0.0)
-#: Extension P on: the projected slot 2.8 m beyond an obstacle's surface
-SPP = SP._replace(p_clear=2.8, p_bias=0.5, p_rate_max=1e9)
+SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200, 0.0, 0.0, 0.0, 0.0,
+                  0.0)
+#: Extension P on, its shell CLEAR = 2.8 m beyond an obstacle's surface
+SPP = SP._replace(p_slack=0.1, p_bias=0.5, p_rate_max=1e9)
+CLEAR = 2.8
 Z3 = np.zeros(3)
 
 
@@ -283,17 +285,18 @@ def _unit(v):
 @given(seed=st.integers(0, 2**31 - 1))
 def test_projected_slot_lies_on_the_shell_and_is_the_slot_outside(seed):
     """GIVEN a random obstacle, slot, slot velocity and vehicle WHEN the slot is projected
-    THEN inside the shell the projected slot is on it (|s' - c| = r + p_clear), outside it is
+    THEN inside the shell the projected slot is on it (|s' - c| = r + clear), outside it is
     the slot itself (shift and rate 0); everything finite."""
     rng = np.random.default_rng(seed)
     c = rng.uniform(-5, 5, 3)
     r = rng.uniform(0.5, 2.5)
-    big_r = r + SPP.p_clear
+    big_r = r + CLEAR
     s = c + _unit(rng.normal(size=3)) * rng.uniform(0.0, 1.5) * big_r
     v_s = rng.normal(size=3) * rng.choice([0.0, 0.1, 2.0])
     p_i = c + _unit(rng.normal(size=3)) * rng.uniform(0.0, 2.0) * big_r
     obs = np.array([[*c, r]])
-    shift, rate = projected_slot(p_i, rng.normal(size=3), s, v_s, obs, SPP)
+    shift, rate = projected_slot(p_i, rng.normal(size=3), s, v_s, rng.normal(size=3), obs, CLEAR,
+                                 SPP)
     assert np.all(np.isfinite(shift)) and np.all(np.isfinite(rate))
     if np.linalg.norm(s - c) >= big_r:
         assert not shift.any() and not rate.any()
@@ -310,14 +313,15 @@ def test_projected_slot_is_continuous_and_keeps_one_side_through_the_centre():
     shift of R (the slot at the centre); inside, the rate is the derivative of the shift."""
     c = np.array([0.0, 0.0, 5.0])
     obs = np.array([[*c, 2.0]])
-    big_r = 2.0 + SPP.p_clear
+    big_r = 2.0 + CLEAR
     v_s = np.array([2.0, 0.0, 0.0])
     dt = 0.01
     t = np.arange(-1.6 * big_r / 2.0, 1.6 * big_r / 2.0, dt)
     side = np.array([0.0, 1.0, 0.0])
     p_i = c + big_r * side
-    shifts = np.array([projected_slot(p_i, Z3, c + v_s * tk, v_s, obs, SPP)[0] for tk in t])
-    rates = np.array([projected_slot(p_i, Z3, c + v_s * tk, v_s, obs, SPP)[1] for tk in t])
+    out = [projected_slot(p_i, Z3, c + v_s * tk, v_s, side, obs, CLEAR, SPP) for tk in t]
+    shifts = np.array([o[0] for o in out])
+    rates = np.array([o[1] for o in out])
     sp = c + v_s * t[:, None] + shifts
     assert not shifts[0].any() and not shifts[-1].any()
     assert np.all(np.linalg.norm(sp - c, axis=1) >= big_r - 1e-9)
@@ -330,3 +334,49 @@ def test_projected_slot_is_continuous_and_keeps_one_side_through_the_centre():
     inner = np.flatnonzero(np.abs(2.0 * t) < 0.8 * big_r)[1:-1]
     central = (shifts[inner + 1] - shifts[inner - 1]) / (2 * dt)
     np.testing.assert_allclose(rates[inner], central, atol=0.05)
+
+
+def test_projected_slot_goes_round_the_outside_when_everything_is_on_one_line():
+    """GIVEN a slot climbing straight through a sphere's centre with its vehicle right below
+    on the same line, the slot 3 m out of the leader along +x WHEN it is projected THEN it goes
+    round on the +x side (the outside of the formation), whatever tiny offset the vehicle has."""
+    c = np.array([0.0, 0.0, 10.0])
+    obs = np.array([[*c, 1.0]])
+    v_s = np.array([0.0, 0.0, 1.5])
+    h_i = np.array([3.0, 0.0, 0.0])
+    for wobble in (np.zeros(3), np.array([-0.05, 0.03, 0.0]), np.array([0.02, -0.04, 0.0])):
+        for dz in (-2.5, -1.0, 0.0, 1.0):
+            p_i = c + np.array([0.0, 0.0, -3.0]) + wobble
+            shift, _ = projected_slot(p_i, Z3, c + np.array([0.0, 0.0, dz]), v_s, h_i, obs,
+                                      CLEAR, SPP)
+            assert shift[0] > 0.9 * np.linalg.norm(shift) > 0.0
+
+
+def test_projected_slot_looks_ahead_by_the_horizon_and_peaks_the_same():
+    """GIVEN a slot closing on a static sphere at 2 m/s, 0.5 m off its centre line WHEN it is
+    projected with a 1.5 s look-ahead THEN it is pushed out as soon as its closest approach
+    within 1.5 s lies inside the shell (with none, only once the slot itself is inside), by
+    at least as much as without, outside the shell, never more than the peak R - 0.5 m."""
+    c = np.array([0.0, 0.0, 5.0])
+    obs = np.array([[*c, 1.0]])
+    big_r = 1.0 + CLEAR
+    v_s = np.array([2.0, 0.0, 0.0])
+    side = np.array([0.0, 1.0, 0.0])
+    ahead = SPP._replace(p_horizon=1.5)
+    first_now = first_ahead = None
+    for tk in np.arange(-4.0, 0.01, 0.01):
+        s = c + 0.5 * side + v_s * tk
+        p_i = s.copy()
+        now, _ = projected_slot(p_i, v_s, s, v_s, side, obs, CLEAR, SPP)
+        la, _ = projected_slot(p_i, v_s, s, v_s, side, obs, CLEAR, ahead)
+        assert np.linalg.norm(la) >= np.linalg.norm(now) - 1e-12
+        assert np.linalg.norm(la) <= big_r - 0.5 + 1e-9
+        if la.any():
+            assert np.linalg.norm(s + la - c) >= big_r - 1e-9
+            first_ahead = tk if first_ahead is None else first_ahead
+        if now.any() and first_now is None:
+            first_now = tk
+    # the slot enters the shell where |x| = sqrt(R^2 - 0.5^2), its look-ahead 1.5 s (3 m) sooner
+    x_in = np.sqrt(big_r**2 - 0.25)
+    np.testing.assert_allclose(first_now, -x_in / 2.0, atol=0.011)
+    np.testing.assert_allclose(first_ahead, -x_in / 2.0 - 1.5, atol=0.011)
