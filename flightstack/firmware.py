@@ -6,18 +6,26 @@ neighbours' bus messages and returns the bytes to send and the message to publis
 Both run this code, so ``run`` and the replay agree sample for sample.
 
 Per HIL_SENSOR (time ``t_k`` from its ``time_usec``; ``dt`` from consecutive stamps, clamped to
-[0.2, 20] ms as PX4 does):
+[0.2, 20] ms as PX4 does), :meth:`Firmware.step` runs these stages, each a method that can be
+driven alone:
 
-1. attitude: HIL_STATE_QUATERNION's quaternion (``firmware.attitude = "truth"``) or the
-   gyro/accelerometer/magnetometer filter; Euler rates from the gyro, ``W(Theta)^-1 w_B``;
-2. position/velocity: filterpy KF (accelerometer predict, GPS update) or ground truth;
-3. rotor speeds: a first-order model of the commanded speeds (the vehicle file's motor time
+1. ``estimate`` -> :class:`Estimate`: attitude from HIL_STATE_QUATERNION's quaternion
+   (``firmware.attitude = "truth"``) or the gyro/accelerometer/magnetometer filter; Euler rates
+   from the gyro, ``W(Theta)^-1 w_B``; position/velocity from the filterpy KF (accelerometer
+   predict, GPS update) or ground truth;
+2. ``rotor_model``: a first-order model of the commanded speeds (the vehicle file's motor time
    constant) -- the applied force and torque the observers need (no ESC telemetry in HIL);
-4. observers Eq. (27), Eq. (36) (low-passed when the sensors are noisy);
-5. every ``firmware.position_divider`` steps: neighbour states and terms of the previous bus
-   step -> :func:`flightstack.distributed.vehicle_position_step`; every step
-   :func:`flightstack.distributed.vehicle_attitude_step` (Eq. (46), (50), mixer);
-6. rotor speeds -> normalised HIL_ACTUATOR_CONTROLS; this step's state and terms published.
+3. ``observe`` -> :class:`Disturbance`: observers Eq. (27), Eq. (36) (low-passed when the
+   sensors are noisy; restarted on the ground);
+4. every ``firmware.position_divider`` steps: ``take_neighbours`` (neighbour states and terms
+   of the previous bus step, link states), ``setpoint`` -> :class:`Setpoint` (the mode's:
+   the leader in FORMATION, a virtual leader in HOLD, TAKEOFF, LAND), ``position_control``
+   (:func:`flightstack.distributed.vehicle_position_step`, pure) and ``commit_position`` (the
+   law's state kept, the bus message built);
+5. every step ``attitude_control`` (:func:`flightstack.distributed.vehicle_attitude_step`:
+   Eq. (46), (50), mixer; pure);
+6. ``outputs``: rotor speeds -> normalised HIL_ACTUATOR_CONTROLS and the output stage (PWM);
+   ``update_status`` (what the autopilot reports, landing); ``log_sample``.
 """
 
 from __future__ import annotations
@@ -42,7 +50,14 @@ from comms.hil import (
 )
 from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
 from flightstack.chunklog import ChunkedLog
-from flightstack.distributed import LAW_EXCHANGE, LAW_JACOBI, LAW_SOLO, VehicleLawConfig
+from flightstack.distributed import (
+    LAW_EXCHANGE,
+    LAW_JACOBI,
+    LAW_SOLO,
+    AttitudeStepOutput,
+    PositionStepOutput,
+    VehicleLawConfig,
+)
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
 from flightstack.kernels import Kernel
@@ -97,6 +112,43 @@ class StepOut:
     actuator_bytes: bytes
     publish: NeighbourState | None
     controls: np.ndarray    # HIL_ACTUATOR_CONTROLS motors 0..3 (speed-linear, [0, 1])
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The estimation stage's result: one step's frozen input to the stages after it."""
+
+    t: float                # s, the HIL_SENSOR stamp
+    dt: float               # s, the step's period (clamped to [DT_MIN_S, DT_MAX_S])
+    first: bool             # the first step (no earlier stamp)
+    Theta: np.ndarray       # (3,) Euler angles, rad
+    Theta_dot: np.ndarray   # (3,) Euler rates W(Theta)^-1 w_B, rad/s
+    w_B: np.ndarray         # (3,) the gyro's body rate, rad/s
+    f_W: np.ndarray         # (3,) specific force in the world frame, m/s^2
+    p_W: np.ndarray         # (3,) position, m
+    v_W: np.ndarray         # (3,) velocity, m/s
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """The observers' estimates: force Eq. (27) (world) and torque Eq. (36)."""
+
+    d_hat: np.ndarray       # (3,) N
+    tau_d_hat: np.ndarray   # (3,) N m
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """The position law's inputs of one position step, as the mode sets them."""
+
+    p_apf: np.ndarray       # (N, 3) the positions the potential field avoids
+    v_apf: np.ndarray       # (N, 3) the velocities known
+    p_form: np.ndarray      # (N, 3) the states of the formation term
+    v_form: np.ndarray
+    p_t: np.ndarray         # (3,) target (the leader or the mode's virtual leader)
+    v_t: np.ndarray
+    a_t: np.ndarray
+    vcfg: VehicleLawConfig  # the law (LAW_SOLO in the solo modes)
 
 
 @dataclass
@@ -340,10 +392,35 @@ class Firmware(ChunkedLog):
 
         Returns ``(normalised commands (4,), message to publish or None)``; a message is
         published at position steps only (every ``firmware.position_divider`` steps).
+        The stages in order: estimation, rotor model, observers, at position steps the bus
+        intake, the mode's setpoint and the position law, then the attitude law, the outputs,
+        the status and the log.
         """
-        kern = self.kern
-        i = self.i
         self._apply_params()   # a PARAM_SET of the last step takes effect now
+        est = self.estimate(imu)
+        self.rotor_model(est)
+        # on the ground (disarmed, or idling in POSCTL) the observers do not integrate: the
+        # ground's reaction is not a disturbance to carry into the takeoff
+        dist = self.observe(est, grounded=not self.armed or self.mode == Mode.POSCTL)
+        msg = None
+        if self.is_position_step:
+            lost = self.take_neighbours(neighbours, est)
+            po = self.position_control(self.setpoint(est, lost))
+            msg = self.commit_position(po, est)
+        out = self.attitude_control(est, dist)
+        self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
+        controls, valid = self.outputs(out.omega_cmd, est.dt)
+        self.update_status(est, out, valid)
+        self.log_sample(est, dist, out)
+        self.k += 1
+        self.counters.steps += 1
+        return controls, msg
+
+    # --- stages (in the order `step` runs them) ----------------------------------------------
+    def estimate(self, imu: ImuMsg) -> Estimate:
+        """Estimation: the step's time and ``dt``, the attitude and Euler rates (truth or the
+        attitude filter), position and velocity (truth or the KF, with the pending GPS fix)."""
+        kern = self.kern
         first = self.t_prev_usec is None
         if first:
             dt = self.dt_nominal
@@ -351,7 +428,6 @@ class Firmware(ChunkedLog):
             dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
         self.t_prev_usec = imu.t_usec
         t = imu.t_usec * 1e-6
-        # 1. attitude and Euler rates
         if self.fw.attitude == "truth" and self.truth is not None:
             Theta = self.truth.Theta.copy()
         else:
@@ -361,7 +437,6 @@ class Firmware(ChunkedLog):
         Theta_dot = kern.solve3(kern.euler_rate_matrix(Theta), imu.w_B)
         R_WB = kern.rotation_matrix(Theta)
         f_W = R_WB @ imu.f_B
-        # 2. position and velocity
         if self.fw.estimator == "truth" and self.truth is not None:
             p_W, v_W = self.truth.p_W.copy(), self.truth.v_W.copy()
         else:
@@ -373,33 +448,39 @@ class Firmware(ChunkedLog):
                 self.last_gps = self.gps_pending
                 self.gps_pending = None
             p_W, v_W = self.kf.p_W, self.kf.v_W
-        # 3. rotor speeds: w_dot = (w_cmd - w) / tau_motor, exact over the period
-        if not first:
-            decay = math.exp(-dt / self.tau_motor)
+        return Estimate(t, dt, first, Theta, Theta_dot, imu.w_B, f_W, p_W, v_W)
+
+    def rotor_model(self, est: Estimate) -> None:
+        """Rotor speeds: ``w_dot = (w_cmd - w) / tau_motor``, exact over the period (the
+        observers' applied wrench; HIL has no ESC telemetry)."""
+        if not est.first:
+            decay = math.exp(-est.dt / self.tau_motor)
             self.omega_est = self.omega_cmd + (self.omega_est - self.omega_cmd) * decay
-        st1 = PlantState(p_W.reshape(1, 3), v_W.reshape(1, 3), Theta.reshape(1, 3),
-                         Theta_dot.reshape(1, 3), self.omega_est.reshape(1, 4))
+
+    def observe(self, est: Estimate, grounded: bool) -> Disturbance:
+        """Observers Eq. (27), Eq. (36) on the applied wrench of the modelled rotor speeds,
+        low-passed when the sensors are noisy; at the first step or ``grounded``: restarted
+        from the estimate, with zero disturbances."""
+        kern, dt = self.kern, est.dt
+        st1 = PlantState(est.p_W.reshape(1, 3), est.v_W.reshape(1, 3), est.Theta.reshape(1, 3),
+                         est.Theta_dot.reshape(1, 3), self.omega_est.reshape(1, 4))
         u_app, _T, _tauB = kern.applied_wrench(st1, self.plant1)
         tau_p = kern.tau_p_integrand(st1, self.plant1)
-        # 4. observers
-        # on the ground (disarmed, or idling in POSCTL) the observers do not integrate: the
-        # ground's reaction is not a disturbance to carry into the takeoff
-        grounded = not self.armed or self.mode == Mode.POSCTL
-        if first or grounded:
-            self.fobs = kern.force_observer_init(v_W.reshape(1, 3), np.zeros((1, 3)))
-            self.tobs = kern.torque_observer_init(Theta.reshape(1, 3),
-                                                  Theta_dot.reshape(1, 3),
+        if est.first or grounded:
+            self.fobs = kern.force_observer_init(est.v_W.reshape(1, 3), np.zeros((1, 3)))
+            self.tobs = kern.torque_observer_init(est.Theta.reshape(1, 3),
+                                                  est.Theta_dot.reshape(1, 3),
                                                   self.plant1.inertia, np.zeros((1, 3)))
             d_hat = np.zeros(3)
             tau_d_hat = np.zeros(3)
         else:
             int_tau_p = 0.5 * dt * (self.tau_p_prev + tau_p)
-            self.fobs, d1 = kern.force_observer_step(self.fobs, v_W.reshape(1, 3),
-                                                     f_W.reshape(1, 3), u_app,
+            self.fobs, d1 = kern.force_observer_step(self.fobs, est.v_W.reshape(1, 3),
+                                                     est.f_W.reshape(1, 3), u_app,
                                                      self.plant1.mass, self.g,
                                                      self.fobs_p, dt)
-            self.tobs, q1 = kern.torque_observer_step(self.tobs, Theta.reshape(1, 3),
-                                                      Theta_dot.reshape(1, 3), int_tau_p,
+            self.tobs, q1 = kern.torque_observer_step(self.tobs, est.Theta.reshape(1, 3),
+                                                      est.Theta_dot.reshape(1, 3), int_tau_p,
                                                       self.plant1.inertia, self.tobs_p, dt)
             d_hat, tau_d_hat = d1[0], q1[0]
             if self.lpf_wn > 0.0:
@@ -409,82 +490,112 @@ class Firmware(ChunkedLog):
                 tau_d_hat = self.tau_d_hat + a * (tau_d_hat - self.tau_d_hat)
         self.tau_p_prev = tau_p
         self.d_hat, self.tau_d_hat = d_hat, tau_d_hat
-        # 5. at position steps: neighbours of the previous bus step, leader, obstacle ->
-        #    Eq. (69) without -d_hat (held until the next position step)
-        msg = None
-        if self.is_position_step:
-            lost = []
-            for j, nb in neighbours.items():
-                age = self.bus_seq - nb.seq    # bus periods; 1 in lockstep
-                if link_state(age, self.dt_nominal * self.pos_div) == "fresh":
-                    self.p_known[j] = nb.p_W
-                    self.v_known[j] = nb.v_W
-                    self.r_all[j] = nb.r
-                    self.x_all[j] = nb.a
-                    state = "fresh"
-                else:
-                    state = self._degraded(j, nb, age, lost)
-                if self.link_state.get(j, "fresh") != state:
-                    self.link_events.append({"t_s": t, "seq": self.bus_seq, "vehicle": j,
-                                             "state": state, "age_periods": age})
-                self.link_state[j] = state
-            missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
-            if self.k > 0 and missing > 0:
-                self.counters.neighbour_missing += missing
-            self.last_missing = missing if self.k > 0 else 0
-            self.p_known[i] = p_W
-            self.v_known[i] = v_W
-            p_apf = self.p_known
-            if self.mode == Mode.FORMATION or self.ref_p is None:
-                p_t, v_t, a_t = self._leader_at(t)
-                e = p_W - p_t - self.vcfg.h[i]
-                self.last_e = math.sqrt(float(e @ e))
-                p_form, v_form, vcfg = self.p_known, self.v_known, self.vcfg
-                if lost:   # lost neighbours sit on their slots for the formation term
-                    p_form, v_form = self.p_known.copy(), self.v_known.copy()
-                    for j in lost:
-                        p_form[j] = p_t + self.vcfg.h[j]
-                        v_form[j] = v_t
+        return Disturbance(d_hat, tau_d_hat)
+
+    def take_neighbours(self, neighbours: dict[int, NeighbourState], est: Estimate) -> list[int]:
+        """Bus intake (position steps): the neighbours' states and terms of the previous bus
+        step into the known tables (fresh, or degraded: see `_degraded`), link transitions as
+        events, missing neighbours counted, this vehicle's estimate in its own row. Returns the
+        lost neighbours."""
+        i = self.i
+        lost: list[int] = []
+        for j, nb in neighbours.items():
+            age = self.bus_seq - nb.seq    # bus periods; 1 in lockstep
+            if link_state(age, self.dt_nominal * self.pos_div) == "fresh":
+                self.p_known[j] = nb.p_W
+                self.v_known[j] = nb.v_W
+                self.r_all[j] = nb.r
+                self.x_all[j] = nb.a
+                state = "fresh"
             else:
-                # a neighbour resting on the ground is not avoided in the solo modes: its spot
-                # is not this vehicle's, and its field would keep a lander hovering beside it
-                p_apf = self.p_known.copy()
-                for j in range(self.n):
-                    if j != i and self.p_known[j, 2] < LANDED_Z and \
-                            abs(self.v_known[j, 2]) < LANDED_VZ:
-                        p_apf[j] = NO_OBSTACLE_W * (2 + j)
-                # alone behind a virtual leader: the others on their slots (zero errors)
-                p_t, v_t, a_t = self._virtual_leader(t)
-                p_form = p_t[None, :] + self.vcfg.h
-                p_form[i] = p_W
-                v_form = np.tile(v_t, (self.n, 1))
-                v_form[i] = v_W
-                vcfg = self.vcfg._replace(law=LAW_SOLO)
-            po = kern.vehicle_position_step(p_apf, self.v_known, p_form, v_form, p_t,
-                                            v_t, a_t, self.obs, self.in_any,
-                                            self.in_obs, self.slide, self.r_all,
-                                            self.x_all, vcfg, self.apf, self.pos_p,
-                                            self.saf_p)
-            self.u_ff = po.u_ff_W
-            self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
-            self.slide = po.slide_axis
-            self.sigma = float(po.sigma)
-            self.r_all[i] = po.r
-            self.x_all[i] = po.x
-            # NaN / inf anywhere make the sum non-finite
-            valid = math.isfinite(float(po.u_ff_W.sum() + po.x.sum()))
-            flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if po.in_any > 0.5 else 0)
-            msg = NeighbourState(i, self.bus_seq, t, tuple(p_W), tuple(v_W), tuple(po.r),
-                                 tuple(po.x), flags)
-        out = kern.vehicle_attitude_step(self.u_ff, d_hat, Theta, Theta_dot, tau_d_hat,
-                                         self.filt_x, self.filt_xd, self.vcfg, self.att_p,
-                                         dt)
-        self.filt_x, self.filt_xd = out.filt_x, out.filt_xd
-        # 6. commands as the wire carries them (float32), and the rotor model's input;
-        #    disarmed: zero (the ESCs stop the rotors); armed in POSCTL: zero too (idle)
-        valid = math.isfinite(float(out.omega_cmd.sum()))
+                state = self._degraded(j, nb, age, lost)
+            if self.link_state.get(j, "fresh") != state:
+                self.link_events.append({"t_s": est.t, "seq": self.bus_seq, "vehicle": j,
+                                         "state": state, "age_periods": age})
+            self.link_state[j] = state
+        missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
+        if self.k > 0 and missing > 0:
+            self.counters.neighbour_missing += missing
+        self.last_missing = missing if self.k > 0 else 0
+        self.p_known[i] = est.p_W
+        self.v_known[i] = est.v_W
+        return lost
+
+    def setpoint(self, est: Estimate, lost: list[int]) -> Setpoint:
+        """The mode's setpoint for the position law. FORMATION: the leader (extrapolated), the
+        known states, the ``lost`` neighbours on their slots (and the distance to this
+        vehicle's slot as ``last_e``). HOLD, TAKEOFF, LAND: alone behind the virtual leader
+        (`_virtual_leader`), the others on their slots, grounded neighbours not avoided."""
+        i, p_W, v_W = self.i, est.p_W, est.v_W
+        p_apf = self.p_known
+        if self.mode == Mode.FORMATION or self.ref_p is None:
+            p_t, v_t, a_t = self._leader_at(est.t)
+            e = p_W - p_t - self.vcfg.h[i]
+            self.last_e = math.sqrt(float(e @ e))
+            p_form, v_form, vcfg = self.p_known, self.v_known, self.vcfg
+            if lost:   # lost neighbours sit on their slots for the formation term
+                p_form, v_form = self.p_known.copy(), self.v_known.copy()
+                for j in lost:
+                    p_form[j] = p_t + self.vcfg.h[j]
+                    v_form[j] = v_t
+        else:
+            # a neighbour resting on the ground is not avoided in the solo modes: its spot
+            # is not this vehicle's, and its field would keep a lander hovering beside it
+            p_apf = self.p_known.copy()
+            for j in range(self.n):
+                if j != i and self.p_known[j, 2] < LANDED_Z and \
+                        abs(self.v_known[j, 2]) < LANDED_VZ:
+                    p_apf[j] = NO_OBSTACLE_W * (2 + j)
+            # alone behind a virtual leader: the others on their slots (zero errors)
+            p_t, v_t, a_t = self._virtual_leader(est.t)
+            p_form = p_t[None, :] + self.vcfg.h
+            p_form[i] = p_W
+            v_form = np.tile(v_t, (self.n, 1))
+            v_form[i] = v_W
+            vcfg = self.vcfg._replace(law=LAW_SOLO)
+        return Setpoint(p_apf, self.v_known, p_form, v_form, p_t, v_t, a_t, vcfg)
+
+    def position_control(self, sp: Setpoint) -> PositionStepOutput:
+        """The position law (Eq. (69) without -d_hat) on the setpoint, the sensed obstacles and
+        the law's state of the last position step; changes nothing (`commit_position` does)."""
+        return self.kern.vehicle_position_step(sp.p_apf, sp.v_apf, sp.p_form, sp.v_form,
+                                               sp.p_t, sp.v_t, sp.a_t, self.obs, self.in_any,
+                                               self.in_obs, self.slide, self.r_all,
+                                               self.x_all, sp.vcfg, self.apf, self.pos_p,
+                                               self.saf_p)
+
+    def commit_position(self, po: PositionStepOutput, est: Estimate) -> NeighbourState:
+        """Keep the position law's result (``u_ff`` held until the next position step, the law's
+        state, this vehicle's terms) and return the bus message to publish."""
+        i = self.i
+        self.u_ff = po.u_ff_W
+        self.in_any, self.in_obs = float(po.in_any), float(po.in_obs)
+        self.slide = po.slide_axis
+        self.sigma = float(po.sigma)
+        self.r_all[i] = po.r
+        self.x_all[i] = po.x
+        # NaN / inf anywhere make the sum non-finite
+        valid = math.isfinite(float(po.u_ff_W.sum() + po.x.sum()))
+        flags = (FLAG_VALID if valid else 0) | (FLAG_IN_FIELD if po.in_any > 0.5 else 0)
+        return NeighbourState(i, self.bus_seq, est.t, tuple(est.p_W), tuple(est.v_W),
+                              tuple(po.r), tuple(po.x), flags)
+
+    def attitude_control(self, est: Estimate, dist: Disturbance) -> AttitudeStepOutput:
+        """The attitude law (Eq. (46), (50), mixer) on the held ``u_ff``, the disturbance
+        estimates and the command filter's state; changes nothing (the caller keeps the
+        filter state of the result)."""
+        return self.kern.vehicle_attitude_step(self.u_ff, dist.d_hat, est.Theta, est.Theta_dot,
+                                               dist.tau_d_hat, self.filt_x, self.filt_xd,
+                                               self.vcfg, self.att_p, est.dt)
+
+    def outputs(self, omega_cmd: np.ndarray, dt: float) -> tuple[np.ndarray, bool]:
+        """Output stage: the commanded rotor speeds as the wire carries them (float32) and the
+        rotor model's input; disarmed: zero (the ESCs stop the rotors); armed in POSCTL: zero
+        too (idle); then the hardware outputs (normalised and PWM, in the chosen motor order).
+        Returns ``(HIL controls (4,), whether the command was finite)``."""
+        valid = math.isfinite(float(omega_cmd.sum()))
         if self.armed and valid and self.mode != Mode.POSCTL:
-            controls, self.omega_cmd = hil_command_as_sent(out.omega_cmd, self.omega_min,
+            controls, self.omega_cmd = hil_command_as_sent(omega_cmd, self.omega_min,
                                                            self.omega_max)
         elif self.armed and valid:
             controls = np.zeros(4)
@@ -492,7 +603,6 @@ class Firmware(ChunkedLog):
         else:
             controls = np.zeros(4)
             self.omega_cmd = np.zeros(4)
-        # the hardware outputs (output stage): normalised and PWM, in the chosen motor order
         self.out_state, out_norm, pwm = output_step(self.out_state, self.omega_cmd,
                                                     self.armed and valid, self.out_p, dt)
         if self.motor_frame == "paper":
@@ -500,27 +610,36 @@ class Firmware(ChunkedLog):
         else:
             self.out_norm = reorder(out_norm, self.motor_frame)
             self.pwm_us = reorder(pwm, self.motor_frame)
+        return controls, valid
+
+    def update_status(self, est: Estimate, out: AttitudeStepOutput, valid: bool) -> None:
+        """What the autopilot reports (`VehicleCore.snapshot`) and whether LAND has landed."""
+        p_W, v_W = est.p_W, est.v_W
         if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < LANDED_VZ:
             self.landed = True
-        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, Theta, imu.w_B
+        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, est.Theta, est.w_B
         self.last_valid, self.last_sat = valid, bool(out.sat.any())
+
+    def log_sample(self, est: Estimate, dist: Disturbance, out: AttitudeStepOutput) -> None:
+        """Logging: every ``log_every`` steps one sample of `FIRMWARE_FIELDS` (flushed to the
+        record sink when the chunk is full)."""
         if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
             j = self.n_logged
             lg = self.log
-            lg["t"][j] = t
+            lg["t"][j] = est.t
             lg["Theta_d"][j] = out.Theta_d
             lg["u_W"][j] = out.u_W
             lg["thrust_cmd"][j] = out.thrust
             lg["tau_B"][j] = out.tau_B
             lg["omega_cmd"][j] = self.omega_cmd
             lg["rotor_sat"][j] = out.sat
-            lg["d_hat_W"][j] = d_hat
-            lg["tau_d_hat"][j] = tau_d_hat
+            lg["d_hat_W"][j] = dist.d_hat
+            lg["tau_d_hat"][j] = dist.tau_d_hat
             lg["sigma"][j] = self.sigma
-            lg["p_hat_W"][j] = p_W
-            lg["v_hat_W"][j] = v_W
-            lg["Theta_hat"][j] = Theta
-            lg["x_term"][j] = self.x_all[i]
+            lg["p_hat_W"][j] = est.p_W
+            lg["v_hat_W"][j] = est.v_W
+            lg["Theta_hat"][j] = est.Theta
+            lg["x_term"][j] = self.x_all[self.i]
             lg["pwm_us"][j] = self.pwm_us
             lg["out_norm"][j] = self.out_norm
             lg["armed"][j] = float(self.armed)
@@ -529,9 +648,6 @@ class Firmware(ChunkedLog):
             self.n_recorded += 1
             if self.sink is not None and self.n_logged == len(lg["t"]):
                 self.flush_log()
-        self.k += 1
-        self.counters.steps += 1
-        return controls, msg
 
     def firmware_log(self) -> dict[str, np.ndarray]:
         """The recorded channels, trimmed to the samples logged so far."""
