@@ -200,7 +200,7 @@ class Autopilot:
     """Arming, mode, parameters, commands and telemetry streams of vehicle ``vehicle_id``."""
 
     vehicle_id: int
-    params: object                      # flightstack.params.ParamTable
+    params: object                      # flightstack.paramtable.ParamTable
     tangent: LocalTangent
     armed: bool = False
     mode: Mode = Mode.FORMATION

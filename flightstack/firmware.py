@@ -61,7 +61,8 @@ from flightstack.distributed import (
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
 from flightstack.kernels import Kernel
-from flightstack.params import ParamTable, param_specs
+from flightstack.params import param_specs
+from flightstack.paramtable import ParamTable
 from flightstack.setup import vehicle_setup
 from mixers.airframe import PlantParams, PlantState
 from mixers.output import OutputParams, initial_output_state, output_step, reorder

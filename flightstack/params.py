@@ -1,10 +1,12 @@
 """The MAVLink parameter table of a vehicle: one table -> the parameter protocol and its docs.
 
 Each vehicle process is a MAVLink autopilot whose gains and limits are MAVLink parameters. This
-module holds the ONE table of them (name, group, unit, range, default, target): the firmware
-serves it with the parameter protocol (``param_count`` / ``param_index``, PARAM_SET validated
-by :meth:`ParamTable.set`), copies it into the frozen NamedTuples the math kernels take
-(:meth:`ParamTable.apply`), saves and loads it in MAVProxy's file format, and generates
+module holds the ONE table of them (name, group, unit, range, default, target) as data:
+:func:`param_specs` gives a scenario's :class:`ParamSpec` rows. The live values are a
+:class:`flightstack.paramtable.ParamTable`: the firmware serves it with the parameter protocol
+(``param_count`` / ``param_index``, PARAM_SET validated by its ``set``) and copies it into the
+frozen NamedTuples the math kernels take (its ``apply``); :mod:`flightstack.paramfile` saves and
+loads it in MAVProxy's file format, and :mod:`flightstack.paramdoc` generates
 ``docs/parameters.md`` (``python -m flightstack.params``).
 
 The control law is Huang et al. 2020, "Finite-time formation tracking control with collision
@@ -27,8 +29,6 @@ APF_DELTA_*, APF_KAPPA_*`` -> ``APFParams.d_*, delta_*, kappa_*``; ``k11..k14, a
 ``TorqueObserverParams``. The engineered limits (``e_max``, ``apf_max``, ``apf_rate_max``,
 ``hysteresis``, ``local_apf``, ``wn``, ``tilt_max``, ``ua3_min``), the loop rate, firmware
 settings and motor outputs are not in the paper.
-
-Plain Python (not a kernel): the firmware calls it between loop iterations, never inside one.
 """
 
 from __future__ import annotations
@@ -36,11 +36,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-import typing
 from dataclasses import dataclass
-from pathlib import Path
-
-import numpy as np
 
 from flightstack.errors import ConfigError
 
@@ -48,10 +44,6 @@ from flightstack.errors import ConfigError
 MAV_PARAM_TYPE_REAL32 = 9
 #: Longest MAVLink ``param_id`` (char[16], not NUL-terminated when 16 long).
 PARAM_ID_LEN = 16
-#: Two values closer than this count as equal on load (MAVProxy's ``MAVParmDict.mindelta``).
-LOAD_MIN_DELTA = 1e-6
-#: NamedTuple prefixes of :meth:`ParamTable.apply`, in its argument order.
-TUPLE_PREFIXES = ("pos", "att", "apf", "fobs", "tobs")
 
 _DEG = math.pi / 180.0  # math.radians(x) is x * (pi / 180) in CPython: the same float
 
@@ -349,325 +341,10 @@ def param_specs(scn) -> tuple[ParamSpec, ...]:
     return tuple(specs)
 
 
-def _field_types(nt: tuple) -> dict[str, type]:
-    hints = typing.get_type_hints(type(nt))
-    return {f: hints.get(f, float) for f in nt._fields}
-
-
-def _as_type(value: float, tp: type):
-    if tp is bool:
-        return bool(value)
-    if tp is int:
-        return int(value)
-    return float(value)
-
-
-class ParamTable:
-    """The live parameter values of one vehicle; the index order is the ``param_index``."""
-
-    def __init__(self, specs) -> None:
-        specs = tuple(specs)
-        self._specs = {s.name: s for s in specs}
-        if len(self._specs) != len(specs):
-            raise ValueError("parameter names must be unique")
-        self._names = [s.name for s in specs]
-        self._index = {n: i for i, n in enumerate(self._names)}
-        self._values = {s.name: float(s.default) for s in specs}
-        self._by_target = {s.target: s.name for s in specs}
-        self._version = 0
-
-    @property
-    def count(self) -> int:
-        """``param_count``: the number of parameters."""
-        return len(self._names)
-
-    @property
-    def names(self) -> list[str]:
-        """Parameter names in ``param_index`` order (a copy)."""
-        return list(self._names)
-
-    @property
-    def version(self) -> int:
-        """Increments on every successful :meth:`set` (the firmware rebuilds on change)."""
-        return self._version
-
-    @property
-    def specs(self) -> tuple[ParamSpec, ...]:
-        """The specs in ``param_index`` order."""
-        return tuple(self._specs[n] for n in self._names)
-
-    def spec(self, name: str) -> ParamSpec:
-        """The spec of ``name`` (KeyError if unknown)."""
-        return self._specs[name]
-
-    def get(self, name: str) -> float:
-        """Current value of ``name`` (KeyError if unknown)."""
-        return self._values[name]
-
-    def index(self, name: str) -> int:
-        """``param_index`` of ``name`` (KeyError if unknown)."""
-        return self._index[name]
-
-    def by_index(self, i: int) -> tuple[str, float]:
-        """``(name, value)`` at ``param_index`` ``i`` (IndexError if out of range)."""
-        if not 0 <= i < len(self._names):
-            raise IndexError(f"param_index {i} outside [0, {len(self._names) - 1}]")
-        name = self._names[i]
-        return name, self._values[name]
-
-    def check(self, name: str, value) -> tuple[bool, str, float]:
-        """``(acceptable?, reason if not, value to store)`` for ``set(name, value)``."""
-        spec = self._specs.get(name)
-        if spec is None:
-            return False, f"unknown parameter {name!r}", math.nan
-        if spec.read_only:
-            return False, f"{name} is read-only", math.nan
-        try:
-            v = float(value)
-        except (TypeError, ValueError):
-            return False, f"{name}: value {value!r} is not a number", math.nan
-        if not math.isfinite(v):
-            return False, f"{name}: value {v!r} is not finite", math.nan
-        if not spec.min <= v <= spec.max:
-            # A bound typed on a ground station arrives as float32: float32(0.99) > 0.99.
-            v32 = np.float32(v)
-            if v32 == np.float32(spec.min):
-                v = spec.min
-            elif v32 == np.float32(spec.max):
-                v = spec.max
-            else:
-                return False, (f"{name}: {v:g} outside [{spec.min:g}, {spec.max:g}]"
-                               f"{' ' + spec.unit if spec.unit else ''}"), math.nan
-        if spec.integer and v != round(v):
-            return False, f"{name}: {v:g} is not an integer", math.nan
-        for lower, upper in CONSTRAINTS:
-            if name in (lower, upper) and lower in self._values and upper in self._values:
-                lo = v if name == lower else self._values[lower]
-                hi = v if name == upper else self._values[upper]
-                if not lo < hi:
-                    return False, (f"{name}: {v:g} would break {lower} < {upper} "
-                                   f"({lo:g} >= {hi:g})"), math.nan
-        return True, "", v
-
-    def set(self, name: str, value) -> tuple[bool, str]:
-        """PARAM_SET: ``(applied?, reason if refused)``; a refused set keeps the old value.
-
-        Refused: unknown name, read-only, non-number or non-finite value, outside the inclusive
-        ``[min, max]`` (a float32 rounding of a bound snaps to the bound), non-integer value of
-        an integer parameter, or a broken :data:`CONSTRAINTS` pair.
-        """
-        ok, reason, v = self.check(name, value)
-        if not ok:
-            return False, reason
-        self._values[name] = v
-        self._version += 1
-        return True, ""
-
-    def value_of(self, target: str) -> float:
-        """The value a target gets, ``param value * scale`` (KeyError if no parameter has it)."""
-        name = self._by_target[target]
-        return self._values[name] * self._specs[name].scale
-
-    def apply(self, pos_p, att_p, apf_p, fobs_p, tobs_p):
-        """The five kernel NamedTuples with every targeted field replaced (``_replace``).
-
-        Fields no parameter targets keep the given value; bool/int fields get bool/int.
-        """
-        tuples = dict(zip(TUPLE_PREFIXES, (pos_p, att_p, apf_p, fobs_p, tobs_p), strict=True))
-        changes: dict[str, dict] = {p: {} for p in TUPLE_PREFIXES}
-        types_ = {p: _field_types(nt) for p, nt in tuples.items()}
-        for name in self._names:
-            spec = self._specs[name]
-            prefix, _, fld = spec.target.partition(".")
-            if prefix not in tuples:
-                continue
-            if fld not in types_[prefix]:
-                raise ValueError(f"{name}: {type(tuples[prefix]).__name__} has no field {fld!r}")
-            changes[prefix][fld] = _as_type(self._values[name] * spec.scale, types_[prefix][fld])
-        out = tuple(tuples[p]._replace(**changes[p]) for p in TUPLE_PREFIXES)
-        return out
-
-
-# --------------------------------------------------------------------------------------------
-# Files: MAVProxy's `param save` / `param load` format (pymavlink.mavparm.MAVParmDict).
-
-
-def format_params(table: ParamTable) -> str:
-    """The text MAVProxy's ``param save`` writes: sorted names, ``"%-16.16s %f"`` per line."""
-    lines = [f"{name:<16.16s} {table.get(name):f}\n" for name in sorted(table.names)]
-    return "".join(lines)
-
-
-def save_params(table: ParamTable, path) -> None:
-    """Write ``table`` to ``path`` in MAVProxy's parameter-file format."""
-    Path(path).write_text(format_params(table), encoding="ascii")
-
-
-def _parse_line(raw: str) -> tuple[str, str] | tuple[None, None] | tuple[str, None]:
-    # As MAVProxy: a '#' starts a comment anywhere, commas count as blanks.
-    line = raw.split("#")[0].strip().replace(",", " ")
-    if not line:
-        return None, None
-    parts = line.split()
-    if len(parts) != 2:
-        return line, None
-    return parts[0], parts[1]
-
-
-def _number(text: str) -> float | None:
-    try:
-        if text.lower().startswith("0x"):
-            return float(int(text[2:], 16))
-        return float(text)
-    except ValueError:
-        return None
-
-
-def load_params_text(table: ParamTable, text: str) -> list[tuple[str, str]]:
-    """Apply the lines of a parameter file; return the refused lines as ``(name, reason)``.
-
-    A value within :data:`LOAD_MIN_DELTA` of the current one is skipped, not set (as MAVProxy
-    does), so a file saved from the vehicle loads back even with its read-only parameters.
-    Lines refused only by a :data:`CONSTRAINTS` pair are retried once the others are in.
-    """
-    refused: list[tuple[str, str]] = []
-    pending: list[tuple[str, float]] = []
-    first_line: dict[str, int] = {}
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        name, value_text = _parse_line(raw)
-        if name is None:
-            continue
-        if name in first_line:
-            refused.append((name, f"{name}: duplicate (line {lineno}; first on line "
-                                  f"{first_line[name]}): which value is meant?"))
-            continue
-        first_line[name] = lineno
-        if value_text is None:
-            refused.append((name, f"invalid line {raw.strip()!r}: expected 'NAME VALUE'"))
-            continue
-        value = _number(value_text)
-        if value is None:
-            refused.append((name, f"{name}: value {value_text!r} is not a number"))
-            continue
-        if name in table.names and math.isfinite(value) and \
-                abs(table.get(name) - value) <= LOAD_MIN_DELTA:
-            continue
-        pending.append((name, value))
-    progress = True
-    while pending and progress:
-        progress = False
-        retry: list[tuple[str, float]] = []
-        for name, value in pending:
-            ok, reason = table.set(name, value)
-            if ok:
-                progress = True
-            elif " would break " in reason:
-                retry.append((name, value))
-            else:
-                refused.append((name, reason))
-        pending = retry
-    for name, value in pending:
-        refused.append((name, table.set(name, value)[1]))
-    return refused
-
-
-def load_params(table: ParamTable, path) -> list[tuple[str, str]]:
-    """Load a MAVProxy parameter file into ``table``; return the refused ``(name, reason)``.
-
-    Raises ConfigError when the file cannot be read or is not UTF-8 text."""
-    try:
-        raw = Path(path).read_bytes()
-    except OSError as exc:
-        raise ConfigError(str(path), "<file>", str(path),
-                          f"cannot read: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ConfigError(str(path), "<file>", str(path),
-                          f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset "
-                          f"{exc.start}): a parameter file holds NAME VALUE lines") from None
-    return load_params_text(table, text)
-
-
-# --------------------------------------------------------------------------------------------
-# docs/parameters.md
-
-
-def _fmt(v: float) -> str:
-    return format(v, ".10g")
-
-
-_HEADER = """\
-# Vehicle parameters
-
-Generated by `python -m flightstack.params` (`flightstack/params.py`, scenario `{scenario}`);
-do not edit by hand. Each vehicle process (`flightstack vehicle --id I`) is a MAVLink autopilot
-serving these parameters; their defaults are the values `flightstack sim` flies (the scenario's
-engineered variant).
-
-## Protocol
-- **Listing.** PARAM_REQUEST_LIST is answered with one PARAM_VALUE per parameter,
-  `param_count` = {count} and `param_index` = the row order of the table below (sorted by group,
-  then name). PARAM_REQUEST_READ takes a `param_id` or a `param_index`.
-- **Names** are at most 16 characters, upper case, `GROUP_...`; a 16-character `param_id` is
-  not NUL-terminated (MAVLink char[16]).
-- **Encoding.** Every value travels as a float32, `param_type` MAV_PARAM_TYPE_REAL32 (9),
-  integer parameters included: an integer parameter's value is a whole float (exact up to 2^24).
-  The vehicle keeps float64; a ground station sees the float32 rounding.
-- **PARAM_SET** is validated: an unknown name, a read-only parameter, a value that is not a
-  finite number, outside the inclusive range, not whole for an integer parameter, or that breaks
-  a sensing radius > danger radius or MOT_PWM_MIN < MOT_PWM_MAX pair is refused and the old value
-  kept. A value whose float32 equals a bound's float32 is taken as that bound (a ground station
-  sends float32(0.99) > 0.99). Either way the vehicle answers with PARAM_VALUE holding the
-  value in force; the refusal's reason is meant for a STATUSTEXT.
-- **Applied** from the next loop iteration: a successful set increments the table's version;
-  the loop rebuilds its kernel parameters when the version changed, never in the middle of one.
-- **Read-only** parameters (marked RO) describe the vehicle or the scenario (loop rate, rotor
-  limits, bus divider) and are refused by PARAM_SET.
-- **Files** use MAVProxy's format: `param save FILE` writes one `NAME VALUE` line per parameter
-  (name padded to 16, value printed with `%f`, sorted by name); `param load FILE` reads it,
-  ignoring `#` comments and blank lines. Six decimals: values below 1e-6 do not survive a file.
-
-## Parameters
-| name | group | unit | range | default | target | description |
-|---|---|---|---|---|---|---|
-"""
-
-
-def parameters_markdown(scn) -> str:
-    """The Markdown of ``docs/parameters.md`` for scenario ``scn``."""
-    specs = param_specs(scn)
-    out = [_HEADER.format(scenario=getattr(scn, "name", "?"), count=len(specs))]
-    for s in specs:
-        flags = []
-        if s.integer:
-            flags.append("integer")
-        if s.read_only:
-            flags.append("RO")
-        rng = f"{_fmt(s.min)} .. {_fmt(s.max)}"
-        target = s.target if s.scale == 1.0 else f"{s.target} (x {s.scale:.10g})"
-        doc = s.doc + (f" ({', '.join(flags)})" if flags else "")
-        doc = doc.replace("|", "\\|")  # a bar inside a cell would end it
-        out.append(f"| `{s.name}` | {s.group} | {s.unit or '-'} | {rng} | {_fmt(s.default)} | "
-                   f"`{target}` | {doc} |\n")
-    out.append("\n## Why the ranges\n")
-    out.append("Where the scenario's metadata gives a bound (`> 0`, `< 1`, ...) the range keeps "
-               "it; every other bound has its reason here.\n\n")
-    by_note: dict[str, list[str]] = {}
-    for s in specs:
-        by_note.setdefault(range_note_key(s.name), []).append(s.name)
-    for key, names in by_note.items():
-        out.append(f"- {', '.join(f'`{n}`' for n in names)}: {RANGE_NOTES[key]}.\n")
-    return "".join(out)
-
-
-def write_parameters_md(scn, path) -> None:
-    """Write :func:`parameters_markdown` of ``scn`` to ``path``."""
-    Path(path).write_text(parameters_markdown(scn), encoding="utf-8")
-
-
 def main(argv: list[str] | None = None) -> int:
-    """``python -m flightstack.params [SCENARIO]``: print the parameter Markdown."""
+    """``python -m flightstack.params [SCENARIO]``: print the parameter Markdown
+    (:func:`flightstack.paramdoc.parameters_markdown`)."""
+    from flightstack.paramdoc import parameters_markdown
     from flightstack.scenario import load_scenario
 
     args = sys.argv[1:] if argv is None else argv

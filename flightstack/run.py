@@ -328,7 +328,9 @@ def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True,
 
 def _params_check(scn, params_file: str) -> None:
     """Refuse a bad parameter file here, before any process starts."""
-    from flightstack.params import ParamTable, load_params, param_specs
+    from flightstack.paramfile import load_params
+    from flightstack.params import param_specs
+    from flightstack.paramtable import ParamTable
 
     if not Path(params_file).is_file():
         raise ConfigError(str(params_file), "<file>", str(params_file), "no such file")

@@ -36,7 +36,7 @@ from comms.gcs import GcsLink, read_gcs_key_file
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.kernels import firmware_kernel
-from flightstack.params import load_params
+from flightstack.paramfile import load_params
 from flightstack.record import (
     EXIT_NO_SPACE,
     RecordWriter,

@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from comms.frames import LocalTangent
 from comms.mavlink import mav
 from flightstack.autopilot import DEFAULT_INTERVALS_US, Autopilot, Mode, Snapshot
-from flightstack.params import ParamTable, param_specs
+from flightstack.params import param_specs
+from flightstack.paramtable import ParamTable
 
 GCS = mav.MAVLink(None, srcSystem=255, srcComponent=190)
 

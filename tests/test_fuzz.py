@@ -415,7 +415,8 @@ def test_autopilot_never_raises_and_keeps_its_state_sane(paper_scenario, frames)
     replies, then streams telemetry THEN nothing raises, every parameter stays finite and in
     its range, the takeoff altitude and stream intervals stay in range."""
     from flightstack.autopilot import DEFAULT_INTERVALS_US, INTERVAL_MAX_US, Autopilot, Snapshot
-    from flightstack.params import ParamTable, param_specs
+    from flightstack.params import param_specs
+    from flightstack.paramtable import ParamTable
 
     ap = Autopilot(0, ParamTable(param_specs(paper_scenario)), TANGENT)
     rx = mav.MAVLink(None)

@@ -14,7 +14,8 @@ from comms.frames import LocalTangent
 from comms.gcs import MAX_PEERS, GcsLink
 from comms.mavlink import mav
 from flightstack.autopilot import Autopilot, Mode, Snapshot
-from flightstack.params import ParamTable, param_specs
+from flightstack.params import param_specs
+from flightstack.paramtable import ParamTable
 from flightstack.vehicle import serve_gcs
 
 # isort: split

@@ -24,7 +24,9 @@ import pytest
 from flights import kill_pids, paper_on_ports, pid_alive, wait_in_flight
 
 import comms.mavlink  # noqa: F401 - MAVLink 2 (MAVLINK20) for the pymavlink clients below
-from flightstack.params import ParamTable, load_params, param_specs
+from flightstack.paramfile import load_params
+from flightstack.params import param_specs
+from flightstack.paramtable import ParamTable
 from flightstack.scenario import load_scenario
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]

@@ -23,7 +23,8 @@ import warnings
 
 import pytest
 
-from flightstack.params import ParamTable, param_specs
+from flightstack.params import param_specs
+from flightstack.paramtable import ParamTable
 from flightstack.scenario import load_scenario
 
 with warnings.catch_warnings():

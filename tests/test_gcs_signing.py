@@ -24,7 +24,8 @@ from comms.gcs import (
 from comms.mavlink import mav
 from flightstack.autopilot import Autopilot, Mode
 from flightstack.errors import ConfigError
-from flightstack.params import ParamTable, param_specs
+from flightstack.params import param_specs
+from flightstack.paramtable import ParamTable
 
 KEY = GcsKey.from_passphrase("correct horse battery staple")
 OTHER = GcsKey.from_passphrase("another swarm")

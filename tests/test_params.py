@@ -1,4 +1,5 @@
-"""The MAVLink parameter table (flightstack.params): names, defaults, PARAM_SET, files, docs.
+"""The MAVLink parameter table (flightstack.params, .paramtable, .paramfile, .paramdoc): names,
+defaults, PARAM_SET, files, docs.
 
 The oracle for defaults and targets is :func:`flightstack.sim.build` (the engineered variant):
 applying the untouched table to NaN-filled NamedTuples must give build's tuples field by field.
@@ -21,6 +22,9 @@ from hypothesis import strategies as st
 
 from flightstack import params as prm
 from flightstack.errors import ConfigError
+from flightstack.paramdoc import parameters_markdown, write_parameters_md
+from flightstack.paramfile import load_params, save_params
+from flightstack.paramtable import TUPLE_PREFIXES, ParamTable
 
 #: ``%f`` keeps 6 decimals: a saved value is within half a unit of the 6th decimal (+ float
 #: rounding of the decimal string), hence this round-trip tolerance.
@@ -86,7 +90,7 @@ def test_names_groups_order_and_indices(specs):
         assert re.fullmatch(r"[A-Z][A-Z0-9]*_[A-Z0-9_]+", s.name), s.name
         assert s.name.split("_", 1)[0] == s.group
     assert [(s.group, s.name) for s in specs] == sorted((s.group, s.name) for s in specs)
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     assert table.count == len(specs) == len(table.names)
     assert table.names == names
     for i, name in enumerate(names):
@@ -138,7 +142,7 @@ def test_apply_untouched_reproduces_sim_build(specs, built):
     THEN each of PositionParams, AttitudeParams, APFParams, Force/TorqueObserverParams equals
     flightstack.sim.build's engineered tuple field by field, exactly and with the same type
     (no field left NaN: every field has a parameter)."""
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     got = table.apply(*_blank_tuples())
     want = _built_tuples(built)
     for g, w in zip(got, want, strict=True):
@@ -154,7 +158,7 @@ def test_scalar_targets_match_sim_build(scn, specs, built):
     THEN they equal what build() / the scenario use (loop rate to its 1 uHz rounding)."""
     cfg = built[1]
     af = scn.airframe
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     assert table.value_of("fw.position_divider") == cfg.pos_div
     assert table.value_of("fw.observer_lpf_wn") == scn.firmware.observer_lpf_wn
     assert table.value_of("fw.bus_timeout_s") == scn.firmware.bus_timeout_s
@@ -209,7 +213,7 @@ def test_set_refuses_and_keeps_old_value(specs, name, value, words):
     non-integer / constraint-breaking value
     THEN it is refused with a reason naming the problem, the value, the version and apply()'s
     output are unchanged."""
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     before = {n: table.get(n) for n in table.names}
     out_before = table.apply(*_blank_tuples())
     ok, reason = table.set(name, value)
@@ -226,7 +230,7 @@ def test_tilt_max_set_changes_exactly_its_field(specs):
     """GIVEN the default table WHEN ATT_TILT_MAX is set to 30 deg
     THEN apply() gives tilt_max = radians(30) and every other field of the five tuples is
     unchanged; version goes 0 -> 1."""
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     base = table.apply(*_blank_tuples())
     assert table.set("ATT_TILT_MAX", 30) == (True, "")
     assert table.version == 1
@@ -245,10 +249,10 @@ def test_any_valid_set_changes_only_its_target(specs, data):
     WHEN it is set
     THEN the set succeeds, version increments, and apply() differs from before in at most the
     target field, which holds value * scale (typed as the field)."""
-    kernel_specs = [s for s in _writable(specs) if s.target.split(".")[0] in prm.TUPLE_PREFIXES]
+    kernel_specs = [s for s in _writable(specs) if s.target.split(".")[0] in TUPLE_PREFIXES]
     spec = data.draw(st.sampled_from(kernel_specs))
     value = data.draw(_value_strategy(spec))
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     # a sensing radius at or below its danger radius is refused by design (tested above)
     assume(" would break " not in table.check(spec.name, value)[1])
     base = table.apply(*_blank_tuples())
@@ -256,7 +260,7 @@ def test_any_valid_set_changes_only_its_target(specs, data):
     assert table.version == 1
     new = table.apply(*_blank_tuples())
     prefix, _, fld = spec.target.partition(".")
-    k = prm.TUPLE_PREFIXES.index(prefix)
+    k = TUPLE_PREFIXES.index(prefix)
     for i, (a, b) in enumerate(zip(base, new, strict=True)):
         diff = {f for f in a._fields if getattr(a, f) != getattr(b, f)}
         assert diff <= ({fld} if i == k else set())
@@ -268,7 +272,7 @@ def test_any_valid_set_changes_only_its_target(specs, data):
 def test_float32_rounding_of_a_bound_snaps_to_it(specs):
     """GIVEN ATT_ALPHA2 in [0.01, 0.99] WHEN a ground station sends float32(0.99) (> 0.99)
     or float32(0.01) THEN the set succeeds and stores the bound itself; 0.995 is refused."""
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     hi32 = float(np.float32(0.99))
     assert hi32 > 0.99  # the case the snap exists for
     assert table.set("ATT_ALPHA2", hi32) == (True, "")
@@ -289,11 +293,11 @@ def test_save_is_mavproxy_format(specs, tmp_path):
     MAVParmDict.save (MAVProxy's `param save`) writes for the same values."""
     from pymavlink.mavparm import MAVParmDict
 
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     table.set("POS_BETA1", 3.1234567)
     table.set("MOT_ORDER", 2)
     ours = tmp_path / "ours.parm"
-    prm.save_params(table, ours)
+    save_params(table, ours)
     text = ours.read_text()
     lines = text.splitlines()
     assert len(lines) == table.count
@@ -317,15 +321,15 @@ def test_save_load_round_trip(specs, tmp_path_factory, data):
     WHEN it is saved and loaded into a fresh default table
     THEN nothing is refused (read-only lines equal the current value and are skipped), and
     every value comes back within the %f precision (integers exactly)."""
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     for s in _writable(specs):
         if data.draw(st.booleans()):
             ok, _ = table.set(s.name, data.draw(_value_strategy(s)))
             # a constraint pair may refuse a draw; the table stays valid either way
     path = tmp_path_factory.mktemp("rt") / "p.parm"
-    prm.save_params(table, path)
-    fresh = prm.ParamTable(specs)
-    refused = prm.load_params(fresh, path)
+    save_params(table, path)
+    fresh = ParamTable(specs)
+    refused = load_params(fresh, path)
     assert refused == []
     for name in table.names:
         if fresh.spec(name).integer:
@@ -339,9 +343,9 @@ def test_pymavlink_reads_our_file(specs, tmp_path, capsys):
     THEN it finds every parameter with its value to %f precision."""
     from pymavlink.mavparm import MAVParmDict
 
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     path = tmp_path / "p.parm"
-    prm.save_params(table, path)
+    save_params(table, path)
     ref = MAVParmDict()
     assert ref.load(str(path))
     assert sorted(ref.keys()) == sorted(table.names)
@@ -359,8 +363,8 @@ def test_load_with_comments_blank_lines_commas_and_hex(specs, tmp_path):
                     "ATT_TILT_MAX,30\n"
                     "MOT_ORDER 0x2\n"
                     "#MOT_SPIN_MIN 0.2\n")
-    table = prm.ParamTable(specs)
-    assert prm.load_params(table, path) == []
+    table = ParamTable(specs)
+    assert load_params(table, path) == []
     assert table.get("POS_BETA1") == 2.5
     assert table.get("ATT_TILT_MAX") == 30.0
     assert table.get("MOT_ORDER") == 2.0
@@ -380,8 +384,8 @@ def test_load_reports_refused_lines_and_applies_the_rest(specs, tmp_path):
                     "LOOP_RATE        250.000000\n"
                     "POS_ZETA 1 2\n"
                     "ATT_ETA5         0.300000\n")
-    table = prm.ParamTable(specs)
-    refused = prm.load_params(table, path)
+    table = ParamTable(specs)
+    refused = load_params(table, path)
     names = [n for n, _ in refused]
     assert names == ["POS_ZETA 1 2", "NOT_A_PARAM", "POS_K", "LOOP_RATE"]
     reasons = dict(refused)
@@ -402,8 +406,8 @@ def test_load_moves_a_constraint_pair_in_any_order(specs, tmp_path):
     for text in ("APF_D_UAV 3\nAPF_DELTA_UAV 4\n", "APF_DELTA_UAV 4\nAPF_D_UAV 3\n"):
         path = tmp_path / "pair.parm"
         path.write_text(text)
-        table = prm.ParamTable(specs)
-        assert prm.load_params(table, path) == []
+        table = ParamTable(specs)
+        assert load_params(table, path) == []
         assert (table.get("APF_D_UAV"), table.get("APF_DELTA_UAV")) == (3.0, 4.0)
 
 
@@ -415,7 +419,7 @@ def test_docs_parameters_md_is_generated_from_the_table(scn, specs, repo_root, t
     """GIVEN the paper scenario WHEN docs/parameters.md is regenerated
     THEN the committed file equals it, and it has one table row per parameter."""
     out = tmp_path / "parameters.md"
-    prm.write_parameters_md(scn, out)
+    write_parameters_md(scn, out)
     text = out.read_text()
     assert (repo_root / "docs" / "parameters.md").read_text() == text, \
         "docs/parameters.md is stale: python -m flightstack.params > docs/parameters.md"
@@ -430,7 +434,7 @@ def test_module_main_prints_the_markdown(scn, repo_root):
     res = subprocess.run([sys.executable, "-m", "flightstack.params"], cwd=repo_root,
                          capture_output=True, text=True, timeout=60, check=False)
     assert res.returncode == 0, res.stderr
-    assert res.stdout == prm.parameters_markdown(scn)
+    assert res.stdout == parameters_markdown(scn)
 
 
 def test_motor_targets_fit_the_output_stage(scn, specs):
@@ -439,7 +443,7 @@ def test_motor_targets_fit_the_output_stage(scn, specs):
     either end of its range
     THEN every OutputParams field has a parameter and validate_output_params accepts them."""
     output = pytest.importorskip("mixers.output")
-    table = prm.ParamTable(specs)
+    table = ParamTable(specs)
     fields = output.OutputParams._fields
     for f in fields:
         table.value_of(f"mot.{f}")  # KeyError if no parameter feeds the field
@@ -447,7 +451,7 @@ def test_motor_targets_fit_the_output_stage(scn, specs):
         if s.read_only or s.target.partition(".")[2] not in fields:
             continue
         for v in (s.min, s.max):
-            t = prm.ParamTable(specs)
+            t = ParamTable(specs)
             if not t.set(s.name, v)[0]:
                 continue  # an end refused by a constraint pair (PWM min < max)
             p = output.OutputParams(**{f: t.value_of(f"mot.{f}") for f in fields})

@@ -60,6 +60,9 @@ MODULES: dict[str, tuple[str, str | None]] = {
     "flightstack.scenario": ("config", None),
     "flightstack.setup": ("config", None),
     "flightstack.params": ("config", None),
+    "flightstack.paramtable": ("config", None),
+    "flightstack.paramfile": ("config", None),
+    "flightstack.paramdoc": ("config", None),
     "mixers.vehicle": ("config", None),
     # 3 codec
     "comms": ("codec", None),
