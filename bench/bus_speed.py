@@ -27,7 +27,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from comms.bus import Bus, loopback_peer_config  # noqa: E402
+from comms.bus import Bus  # noqa: E402
+from comms.busconfig import loopback_peer_config  # noqa: E402
 from comms.busframe import BusKey, NeighbourState, decode_state, encode_state  # noqa: E402
 
 BASE_PORT = 17650

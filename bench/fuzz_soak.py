@@ -257,7 +257,7 @@ def bus_flood(bus_port: int, key_file: Path, total: int, rate_hz: float,
     """Join the vehicles' peer mesh and put ``total`` refusable frames at ``rate_hz``."""
     import zenoh
 
-    from comms.bus import read_key_file
+    from comms.buskey import read_key_file
 
     rng = random.Random(seed)
     pool = bus_pool(rng, read_key_file(str(key_file)), 3000)

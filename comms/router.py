@@ -1,6 +1,6 @@
 """`flightstack router`: a Zenoh router in a Python process (no `zenohd` binary is needed).
 
-Vehicles opened with `comms.bus.client_config(endpoint)` (or a json5 file in client mode) meet
+Vehicles opened with `comms.busconfig.client_config(endpoint)` (or a json5 file in client mode) meet
 through it; it is how a swarm spans machines (docs/interfaces.md, "## Zenoh bus").
 """
 
@@ -11,7 +11,7 @@ import threading
 
 import zenoh
 
-from comms.bus import router_config
+from comms.busconfig import router_config
 
 #: How often the blocking loop re-checks its stop conditions [s] (bounds the reaction time to a
 #: stop_event set from another thread; signals set the event directly).

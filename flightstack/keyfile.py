@@ -1,6 +1,6 @@
 """Secret key files: hexadecimal text, readable by the owner only.
 
-One reader for the swarm's bus key (:func:`comms.bus.read_key_file`) and the ground-station
+One reader for the swarm's bus key (:func:`comms.buskey.read_key_file`) and the ground-station
 signing key (:func:`comms.gcs.read_gcs_key_file`): each checks only the length it needs.
 """
 

@@ -411,7 +411,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                   out / "metrics.json", out / BUS_KEY, *out.glob("vehicle_*.npz"),
                   *out.glob("vehicle_*.rec"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
-    from comms.bus import read_key_file, write_key_file
+    from comms.buskey import read_key_file, write_key_file
 
     if bus_key is None and scn.firmware.bus_key:
         bus_key = str(Path(scn.path).parent / scn.firmware.bus_key)

@@ -25,13 +25,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from comms.bus import (
-    Bus,
-    client_config,
-    config_from_file,
-    loopback_peer_config,
-    read_key_file,
-)
+from comms.bus import Bus
+from comms.busconfig import client_config, config_from_file, loopback_peer_config
+from comms.buskey import read_key_file
 from comms.gcs import GcsLink, read_gcs_key_file
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore

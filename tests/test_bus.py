@@ -20,28 +20,23 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from comms.bus import (
+from comms.bus import RX_MODES, Bus
+from comms.busconfig import client_config, config_from_file, loopback_peer_config, router_config
+from comms.busframe import (
     ALIVE_WILDCARD,
-    RX_MODES,
     STATE_WILDCARD,
-    Bus,
     BusKey,
     CodecError,
     Hello,
     NeighbourState,
     alive_key,
-    client_config,
-    config_from_file,
     encode_hello,
     encode_state,
     hello_key,
-    loopback_peer_config,
-    read_key_file,
-    router_config,
     state_key,
     vehicle_id_from_key,
-    write_key_file,
 )
+from comms.buskey import read_key_file, write_key_file
 from comms.router import run_router
 from flightstack.errors import ConfigError
 
@@ -170,6 +165,17 @@ def test_key_file(tmp_path):
         assert str(p) in str(err.value)
     with pytest.raises(ConfigError, match="no such file"):
         read_key_file(tmp_path / "missing.key")
+
+
+def test_key_file_needs_no_zenoh():
+    """GIVEN a fresh interpreter WHEN comms.buskey (the key file) is imported THEN neither zenoh
+    nor the transport or its configs are loaded (the key is read and written without Zenoh)."""
+    code = ("import sys, comms.buskey; "
+            "bad = [m for m in ('zenoh', 'comms.bus', 'comms.busconfig') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                         timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
 
 
 def test_constructor_opens_nothing():
@@ -347,7 +353,10 @@ def test_open_fails_loudly_when_port_is_taken():
 _ECHO = textwrap.dedent(
     """
     import sys
-    from comms.bus import Bus, NeighbourState, loopback_peer_config, read_key_file
+    from comms.bus import Bus
+    from comms.busconfig import loopback_peer_config
+    from comms.busframe import NeighbourState
+    from comms.buskey import read_key_file
     base, steps, key = int(sys.argv[1]), int(sys.argv[2]), read_key_file(sys.argv[3])
     with Bus(1, loopback_peer_config(1, 2, base), [0], key=key) as bus:
         if not bus.wait_peers(10.0):

@@ -28,7 +28,7 @@ import pytest
 import zenoh
 from flights import finish, paper_on_ports
 
-from comms.bus import ALIVE_WILDCARD, BusKey, Hello, encode_hello, hello_key, state_key
+from comms.busframe import ALIVE_WILDCARD, BusKey, Hello, encode_hello, hello_key, state_key
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.zenoh, pytest.mark.slow]
 

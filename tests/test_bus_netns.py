@@ -26,8 +26,10 @@ from pathlib import Path
 
 import pytest
 
-from comms.bus import Bus, config_from_file, write_key_file
+from comms.bus import Bus
+from comms.busconfig import config_from_file
 from comms.busframe import NeighbourState
+from comms.buskey import write_key_file
 from flightstack.firmware import STALE_PERIODS, link_state
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.slow]
@@ -50,7 +52,9 @@ def _private_netns() -> bool:
 _CHILD = textwrap.dedent(
     """
     import sys, time
-    from comms.bus import Bus, config_from_file, read_key_file
+    from comms.bus import Bus
+    from comms.busconfig import config_from_file
+    from comms.buskey import read_key_file
     from comms.busframe import NeighbourState
     cfg, key, period = config_from_file(sys.argv[1]), read_key_file(sys.argv[2]), float(sys.argv[3])
     Z = (0.0, 0.0, 0.0)

@@ -83,6 +83,8 @@ MODULES: dict[str, tuple[str, str | None]] = {
     "flightstack.record": ("process", None),
     "flightstack.ports": ("process", None),
     "comms.bus": ("process", None),
+    "comms.busconfig": ("process", None),
+    "comms.buskey": ("process", None),
     "comms.router": ("process", None),
     "comms.gcs": ("process", None),
     "flightstack.vehicle": ("process", FIRMWARE),
