@@ -13,7 +13,7 @@ The control law is Huang et al. 2020, "Finite-time formation tracking control wi
 avoidance for quadrotor UAVs", J. Franklin Inst., doi:10.1016/j.jfranklin.2020.01.014. The
 defaults are what :func:`flightstack.setup.vehicle_setup` gives the engineered variant of a
 scenario; the units and ranges reuse the scenario's ``param(...)`` metadata
-(``flightstack.scenario``), and the reason for every range bound the metadata does not give is
+(``flightstack.sections``), and the reason for every range bound the metadata does not give is
 in :data:`RANGE_NOTES`.
 
 Symbol table (paper -> parameter -> NamedTuple field):

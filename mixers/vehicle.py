@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flightstack.errors import ConfigError
-from flightstack.scenario import param, parse_section
+from flightstack.tomlfields import param, parse_section
 
 #: Keys of the ``[airframe]`` table: name -> (unit, description).
 AIRFRAME_KEYS: dict[str, tuple[str, str]] = {

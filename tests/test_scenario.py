@@ -15,16 +15,10 @@ from hypothesis import strategies as st
 
 from flightstack.errors import ConfigError
 from flightstack.expr import Expr
-from flightstack.scenario import (
-    Scenario,
-    Topology,
-    check_topology,
-    eval_vector,
-    load_scenario,
-    param,
-    parse_section,
-    resolve_scenario_path,
-)
+from flightstack.scenario import load_scenario, resolve_scenario_path
+from flightstack.scenariochecks import check_topology, eval_vector
+from flightstack.sections import Scenario, Topology
+from flightstack.tomlfields import param, parse_section
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
@@ -348,7 +342,8 @@ def test_section_must_be_a_table():
 def test_every_key_is_documented():
     """GIVEN docs/scenarios.md WHEN every section dataclass's TOML keys are listed
     THEN each appears as `key` in that section's part of the page (docs do not drift)."""
-    from flightstack import scenario as sc
+    from flightstack import sections as sc
+    from flightstack.tomlfields import toml_key
 
     doc = (REPO / "docs" / "scenarios.md").read_text()
     sections = {"scenario": sc.ScenarioHeader, "timing": sc.Timing, "topology": sc.Topology,
@@ -363,8 +358,8 @@ def test_every_key_is_documented():
         end = doc.find("\n### ", start + 1)
         part = doc[start:end if end > 0 else len(doc)]
         for f in dataclasses.fields(cls):
-            if f.init and f"`{sc.toml_key(f)}`" not in part:
-                missing.append(f"{name}.{sc.toml_key(f)}")
+            if f.init and f"`{toml_key(f)}`" not in part:
+                missing.append(f"{name}.{toml_key(f)}")
     assert not missing, f"keys missing from docs/scenarios.md: {missing}"
 
 

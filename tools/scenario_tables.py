@@ -11,14 +11,15 @@ import dataclasses
 import sys
 import typing
 
-from flightstack import scenario as sc
+from flightstack import sections as sc
+from flightstack.tomlfields import base_type, toml_key
 
 CLASSES = {"obstacle": sc.Obstacle, "engineered": sc.EngineeredParams, "sitl": sc.SitlParams,
            "firmware": sc.FirmwareParams, "leader": sc.Leader}
 
 
 def _type(tp) -> str:
-    base, _ = sc._base_type(tp)
+    base, _ = base_type(tp)
     if base is bool:
         return "boolean"
     if base is int:
@@ -57,7 +58,7 @@ def table(name: str) -> str:
     rows = ["| key | type | unit | range | default | meaning |", "|---|---|---|---|---|---|"]
     for f in dataclasses.fields(cls):
         md = dict(f.metadata)
-        rows.append(f"| `{sc.toml_key(f)}` | {_type(hints[f.name])} | {md.get('unit', '')} | "
+        rows.append(f"| `{toml_key(f)}` | {_type(hints[f.name])} | {md.get('unit', '')} | "
                     f"{_range(md)} | {_default(f)} | {md.get('doc', '')} |")
     return "\n".join(rows)
 
