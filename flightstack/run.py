@@ -328,7 +328,9 @@ def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True,
 
 def _params_check(scn, params_file: str) -> None:
     """Refuse a bad parameter file here, before any process starts."""
-    from flightstack.params import ParamTable, load_params, param_specs
+    from flightstack.paramfile import load_params
+    from flightstack.params import param_specs
+    from flightstack.paramtable import ParamTable
 
     if not Path(params_file).is_file():
         raise ConfigError(str(params_file), "<file>", str(params_file), "no such file")
@@ -409,7 +411,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                   out / "metrics.json", out / BUS_KEY, *out.glob("vehicle_*.npz"),
                   *out.glob("vehicle_*.rec"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
-    from comms.bus import read_key_file, write_key_file
+    from comms.buskey import read_key_file, write_key_file
 
     if bus_key is None and scn.firmware.bus_key:
         bus_key = str(Path(scn.path).parent / scn.firmware.bus_key)

@@ -25,18 +25,14 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from comms.bus import (
-    Bus,
-    client_config,
-    config_from_file,
-    loopback_peer_config,
-    read_key_file,
-)
+from comms.bus import Bus
+from comms.busconfig import client_config, config_from_file, loopback_peer_config
+from comms.buskey import read_key_file
 from comms.gcs import GcsLink, read_gcs_key_file
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.kernels import firmware_kernel
-from flightstack.params import load_params
+from flightstack.paramfile import load_params
 from flightstack.record import (
     EXIT_NO_SPACE,
     RecordWriter,
