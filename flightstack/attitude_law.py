@@ -21,7 +21,7 @@ tau_i, tau_hat_di      tau_Theta, tau_d_hat    generalised torque (Euler coordin
 
 Eq. (50) needs ``Theta_dot_d`` and ``Theta_ddot_d``, which the paper does not give: a
 critically damped second-order command filter of natural frequency ``wn`` supplies them
-(:func:`command_filter_step`, exact discretisation). PAPER-NOTES.md: ~50 rad/s drove theta
+(:func:`command_filter_step`, exact discretisation). docs/equations.md §3: ~50 rad/s drove theta
 through 90 deg, ~10 rad/s did not.
 """
 

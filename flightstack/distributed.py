@@ -5,7 +5,7 @@ evaluated for ONE vehicle ``i`` from what that vehicle knows: its own estimate, 
 states of the previous bus step, the leader and the obstacle it senses. Kernel-compatible
 (docs/architecture.md); compiled with the other math modules by the vehicle process.
 
-Eq. (45)/(69) apply ``[H (x) I3]^-1`` to the stacked terms of every vehicle (PAPER-NOTES.md:
+Eq. (45)/(69) apply ``[H (x) I3]^-1`` to the stacked terms of every vehicle (docs/equations.md §2:
 ``H^-1`` is dense). With the engineered split of :func:`flightstack.position_law.position_law`
 (``local_apf``) the command of vehicle i is
 

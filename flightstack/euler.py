@@ -3,7 +3,7 @@
 Implements Eqs. (1), (3), (4) and (5) of Y. Huang, W. Liu, B. Li, Y. Yang, B. Xiao,
 "Finite-time formation tracking control with collision avoidance for quadrotor UAVs",
 J. Franklin Inst. (2020), doi:10.1016/j.jfranklin.2020.01.014, read as recorded in
-``shared/PAPER-NOTES.md``:
+docs/equations.md §2:
 
 - Eq. (4)'s printed ``J33 = ... + I33`` lost a factor; with ``J = W^T I W`` it is
   ``J33 = I11 S^2(theta) + I22 S^2(phi) C^2(theta) + I33 C^2(phi) C^2(theta)``, which gives
@@ -94,7 +94,7 @@ def euler_rate_matrix(Theta):  # noqa: N803
 
 
 def inertia_matrix(Theta, I_diag):  # noqa: N803
-    """Eq. (4): ``J(Theta) = W^T diag(I) W`` (symmetric; PAPER-NOTES reading of J33)."""
+    """Eq. (4): ``J(Theta) = W^T diag(I) W`` (symmetric; J33 read as in docs/equations.md §2)."""
     c_phi = np.cos(Theta[0])
     s_phi = np.sin(Theta[0])
     c_th = np.cos(Theta[1])

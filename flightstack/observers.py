@@ -2,7 +2,7 @@
 
 Y. Huang, W. Liu, B. Li, Y. Yang, B. Xiao, "Finite-time formation tracking control with collision
 avoidance for quadrotor UAVs", J. Franklin Inst. (2020), doi:10.1016/j.jfranklin.2020.01.014,
-Section 3, read as recorded in ``shared/PAPER-NOTES.md``. numpy only, kernel-compatible
+Section 3, read as recorded in docs/equations.md §2. numpy only, kernel-compatible
 (docs/architecture.md); swarm functions on ``(N, 3)`` arrays; the sample period ``dt`` is an
 argument.
 
@@ -38,7 +38,7 @@ Discretisation (all exact, no forward Euler)
   the **period-average disturbance** over ``(t_{k-1}, t_k]``: it lags ``tau_d(t_k)`` by half a
   period (error ~ ``|tau_d_dot| dt / 2``).
 
-Paper reading (PAPER-NOTES.md): Eq. (25)'s ``1/k12`` multiplies only ``y1_dot`` (so that
+Paper reading (docs/equations.md §2): Eq. (25)'s ``1/k12`` multiplies only ``y1_dot`` (so that
 Eq. (26) follows); Eq. (33) reads ``theta_e = k21 (int_0^t (tau - p - theta_e) dl - J_a)``
 (only this gives Eq. (34)); Eq. (37) lost a sign: ``tau_tilde_d = -theta_tilde_e``.
 ``u`` and ``tau`` are the **applied** force and torque (from the actual rotor speeds, after

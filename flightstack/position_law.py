@@ -247,7 +247,7 @@ def sliding_variable(e_X, de_X, zeta_grad_U, HQ, sigma, params):
 
     ``s_X = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X + zeta nabla_X U + (H (x) I3) Q``.
 
-    sigma multiplies only ``beta1 e_X + a sig^k(e_X)`` (PAPER-NOTES.md): Eq. (44) keeps
+    sigma multiplies only ``beta1 e_X + a sig^k(e_X)`` (docs/equations.md §2): Eq. (44) keeps
     ``(H (x) I3) X_ddot`` outside sigma, so ``e_dot_X`` is outside it, and Eq. (60) keeps it in
     the sigma = 0 case. Inside a field the surface is then ``e_dot_X + zeta nabla U + HQ``: a
     velocity-level repulsion. ``zeta_grad_U`` is ``zeta nabla_X U`` (bounded in the engineered

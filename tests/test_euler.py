@@ -111,7 +111,8 @@ def test_euler_rate_matrix_gives_body_rates(Theta, Theta_dot):  # noqa: N803
 @given(attitudes, inertias)
 def test_inertia_matrix_symmetric_positive_definite(Theta, I_diag):  # noqa: N803
     """GIVEN |theta| <= 1.4 WHEN J is built by Eq. (4) THEN J = J^T = W^T I W, J is positive
-    definite and det J = I11 I22 I33 cos^2 theta (Remark 1, with the PAPER-NOTES J33).
+    definite and det J = I11 I22 I33 cos^2 theta (Remark 1, with J33 read as in
+    docs/equations.md §2).
 
     Tolerances: relative 1e-9 (det of a matrix with entries ~1e-2, float64 rounding).
     """
