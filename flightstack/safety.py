@@ -80,12 +80,15 @@ class SafetyParams(NamedTuple):
     p_rate_max: float
     #: Extension P: look-ahead, s: the slot is pushed out for its closest approach this soon
     p_horizon: float
+    #: Extension S: closing speed added to an obstacle's estimated velocity (obs columns 4:7)
+    #: for the estimate's error, m/s
+    v_obs_margin: float
 
 
 def safety_params_off():
     """Extensions S and D disabled (the literal variant)."""
     return SafetyParams(False, 1.0, 0.1, 1.0, 0.0, 0.0, np.inf, 0.0, 0.5, 0.0, 1, 0.0, 0.0, 0.0,
-                        0.0, 0.0)
+                        0.0, 0.0, 0.0)
 
 
 def brake_speed(gap, a_b, t_react):
@@ -164,7 +167,10 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
     """Extension S: vehicle i's acceleration closest to ``a_nom`` that keeps every barrier.
 
     ``p_W``/``v_W`` (N, 3): the states vehicle i knows (its own in row i; non-finite rows are
-    skipped); ``obs`` (M, 4) obstacle centres and radii; ``d_*`` the danger radii.
+    skipped); ``obs`` (M, 4) obstacle centres and radii, or (M, 7) with the velocities the
+    vehicle estimates (then each is taken as moving at its estimate, clipped to chi per
+    component, and closing faster by ``sp.v_obs_margin``; without them as closing at
+    ``sp.chi_obs``); ``d_*`` the danger radii.
     Returns ``(a (3,), n_active, h_min)``: the filtered acceleration (``a_nom`` bounded to
     ``a_max`` before the filter, the result to ``2 a_max``), how many barriers bind, and the
     smallest barrier value (m/s).
@@ -207,12 +213,17 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
     b[k] = beta + nv[0] * a_t[0] + nv[1] * a_t[1] + nv[2] * a_t[2]
     h_min = min(h_min, h)
     k += 1
+    known = obs.shape[1] >= 7
     for m in range(obs.shape[0]):
+        v_o = _obstacle_velocity(obs, m, sp.chi_obs / np.sqrt(3.0))
         for c in range(3):
             e[c] = p_W[i, c] - obs[m, c]
-            vr[c] = v_W[i, c]
+            vr[c] = v_W[i, c] - v_o[c]
+        # an estimated velocity is trusted to sp.v_obs_margin; an unknown one is taken as
+        # closing at its bound
+        bias = sp.v_obs_margin if known else sp.chi_obs
         nv, beta, h = barrier_row(e, vr, obs[m, 3], d_obs + sp.margin, sp.a_brake,
-                                  sp.t_react, sp.gamma, sp.chi_obs)
+                                  sp.t_react, sp.gamma, bias)
         A[k] = nv
         b[k] = beta
         h_min = min(h_min, h)
@@ -448,23 +459,23 @@ def _push_out(s, p_i, v_rel, c, big_r, bias, lean, horizon):
 LEAN_M = 0.5
 
 
-def _obstacle_velocity(obs, m):
-    """Obstacle m's velocity: columns 4:7 of ``obs`` when it has them, else at rest."""
+def _obstacle_velocity(obs, m, v_max):
+    """Obstacle m's velocity: columns 4:7 of ``obs`` when it has them (the vehicle's estimate),
+    each component clipped to ``v_max`` (Eq. (38): |X_o,k-dot| <= chi), else at rest."""
     v = np.zeros(3)
     if obs.shape[1] >= 7:
-        v[0] = obs[m, 4]
-        v[1] = obs[m, 5]
-        v[2] = obs[m, 6]
+        for c in range(3):
+            v[c] = min(max(obs[m, 4 + c], -v_max), v_max)
     return v
 
 
-def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon):
+def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon, v_max):
     """The slot ``s`` (velocity ``v_s``) pushed out of every shell, the obstacles advanced by
     ``dt`` along their velocities."""
     out = s.copy()
     for _sweep in range(2):
         for m in range(obs.shape[0]):
-            v_o = _obstacle_velocity(obs, m)
+            v_o = _obstacle_velocity(obs, m, v_max)
             out = _push_out(out, p_i, v_s - v_o, obs[m, :3] + dt * v_o, obs[m, 3] + clear,
                             bias, lean, horizon)
     return out
@@ -497,15 +508,16 @@ def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp):
     rate = np.zeros(3)
     if clear <= 0.0 or obs.shape[0] == 0:
         return shift, rate
-    shift = _projected(p_slot, v_slot, p_i, obs, 0.0, clear, sp.p_bias, h_i,
-                       sp.p_horizon) - p_slot
+    v_max = sp.chi_obs / np.sqrt(3.0)
+    shift = _projected(p_slot, v_slot, p_i, obs, 0.0, clear, sp.p_bias, h_i, sp.p_horizon,
+                       v_max) - p_slot
     if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
         return shift, rate
     eps = 0.01
     s2 = p_slot + eps * v_slot
     # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, slot, vehicle and bodies moved
     rate = ((_projected(s2, v_slot, p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
-                        sp.p_horizon) - s2)
+                        sp.p_horizon, v_max) - s2)
             - shift) / eps
     r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
     if r_n > sp.p_rate_max:

@@ -27,6 +27,9 @@ from mixers.airframe import PlantParams, initial_state
 PROJECTION_SLACK_M = 0.1
 #: Extension P: weight of the vehicle's own side in the push-out direction
 PROJECTION_BIAS = 0.5
+#: Extension S: closing speed added to an obstacle's estimated velocity, m/s (the chain's
+#: differenced path is exact; the firmware's 0.1 s difference of exact fixes is within ~1 %)
+OBSTACLE_SPEED_MARGIN_MPS = 0.3
 
 
 def eval3(exprs, t: np.ndarray) -> np.ndarray:
@@ -92,7 +95,7 @@ def safety_params(scn, cfg, att) -> object:
                         capacity * en.accel_max_frac, en.slide_mps, en.escape_error_m,
                         en.escape_gain, 60, PROJECTION_SLACK_M if en.slot_projection else 0.0,
                         PROJECTION_BIAS, 2.0 * en.slide_mps, en.obstacle_band_m,
-                        en.projection_horizon_s)
+                        en.projection_horizon_s, OBSTACLE_SPEED_MARGIN_MPS)
 
 
 def vehicle_setup(scn, *, duration_s=None, dt_control_s=None, variant=None) -> VehicleSetup:

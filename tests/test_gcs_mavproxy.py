@@ -163,10 +163,17 @@ def test_mavproxy_drives_a_vehicle(swarm):
         con.send("arm throttle")
         con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
         con.expect(r"\bARMED\b")                 # MAVProxy reports the HEARTBEAT armed flag
-        con.send("status SERVO_OUTPUT_RAW")
-        m = con.expect(r"SERVO_OUTPUT_RAW \{.*servo1_raw : (\d+), servo2_raw : (\d+)")
-        assert all(scn.airframe.pwm_min_us < int(x) <= scn.airframe.pwm_max_us
-                   for x in m.groups())
+        # MAVProxy's status shows the last SERVO_OUTPUT_RAW it received, which may still be
+        # one sent before the arming took effect: ask again (bounded) until one is armed's
+        idle = None
+        for _ in range(20):
+            con.send("status SERVO_OUTPUT_RAW")
+            m = con.expect(r"SERVO_OUTPUT_RAW \{.*servo1_raw : (\d+), servo2_raw : (\d+)")
+            idle = [int(x) for x in m.groups()]
+            if all(x > scn.airframe.pwm_min_us for x in idle):
+                break
+            time.sleep(0.25)
+        assert all(scn.airframe.pwm_min_us < x <= scn.airframe.pwm_max_us for x in idle), idle
         con.send("disarm")
         con.expect(r"COMPONENT_ARM_DISARM: ACCEPTED")
         con.expect(r"DISARMED")

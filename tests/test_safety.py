@@ -18,7 +18,7 @@ from flightstack.safety import (
 )
 
 SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200, 0.0, 0.0, 0.0, 0.0,
-                  0.0)
+                  0.0, 0.0)
 #: Extension P on, its shell CLEAR = 2.8 m beyond an obstacle's surface
 SPP = SP._replace(p_slack=0.1, p_bias=0.5, p_rate_max=1e9)
 CLEAR = 2.8
@@ -380,3 +380,35 @@ def test_projected_slot_looks_ahead_by_the_horizon_and_peaks_the_same():
     x_in = np.sqrt(big_r**2 - 0.25)
     np.testing.assert_allclose(first_now, -x_in / 2.0, atol=0.011)
     np.testing.assert_allclose(first_ahead, -x_in / 2.0 - 1.5, atol=0.011)
+
+
+def test_obstacle_rows_use_the_estimated_velocity():
+    """GIVEN a UAV at rest 0.6 m outside an obstacle's danger radius + margin WHEN the obstacle
+    row carries its estimated velocity (at rest) THEN the filter leaves the UAV's demand alone,
+    while an obstacle of unknown velocity (taken as closing at sqrt(3) chi) pushes it away; and
+    GIVEN the obstacle coming at it at 1 m/s, the row carrying that estimate, THEN the UAV
+    (asking for nothing) is driven off and never within the 1 m danger radius."""
+    sp = SP._replace(chi_obs=np.sqrt(3.0) * 1.0, v_obs_margin=0.3)
+    p = np.array([[0.0, 0.0, 0.0]])
+    far = np.full(3, 1e6)
+    centre = np.array([2.0 + 1.3 + 0.6, 0.0, 0.0])
+    at_rest = np.array([[*centre, 2.0, 0.0, 0.0, 0.0]])
+    a, _, _ = safe_acceleration(0, Z3, p, np.zeros((1, 3)), far, Z3, Z3, at_rest, 1.0, 1.0,
+                                1.0, sp)
+    np.testing.assert_array_equal(a, Z3)
+    a, _, _ = safe_acceleration(0, Z3, p, np.zeros((1, 3)), far, Z3, Z3, at_rest[:, :4], 1.0,
+                                1.0, 1.0, sp)
+    assert a[0] < -0.1
+    v_o = np.array([-1.0, 0.0, 0.0])
+    p_i, v_i, d_min = p[0].copy(), np.zeros(3), np.inf
+    for k in range(4000):
+        c = centre + 4.0 * np.array([1.0, 0.0, 0.0]) + v_o * (k * 0.002)
+        row = np.array([[*c, 2.0, *v_o]])
+        a, _, _ = safe_acceleration(0, Z3, p_i[None, :], v_i[None, :], far, Z3, Z3, row, 1.0,
+                                    1.0, 1.0, sp)
+        nrm = np.linalg.norm(a)
+        a = a if nrm <= 6.0 else a * 6.0 / nrm
+        v_i = v_i + a * 0.002
+        p_i = p_i + v_i * 0.002
+        d_min = min(d_min, float(np.linalg.norm(p_i - c)) - 2.0)
+    assert d_min > 1.0 and p_i[0] < -1.0
