@@ -1,0 +1,84 @@
+"""Speed of the firmware path in one process (``flightstack sim --firmware``), this tree against
+another, measured side by side in one run.
+
+Not a test. Run from the repository root::
+
+    git archive <commit> | tar -x -C /tmp/before
+    python bench/replay_speed.py --before /tmp/before [--reps 3] [--duration 10]
+
+Each call is a fresh ``python -m flightstack sim --scenario paper --firmware --no-plots``
+process in the tree's own folder (so that tree, not an installed copy, is imported), the two
+trees in turn (round robin, so that a change in the machine's load hits both alike), after one
+untimed 0.2 s flight per tree (numba's disk cache warm for its sources). Prints each tree's
+median wall time of the whole command and of the flight alone (``wall_s`` in meta.json), the
+ratio after / before, and whether the telemetry of the two is bit-identical
+(``np.array_equal`` over every series of ``telemetry.npz``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent.parent
+
+
+def fly(tree: Path, out: Path, duration: float) -> tuple[float, float]:
+    """One replay of ``duration`` s from ``tree`` into ``out``: (command wall, flight wall) [s]."""
+    cmd = [sys.executable, "-m", "flightstack", "sim", "--scenario", "paper", "--firmware",
+           "--no-plots", "--duration", str(duration), "--out", str(out)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=tree, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"replay_speed: {tree}: exit {proc.returncode}\n{proc.stderr[-2000:]}")
+    meta = json.loads((out / "meta.json").read_text())
+    return wall, float(meta["wall_s"])
+
+
+def same_telemetry(a: Path, b: Path) -> bool:
+    ta, tb = np.load(a / "telemetry.npz"), np.load(b / "telemetry.npz")
+    return set(ta.files) == set(tb.files) and all(
+        np.array_equal(ta[k], tb[k], equal_nan=True) for k in ta.files)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--before", required=True, type=Path, help="the other source tree")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=10.0, help="simulated seconds per flight")
+    args = ap.parse_args(argv)
+    trees = {"before": args.before.resolve(), "after": HERE}
+    with tempfile.TemporaryDirectory() as d:
+        base = Path(d)
+        for name, tree in trees.items():
+            fly(tree, base / f"warm-{name}", 0.2)
+        times: dict[str, list[tuple[float, float]]] = {name: [] for name in trees}
+        for rep in range(args.reps):
+            for name, tree in trees.items():
+                times[name].append(fly(tree, base / f"{name}-{rep}", args.duration))
+        identical = same_telemetry(base / "before-0", base / "after-0")
+    med = {name: (statistics.median(w for w, _ in ts), statistics.median(f for _, f in ts))
+           for name, ts in times.items()}
+    print(f"sim --firmware, paper, {args.duration:g} s simulated, {args.reps} reps each "
+          "(median wall, s):")
+    for name in trees:
+        cmd_s, fly_s = med[name]
+        print(f"  {name:6s}  command {cmd_s:7.2f}   flight {fly_s:7.2f}   "
+              f"real-time factor {args.duration / fly_s:5.2f}x")
+    print(f"  after / before: command {med['after'][0] / med['before'][0]:.3f}, "
+          f"flight {med['after'][1] / med['before'][1]:.3f}")
+    print(f"  telemetry bit-identical: {identical}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
