@@ -44,7 +44,13 @@ from flightstack.observers import (
     torque_observer_init,
     torque_observer_step,
 )
-from flightstack.position_law import PositionOutput, field_membership, position_law
+from flightstack.position_law import (
+    FieldGradients,
+    LeaderState,
+    PositionOutput,
+    field_membership,
+    position_law,
+)
 from mixers.airframe import (  # noqa: F401 (initial_state, tau_p_integrand re-exported)
     PlantState,
     applied_wrench,
@@ -218,9 +224,10 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
                     v_known = v_prev.copy()
                     p_known[i] = state.p_W[i]
                     v_known[i] = state.v_W[i]
-                    po = vehicle_position_step(p_known, v_known, p_known, v_known, p_t, v_t,
-                                               a_t, obs, in_any[i], in_obs[i], slide[i],
-                                               r_prev, x_prev, vcfg, apf_p, pos_p, saf_p)
+                    po = vehicle_position_step(p_known, v_known, p_known, v_known,
+                                               LeaderState(p_t, v_t, a_t), obs, in_any[i],
+                                               in_obs[i], slide[i], r_prev, x_prev, vcfg,
+                                               apf_p, pos_p, saf_p)
                     u_ff[i] = po.u_ff_W
                     in_any[i] = po.in_any
                     slide[i] = po.slide_axis
@@ -253,9 +260,10 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
                                               apf_p.delta_leader, apf_p.delta_obs,
                                               in_any, in_obs, pos_p.hysteresis)
             # 5. position law
-            pos = position_law(state.p_W, state.v_W, p_t, v_t, a_t, cfg.h, cfg.H, cfg.Hinv,
-                               cfg.mass, cfg.g, d_hat, gF, gT, gO, dgF, dgT, dgO,
-                               in_any, in_obs, pos_p)
+            pos = position_law(state.p_W, state.v_W, LeaderState(p_t, v_t, a_t), cfg.h, cfg.H,
+                               cfg.Hinv, cfg.mass, cfg.g, d_hat,
+                               FieldGradients(gF, gT, gO, dgF, dgT, dgO), in_any, in_obs,
+                               pos_p)
             for i in range(n):
                 # 6. Eq. (46) with the tilt limit, command filter, thrust (Eq. (7): u = R [0 0 T])
                 Ua = limit_tilt(pos.u_W[i] / cfg.mass[i], att_p.tilt_max, att_p.ua3_min)

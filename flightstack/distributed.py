@@ -48,6 +48,7 @@ from flightstack.attitude_law import (
 from flightstack.euler import body_torque_from_euler
 from flightstack.mathutil import sig
 from flightstack.position_law import (
+    FieldGradients,
     clip_rows,
     field_membership,
     q_term,
@@ -81,16 +82,19 @@ class LocalTerms(NamedTuple):
     sigma: float
 
 
-def local_formation_terms(i, p_W, v_W, p_t, v_t, a_t, h, H, grad_F, grad_T, grad_O,
-                          dgrad_F, dgrad_T, dgrad_O, in_any_i, in_obs_i, params):
+def local_formation_terms(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, params):
     """Row i of Eq. (39)-(45) with the engineered split (``params.local_apf``).
 
     ``p_W``, ``v_W`` (N, 3): the states vehicle i knows (its own estimate in row i, the
     neighbours' last bus messages elsewhere; rows j with ``H[i, j] == 0`` are not read).
-    ``grad_*`` / ``dgrad_*``: vehicle i's APF gradient parts and rates (3,).
+    ``lead``: the leader (:class:`~flightstack.position_law.LeaderState`); ``fg``: vehicle i's
+    APF gradient parts and rates (:class:`~flightstack.position_law.FieldGradients`, (3,)).
     Returns :class:`LocalTerms` such that, for the whole swarm at one instant,
     ``-m_i ([H^-1 r]_i + l_i) + m_i g z - d_hat_i`` is row i of ``position_law``'s u.
     """
+    p_t, v_t, a_t = lead.p, lead.v, lead.a
+    grad_F, grad_T, grad_O = fg.grad_F, fg.grad_T, fg.grad_O
+    dgrad_F, dgrad_T, dgrad_O = fg.dgrad_F, fg.dgrad_T, fg.dgrad_O
     n = p_W.shape[0]
     e_X = np.zeros((1, 3))
     de_X = np.zeros((1, 3))
@@ -221,8 +225,8 @@ class AttitudeStepOutput(NamedTuple):
     filt_xd: np.ndarray
 
 
-def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_prev,
-                          in_obs_prev, slide_prev, r_all, x_all, cfg, apf_p, pos_p, saf_p):
+def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_obs_prev,
+                          slide_prev, r_all, x_all, cfg, apf_p, pos_p, saf_p):
     """Vehicle ``cfg.i``'s position step: APF (Eq. (16)), switches (Eq. (42)) and the
     distributed Eq. (69) without its ``-d_hat`` term, which the attitude step subtracts at the
     loop rate (so the observer's estimate is applied as fresh as it is); then, when
@@ -233,10 +237,13 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
     ``p_form``/``v_form`` (N, 3): the states its formation terms use (the same arrays in
     formation flight; under ``LAW_SOLO`` the others sit on their slots, so their errors are 0);
     ``r_all``, ``x_all`` (N, 3) the others' published terms of the previous bus step;
-    ``obs`` (M, 4) the obstacles it senses (centre, radius); ``in_any_prev``/``in_obs_prev``
-    the switches' previous states and ``slide_prev`` (3,) Extension D's previous axis (the
-    outputs ``in_any``, ``in_obs``, ``slide_axis`` of the last step).
+    ``lead`` the leader (:class:`~flightstack.position_law.LeaderState`); ``obs`` (M, 4) the
+    obstacles it senses (centre, radius; (M, 7) with the velocities it estimates);
+    ``in_any_prev``/``in_obs_prev`` the switches' previous states and ``slide_prev`` (3,)
+    Extension D's previous axis (the outputs ``in_any``, ``in_obs``, ``slide_axis`` of the last
+    step).
     """
+    p_t, v_t, a_t = lead.p, lead.v, lead.a
     i = cfg.i
     n = p_W.shape[0]
     zero3 = np.zeros(3)
@@ -272,9 +279,9 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, p_t, v_t, a_t, obs, in_any_p
         v_form[i] = v_form[i] - shift_rate
         p_slot = p_slot + shift
         v_slot = v_slot + shift_rate
-    terms = local_formation_terms(i, p_form, v_form, p_t, v_t, a_t, h_form, cfg.H, gF[i],
-                                  gT[i], gO[i], dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i],
-                                  pos_p)
+    fg_i = FieldGradients(gF[i], gT[i], gO[i], dgF[i], dgT[i], dgO[i])
+    terms = local_formation_terms(i, p_form, v_form, lead, h_form, cfg.H, fg_i, in_any[i],
+                                  in_obs[i], pos_p)
     if pos_p.slot_surface:
         # Extension F: the term is (H (x) I3) f(e_w) for the swarm, so [H^-1 (H f)]_i = f_i
         # exactly, for every law: no exchange and no sweep

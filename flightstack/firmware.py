@@ -63,6 +63,7 @@ from flightstack.estimator import AttitudeFilter, PositionVelocityKF
 from flightstack.kernels import Kernel
 from flightstack.params import param_specs
 from flightstack.paramtable import ParamTable
+from flightstack.position_law import LeaderState
 from flightstack.setup import vehicle_setup
 from mixers.airframe import PlantParams, PlantState
 from mixers.output import OutputParams, initial_output_state, output_step, reorder
@@ -584,10 +585,10 @@ class Firmware(ChunkedLog):
         """The position law (Eq. (69) without -d_hat) on the setpoint, the sensed obstacles and
         the law's state of the last position step; changes nothing (`commit_position` does)."""
         return self.kern.vehicle_position_step(sp.p_apf, sp.v_apf, sp.p_form, sp.v_form,
-                                               sp.p_t, sp.v_t, sp.a_t, self.obs, self.in_any,
-                                               self.in_obs, self.slide, self.r_all,
-                                               self.x_all, sp.vcfg, self.apf, self.pos_p,
-                                               self.saf_p)
+                                               LeaderState(sp.p_t, sp.v_t, sp.a_t), self.obs,
+                                               self.in_any, self.in_obs, self.slide,
+                                               self.r_all, self.x_all, sp.vcfg, self.apf,
+                                               self.pos_p, self.saf_p)
 
     def commit_position(self, po: PositionStepOutput, est: Estimate) -> NeighbourState:
         """Keep the position law's result (``u_ff`` held until the next position step, the law's

@@ -262,6 +262,27 @@ def sliding_variable(e_X, de_X, zeta_grad_U, HQ, sigma, params):
     return s_X
 
 
+class LeaderState(NamedTuple):
+    """The virtual leader at one instant (world W): X_t, X_t-dot, X_t-ddot, each (3,)."""
+
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+
+
+class FieldGradients(NamedTuple):
+    """The weighted parts of Eq. (16)'s gradient (UAV-UAV F, leader T, obstacle O) and their
+    rates along the motion, from :mod:`flightstack.apf`: (N, 3) for the swarm, (3,) for one
+    vehicle's row."""
+
+    grad_F: np.ndarray
+    grad_T: np.ndarray
+    grad_O: np.ndarray
+    dgrad_F: np.ndarray
+    dgrad_T: np.ndarray
+    dgrad_O: np.ndarray
+
+
 class PositionOutput(NamedTuple):
     """What Eq. (69) computes, kept for telemetry and for the next step's switches."""
 
@@ -274,18 +295,20 @@ class PositionOutput(NamedTuple):
     Q: np.ndarray
 
 
-def position_law(p_W, v_W, p_t, v_t, a_t, h, H, Hinv, mass, g, d_hat_W,
-                 grad_F, grad_T, grad_O, dgrad_F, dgrad_T, dgrad_O,
-                 in_any, in_obs, params):
+def position_law(p_W, v_W, lead, h, H, Hinv, mass, g, d_hat_W, fg, in_any, in_obs, params):
     """Eq. (69) (Eq. (45) with Remark 4): the translational control force ``u`` of every UAV.
 
     ``u = -M [H (x) I3]^-1 [sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + P_dot]
           - M [H (x) I3]^-1 (eta1 s_X + eta2 sig^alpha1(s_X)) + M g (1 (x) z_I) - d_hat``
 
-    The APF gradients and their rates come from :mod:`flightstack.apf` (weighted parts of
-    Eq. (16)); ``in_any`` / ``in_obs`` from :func:`field_membership` decide sigma and q.
-    Engineered bounds (``params.e_max``, ``apf_max``, ``apf_rate_max``) are inactive at inf.
+    ``lead``: the leader (:class:`LeaderState`); ``fg``: the APF gradients and their rates
+    (:class:`FieldGradients`, (N, 3) each, weighted parts of Eq. (16)); ``in_any`` /
+    ``in_obs`` from :func:`field_membership` decide sigma and q. Engineered bounds
+    (``params.e_max``, ``apf_max``, ``apf_rate_max``) are inactive at inf.
     """
+    p_t, v_t, a_t = lead.p, lead.v, lead.a
+    grad_F, grad_T, grad_O = fg.grad_F, fg.grad_T, fg.grad_O
+    dgrad_F, dgrad_T, dgrad_O = fg.dgrad_F, fg.dgrad_T, fg.dgrad_O
     n = p_W.shape[0]
     e_w, de_w, e_X, de_X = formation_errors(p_W, v_W, p_t, v_t, h, H)
     # Engineered: bound the error the surface sees (caps the formation approach speed).

@@ -12,7 +12,12 @@ from hypothesis import strategies as st
 
 from flightstack.apf import apf_distances, apf_gradient_rates, apf_gradients, obstacles_array
 from flightstack.distributed import exchange_row, jacobi_row, local_formation_terms
-from flightstack.position_law import field_membership, position_law
+from flightstack.position_law import (
+    FieldGradients,
+    LeaderState,
+    field_membership,
+    position_law,
+)
 from flightstack.scenario import load_scenario
 from flightstack.sim import build
 
@@ -50,10 +55,12 @@ def test_rows_reproduce_swarm_law(paper_built, seed, spread):
     d_uav, d_lead, d_obs = apf_distances(p, p_t, p_o)
     in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf.delta_uav, apf.delta_leader,
                                       apf.delta_obs, np.zeros(4), np.zeros(4), pos.hysteresis)
-    ref = position_law(p, v, p_t, v_t, a_t, cfg.h, cfg.H, cfg.Hinv, cfg.mass, cfg.g, d_hat,
-                       gF, gT, gO, dgF, dgT, dgO, in_any, in_obs, pos)
-    terms = [local_formation_terms(i, p, v, p_t, v_t, a_t, cfg.h, cfg.H, gF[i], gT[i], gO[i],
-                                   dgF[i], dgT[i], dgO[i], in_any[i], in_obs[i], pos)
+    lead = LeaderState(p_t, v_t, a_t)
+    ref = position_law(p, v, lead, cfg.h, cfg.H, cfg.Hinv, cfg.mass, cfg.g, d_hat,
+                       FieldGradients(gF, gT, gO, dgF, dgT, dgO), in_any, in_obs, pos)
+    terms = [local_formation_terms(i, p, v, lead, cfg.h, cfg.H,
+                                   FieldGradients(gF[i], gT[i], gO[i], dgF[i], dgT[i], dgO[i]),
+                                   in_any[i], in_obs[i], pos)
              for i in range(4)]
     r_all = np.array([t.r for t in terms])
     for i in range(4):
@@ -92,13 +99,13 @@ def test_local_terms_ignore_non_neighbours(paper_built):
     p, v, p_t, v_t, a_t, _p_o, _d = _swarm_instant(5, 10.0)
     z = np.zeros(3)
     for i in range(4):
-        base = local_formation_terms(i, p, v, p_t, v_t, a_t, cfg.h, cfg.H, z, z, z, z, z, z,
-                                     0.0, 0.0, pos)
+        none = FieldGradients(z, z, z, z, z, z)
+        lead = LeaderState(p_t, v_t, a_t)
+        base = local_formation_terms(i, p, v, lead, cfg.h, cfg.H, none, 0.0, 0.0, pos)
         pp, vv = p.copy(), v.copy()
         for j in range(4):
             if j != i and cfg.H[i, j] == 0.0:
                 pp[j] = 1e3
                 vv[j] = -1e3
-        other = local_formation_terms(i, pp, vv, p_t, v_t, a_t, cfg.h, cfg.H, z, z, z, z, z, z,
-                                      0.0, 0.0, pos)
+        other = local_formation_terms(i, pp, vv, lead, cfg.h, cfg.H, none, 0.0, 0.0, pos)
         np.testing.assert_array_equal(base.r, other.r)

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightstack.distributed import exchange_row, local_formation_terms
+from flightstack.position_law import FieldGradients, LeaderState
 from flightstack.scenario import load_scenario
 from flightstack.sim import build
 
@@ -36,7 +37,8 @@ def _instant(seed: int, spread: float, n: int = 4):
 def _terms(i, p, v, p_t, v_t, a_t, h, H, pos):
     z = np.zeros(3)
     # outside every field (no gradients, sigma = 1): the formation part alone
-    return local_formation_terms(i, p, v, p_t, v_t, a_t, h, H, z, z, z, z, z, z, 0.0, 0.0, pos)
+    return local_formation_terms(i, p, v, LeaderState(p_t, v_t, a_t), h, H,
+                                 FieldGradients(z, z, z, z, z, z), 0.0, 0.0, pos)
 
 
 @settings(max_examples=30, deadline=None)

@@ -18,6 +18,8 @@ from flightstack.attitude_law import (
 from flightstack.euler import coriolis_matrix, inertia_matrix, rotation_matrix
 from flightstack.mathutil import sig
 from flightstack.position_law import (
+    FieldGradients,
+    LeaderState,
     PositionParams,
     formation_errors,
     position_law,
@@ -106,8 +108,8 @@ def test_position_law_gives_the_reaching_law_in_closed_loop():
         _, _, e_X, de_X = formation_errors(p, v, p_t, v_t, OFFSETS, H_PAPER)
         return params.beta1 * e_X + params.a * sig(e_X, params.k) + de_X
 
-    out = position_law(p, v, p_t, v_t, a_t, OFFSETS, H_PAPER, Hinv, m, g, d, z, z, z, z, z, z,
-                       np.zeros(n), np.zeros(n), params)
+    out = position_law(p, v, LeaderState(p_t, v_t, a_t), OFFSETS, H_PAPER, Hinv, m, g, d,
+                       FieldGradients(z, z, z, z, z, z), np.zeros(n), np.zeros(n), params)
     s0 = s_of(p, v, p_t, v_t)
     np.testing.assert_allclose(out.s_X, s0, atol=1e-12)
     acc = (out.u_W + d) / m[:, None] - g * np.array([0, 0, 1.0])

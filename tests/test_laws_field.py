@@ -18,6 +18,8 @@ from flightstack.apf import (
 )
 from flightstack.mathutil import sig
 from flightstack.position_law import (
+    FieldGradients,
+    LeaderState,
     PositionParams,
     field_membership,
     position_law,
@@ -227,8 +229,8 @@ def test_eq69_reaching_law_inside_uav_field_and_sigma_reading():
     np.testing.assert_array_equal(in_obs, np.zeros(4))
     g_f, g_t, g_o = apf_gradients(p, p_t, p_o, prm)
     dg_f, dg_t, dg_o = apf_gradient_rates(p, v, p_t, v_t, p_o, np.zeros(3), prm)
-    out = position_law(p, v, p_t, v_t, a_t, OFFSETS, H_PAPER, HINV, MASS, G, d,
-                       g_f, g_t, g_o, dg_f, dg_t, dg_o, in_any, in_obs, LITERAL)
+    out = position_law(p, v, LeaderState(p_t, v_t, a_t), OFFSETS, H_PAPER, HINV, MASS, G, d,
+                       FieldGradients(g_f, g_t, g_o, dg_f, dg_t, dg_o), in_any, in_obs, LITERAL)
     np.testing.assert_array_equal(out.sigma, [0.0, 0.0, 1.0, 1.0])
     acc = (out.u_W + d) / MASS[:, None] - G * Z_I
 
@@ -281,8 +283,9 @@ def test_local_apf_equals_literal_without_field(seed):
     outs = []
     for local in (False, True):
         prms = LITERAL._replace(local_apf=local)
-        outs.append(position_law(p, v, p_t, v_t, a_t, OFFSETS, H_PAPER, HINV, MASS, G, d,
-                                 *grads, *rates, in_any, in_obs, prms))
+        outs.append(position_law(p, v, LeaderState(p_t, v_t, a_t), OFFSETS, H_PAPER, HINV,
+                                 MASS, G, d, FieldGradients(*grads, *rates), in_any, in_obs,
+                                 prms))
     np.testing.assert_array_equal(outs[0].sigma, np.ones(4))
     scale = np.max(np.abs(outs[0].u_W))
     np.testing.assert_allclose(outs[1].u_W, outs[0].u_W, rtol=0.0, atol=1e-9 * scale)
