@@ -342,6 +342,10 @@ def coriolis_terms(c_phi, s_phi, c_th, s_th, Theta_dot, I_diag):  # noqa: N803
 
     Bit-identical to ``euler_matvec3(coriolis_matrix(...), Theta_dot)`` and
     :func:`coriolis_p_term` (see :func:`coriolis_row`).
+
+    Hot-loop twin of the array form, kept because it is measured faster: the scalar plant
+    forms took the 90 s paper flight from 5.33 s to 3.16 s (docs/performance.md, "Gains
+    measured cumulatively"); equal to the array form (tests/test_kernel_forms.py).
     """
     d_phi, d_theta = inertia_partial_entries(c_phi, s_phi, c_th, s_th, I_diag)
     c0, p0 = coriolis_row(d_phi, d_theta, Theta_dot, 0)
@@ -361,7 +365,12 @@ def euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th, tau_B):  # noqa: N803
 
 
 def solve3_scalar(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
-    """:func:`solve3` on scalars: ``A x = b``, partial pivoting, same operations; a 3-tuple."""
+    """:func:`solve3` on scalars: ``A x = b``, partial pivoting, same operations; a 3-tuple.
+
+    Hot-loop twin of the array form, kept because it is measured faster: the scalar plant
+    forms took the 90 s paper flight from 5.33 s to 3.16 s (docs/performance.md, "Gains
+    measured cumulatively"); equal to the array form (tests/test_kernel_forms.py).
+    """
     r0 = (a00, a01, a02, b0)
     r1 = (a10, a11, a12, b1)
     r2 = (a20, a21, a22, b2)

@@ -68,7 +68,12 @@ def wrench_from_speeds(omega, kf, ktau, arm_l):
 
 
 def wrench_tuple_from_speeds(omega, kf, ktau, arm_l):
-    """Eq. (6) forward as a tuple ``(T, tau_B1, tau_B2, tau_B3)`` (no array: hot-loop form)."""
+    """Eq. (6) forward as a tuple ``(T, tau_B1, tau_B2, tau_B3)`` (no array: hot-loop form).
+
+    Hot-loop twin of the array form, kept because it is measured faster: the scalar plant
+    forms took the 90 s paper flight from 5.33 s to 3.16 s (docs/performance.md, "Gains
+    measured cumulatively"); equal to the array form (tests/test_kernel_forms.py).
+    """
     s1 = omega[0] * omega[0]
     s2 = omega[1] * omega[1]
     s3 = omega[2] * omega[2]
