@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -120,9 +121,10 @@ class StepOut:
     controls: np.ndarray    # HIL_ACTUATOR_CONTROLS motors 0..3 (speed-linear, [0, 1])
 
 
-@dataclass(frozen=True)
-class Estimate:
-    """The estimation stage's result: one step's frozen input to the stages after it."""
+class Estimate(NamedTuple):
+    """The estimation stage's result: one step's frozen input to the stages after it (a
+    NamedTuple, not a frozen dataclass: built every step, and a frozen dataclass's __init__
+    costs a few microseconds more)."""
 
     t: float                # s, the HIL_SENSOR stamp
     dt: float               # s, the step's period (clamped to [DT_MIN_S, DT_MAX_S])
@@ -135,16 +137,14 @@ class Estimate:
     v_W: np.ndarray         # (3,) velocity, m/s
 
 
-@dataclass(frozen=True)
-class Disturbance:
+class Disturbance(NamedTuple):
     """The observers' estimates: force Eq. (27) (world) and torque Eq. (36)."""
 
     d_hat: np.ndarray       # (3,) N
     tau_d_hat: np.ndarray   # (3,) N m
 
 
-@dataclass(frozen=True)
-class Setpoint:
+class Setpoint(NamedTuple):
     """The position law's inputs of one position step, as the mode sets them."""
 
     p_apf: np.ndarray       # (N, 3) the positions the potential field avoids
