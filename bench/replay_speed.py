@@ -68,15 +68,14 @@ def main(argv: list[str] | None = None) -> int:
         identical = same_telemetry(base / "before-0", base / "after-0")
     med = {name: (statistics.median(w for w, _ in ts), statistics.median(f for _, f in ts))
            for name, ts in times.items()}
-    print(f"sim --firmware, paper, {args.duration:g} s simulated, {args.reps} reps each "
-          "(median wall, s):")
-    for name in trees:
-        cmd_s, fly_s = med[name]
-        print(f"  {name:6s}  command {cmd_s:7.2f}   flight {fly_s:7.2f}   "
-              f"real-time factor {args.duration / fly_s:5.2f}x")
-    print(f"  after / before: command {med['after'][0] / med['before'][0]:.3f}, "
-          f"flight {med['after'][1] / med['before'][1]:.3f}")
-    print(f"  telemetry bit-identical: {identical}")
+    rows = [f"  {name:6s}  command {med[name][0]:7.2f}   flight {med[name][1]:7.2f}   "
+            f"real-time factor {args.duration / med[name][1]:5.2f}x" for name in trees]
+    ratio = [med["after"][j] / med["before"][j] for j in (0, 1)]
+    report = [f"sim --firmware, paper, {args.duration:g} s simulated, {args.reps} reps each "
+              "(median wall, s):", *rows,
+              f"  after / before: command {ratio[0]:.3f}, flight {ratio[1]:.3f}",
+              f"  telemetry bit-identical: {identical}"]
+    print("\n".join(report))
     return 0
 
 
