@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +36,7 @@ from comms.frames import (
     velocity_ned_cm_s,
 )
 from comms.mavlink import mav
+from flightstack.chunklog import BoundedEvents
 
 
 class Mode(enum.IntEnum):
@@ -130,6 +132,11 @@ FORCE_MAGIC = 21196.0
 #: window (s; wall clock when the vehicle loop gives it, else simulated) is ACKed again with the
 #: first result, not executed again.
 RETRY_WINDOW_S = 3.0
+#: the event log keeps its first and its last this many events (counts stay exact: a ground
+#: station's flood of refused frames must not grow the vehicle's memory)
+EVENTS_KEPT = 100
+#: STATUSTEXTs queued for the next telemetry step at most (the oldest dropped, counted)
+TEXTS_QUEUED = 32
 #: Commands that may come as COMMAND_INT (their params 5-7 are x, y, z there).
 _COMMAND_INT_OK = {mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_DO_SET_MODE,
                    mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND,
@@ -206,12 +213,14 @@ class Autopilot:
     mode: Mode = Mode.FORMATION
     intervals_us: dict = field(default_factory=lambda: dict(DEFAULT_INTERVALS_US))
     next_due_us: dict = field(default_factory=dict)
-    texts: list = field(default_factory=list)
-    events: list = field(default_factory=list)   # (t_s, text) for the vehicle's log
+    texts: deque = field(default_factory=lambda: deque(maxlen=TEXTS_QUEUED))
+    #: (t_s, text) for the vehicle's log, by kind; bounded (`EVENTS_KEPT`)
+    events: BoundedEvents = field(default_factory=lambda: BoundedEvents(EVENTS_KEPT))
     #: GCS input counters: refused commands / parameters, ignored (not addressed to us),
     #: retransmissions re-ACKed, errors raised while handling (caught by the vehicle loop)
     counters: dict = field(default_factory=lambda: {"refused": 0, "ignored": 0, "retries": 0,
                                                     "errors": 0})
+    texts_dropped: int = 0
     takeoff_alt_m: float = 2.5
     _param_stream: list = field(default_factory=list)
     _in_field: bool = False
@@ -229,21 +238,25 @@ class Autopilot:
                                srcComponent=mav.MAV_COMP_ID_AUTOPILOT1)
 
     # ---------------------------------------------------------------------------------------
-    def say(self, t_s: float, text: str, severity: int = mav.MAV_SEVERITY_INFO) -> None:
-        """Queue a STATUSTEXT (<= 50 characters on the wire) and log the event."""
+    def say(self, t_s: float, text: str, severity: int = mav.MAV_SEVERITY_INFO,
+            kind: str = "info") -> None:
+        """Queue a STATUSTEXT (<= 50 characters on the wire; at most `TEXTS_QUEUED`, the
+        oldest dropped) and log the event under ``kind``."""
+        if len(self.texts) == self.texts.maxlen:
+            self.texts_dropped += 1
         self.texts.append((severity, text[:50]))
-        self.events.append((round(t_s, 4), text))
+        self.events.append((round(t_s, 4), text), kind)
 
     def set_armed(self, t_s: float, armed: bool, why: str) -> None:
         if armed != self.armed:
             self.armed = armed
             self.say(t_s, f"{'armed' if armed else 'disarmed'} ({why})",
-                     mav.MAV_SEVERITY_NOTICE)
+                     mav.MAV_SEVERITY_NOTICE, "arming")
 
     def set_mode(self, t_s: float, mode: Mode) -> None:
         if mode != self.mode:
             self.mode = mode
-            self.say(t_s, f"mode {mode.name}", mav.MAV_SEVERITY_NOTICE)
+            self.say(t_s, f"mode {mode.name}", mav.MAV_SEVERITY_NOTICE, "mode")
 
     @property
     def on_ground(self) -> bool:
@@ -322,15 +335,16 @@ class Autopilot:
                 idx = self.params.index(name)
             except KeyError:
                 self.counters["refused"] += 1
-                self.say(t_s, f"PARAM_SET {name}: unknown parameter", mav.MAV_SEVERITY_WARNING)
+                self.say(t_s, f"PARAM_SET {name}: unknown parameter", mav.MAV_SEVERITY_WARNING,
+                         "param_refused")
                 return [self._param_error(m, name, -1, mav.MAV_PARAM_ERROR_DOES_NOT_EXIST)]
             ok, reason = self.params.set(name, float(m.param_value))
             if ok:
-                self.say(t_s, f"{name} = {self.params.get(name):g}")
+                self.say(t_s, f"{name} = {self.params.get(name):g}", kind="param")
                 return [self._param_value(idx)]
             self.counters["refused"] += 1
             why = reason[len(name) + 2:] if reason.startswith(name + ": ") else reason
-            self.say(t_s, f"{name} refused: {why}", mav.MAV_SEVERITY_WARNING)
+            self.say(t_s, f"{name} refused: {why}", mav.MAV_SEVERITY_WARNING, "param_refused")
             err = (mav.MAV_PARAM_ERROR_READ_ONLY if self.params.spec(name).read_only
                    else mav.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE)
             # PARAM_ERROR (development.xml) to the sender, then the value in force (the old one)
@@ -357,7 +371,8 @@ class Autopilot:
                 self._enter(mode, t_s)
             except RefusedError as r:
                 self.counters["refused"] += 1
-                self.say(t_s, f"SET_MODE refused: {r.reason}", mav.MAV_SEVERITY_WARNING)
+                self.say(t_s, f"SET_MODE refused: {r.reason}", mav.MAV_SEVERITY_WARNING,
+                         "mode_refused")
             return []
         if typ == "PING":
             if m.target_system != 0 or m.target_component != 0:
@@ -409,7 +424,8 @@ class Autopilot:
         except RefusedError as r:
             self.counters["refused"] += 1
             if r.result != mav.MAV_RESULT_UNSUPPORTED:
-                self.say(t_s, f"cmd {c.command} refused: {r.reason}", mav.MAV_SEVERITY_WARNING)
+                self.say(t_s, f"cmd {c.command} refused: {r.reason}", mav.MAV_SEVERITY_WARNING,
+                         "command_refused")
             result = r.result
         self._recent[key] = (sig, result, now_s)
         if len(self._recent) > 64:        # bounded: forget the oldest sender/command
@@ -535,20 +551,22 @@ class Autopilot:
             elif t - self._field_since >= FIELD_DEBOUNCE_S:
                 self._in_field = s.in_field
                 self._field_since = None
-                self.say(t, "avoidance active (APF field)" if s.in_field else "avoidance ended")
+                self.say(t, "avoidance active (APF field)" if s.in_field else "avoidance ended",
+                         kind="avoidance")
         else:
             self._field_since = None
         if self.armed and s.saturated and t - self._sat_text_s > 5.0:
-            self.say(t, "rotor saturation", mav.MAV_SEVERITY_WARNING)
+            self.say(t, "rotor saturation", mav.MAV_SEVERITY_WARNING, "saturation")
             self._sat_text_s = t
         if not s.valid:
-            self.say(t, "fault: non-finite command, motors held", mav.MAV_SEVERITY_CRITICAL)
+            self.say(t, "fault: non-finite command, motors held", mav.MAV_SEVERITY_CRITICAL,
+                     "fault")
         if self.mode == Mode.FORMATION and s.formation_error_m < 0.1:
             if self._formed_since is None:
                 self._formed_since = t
             if not self._formed and t - self._formed_since >= 1.0:
                 self._formed = True
-                self.say(t, "formation reached (< 0.1 m for 1 s)")
+                self.say(t, "formation reached (< 0.1 m for 1 s)", kind="formation")
         else:
             self._formed_since = None
 
@@ -587,7 +605,7 @@ class Autopilot:
                 continue
             out.append(self._build(msg_id, s))
         while self.texts:
-            sev, text = self.texts.pop(0)
+            sev, text = self.texts.popleft()
             out.append(mav.MAVLink_statustext_message(sev, text.encode(), 0, 0))
         for _ in range(min(len(self._param_stream), 20)):   # 20 PARAM_VALUE per step at most
             out.append(self._param_value(self._param_stream.pop(0)))

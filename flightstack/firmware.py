@@ -50,7 +50,7 @@ from comms.hil import (
     speed_from_hil_command,
 )
 from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
-from flightstack.chunklog import ChunkedLog
+from flightstack.chunklog import BoundedEvents, ChunkedLog
 from flightstack.distributed import (
     LAW_EXCHANGE,
     LAW_JACOBI,
@@ -98,6 +98,9 @@ STALE_PERIODS = 3
 #: where the extrapolation ended (velocity 0) for the APF, and the formation term puts it on its
 #: slot behind the leader with its published terms taken as zero (as LAW_SOLO does).
 EXTRAPOLATE_S = 0.5
+#: ``Firmware.link_events`` keeps the first and the last this many link transitions (a link
+#: flapping all flight must not grow the vehicle's memory; the counts stay exact)
+LINK_EVENTS_KEPT = 100
 
 
 def link_state(age_periods: int, period_s: float) -> str:
@@ -250,9 +253,10 @@ class Firmware(ChunkedLog):
         self.obstacle_ref_p = np.zeros((len(scn.obstacles), 3))
         self.gps_pending: GpsMsg | None = None
         self.counters = LoopCounters()
-        #: per neighbour: "fresh" | "stale" | "lost", and the transitions as events
+        #: per neighbour: "fresh" | "stale" | "lost", and the transitions as events (bounded:
+        #: the first and last `LINK_EVENTS_KEPT`, counted per new state)
         self.link_state: dict[int, str] = {}
-        self.link_events: list[dict] = []
+        self.link_events = BoundedEvents(LINK_EVENTS_KEPT)
         shapes = {"t": (n_log,), "thrust_cmd": (n_log,), "sigma": (n_log,),
                   "omega_cmd": (n_log, 4), "rotor_sat": (n_log, 4), "pwm_us": (n_log, 4),
                   "out_norm": (n_log, 4), "armed": (n_log,), "mode": (n_log,)}
@@ -537,7 +541,7 @@ class Firmware(ChunkedLog):
                 state = self._degraded(j, nb, age, lost)
             if self.link_state.get(j, "fresh") != state:
                 self.link_events.append({"t_s": est.t, "seq": self.bus_seq, "vehicle": j,
-                                         "state": state, "age_periods": age})
+                                         "state": state, "age_periods": age}, state)
             self.link_state[j] = state
         missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
         if self.k > 0 and missing > 0:

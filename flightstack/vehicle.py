@@ -4,12 +4,13 @@ Opens its Zenoh bus (peer on loopback by default, or ``--zenoh-config FILE``), w
 other vehicle is reachable, connects to the SITL's TCP 4560+i, sends HEARTBEAT, then runs one
 control step per HIL_SENSOR: bus messages of step k-1 (waited for, bounded), the firmware step
 (:class:`flightstack.firmware.VehicleCore`), publish step k, answer HIL_ACTUATOR_CONTROLS.
-Loop timing is recorded per step. Its ground-station link (:class:`comms.gcs.GcsLink`, UDP
-18570+i, sysid i+1) is served between steps by :class:`flightstack.autopilot.Autopilot` and
-logged to ``gcs_<i>.tlog``; the loop gives it the wall clock that paces the HEARTBEAT (also
-while the SITL is silent), and no error raised by a ground station's message ends the flight
-(caught, counted, logged). On exit for any reason (SITL closed the link, SIGINT/SIGTERM,
-an error) it writes ``vehicle_<i>.npz`` (its telemetry) and ``vehicle_<i>.json`` (counters).
+Loop timing is counted per step in fixed size (:class:`flightstack.chunklog.LoopTiming`). Its
+ground-station link (:class:`comms.gcs.GcsLink`, UDP 18570+i, sysid i+1) is served between
+steps by :class:`flightstack.autopilot.Autopilot` and logged to ``gcs_<i>.tlog``; the loop gives
+it the wall clock that paces the HEARTBEAT (also while the SITL is silent), and no error raised
+by a ground station's message ends the flight (caught, counted, logged). On exit for any reason
+(SITL closed the link, SIGINT/SIGTERM, an error) it writes ``vehicle_<i>.npz`` (its telemetry) and
+``vehicle_<i>.json`` (counters).
 """
 
 from __future__ import annotations
@@ -22,13 +23,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from comms.bus import Bus
 from comms.busconfig import client_config, config_from_file, loopback_peer_config
 from comms.buskey import read_key_file
 from comms.gcs import GcsLink, read_gcs_key_file
+from flightstack.chunklog import LoopTiming
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.kernels import firmware_kernel
@@ -70,27 +71,6 @@ def serve_gcs(gcs: GcsLink, ap, t_s: float) -> None:
             gcs.send(b)
 
 
-def loop_stats(arrive: np.ndarray, done: np.ndarray, period_s: float) -> dict:
-    """Overrun ratio and jitter from per-step wall times (s) of sensor arrival and answer.
-
-    overrun: the answer left more than one period after its sensor sample arrived;
-    jitter: |interval between sensor arrivals - period|; compute: answer - arrival.
-    """
-    if len(arrive) < 2:
-        return {"rate_hz": 1.0 / period_s, "steps": int(len(arrive)), "overrun_ratio": None,
-                "jitter_p99_us": None}
-    busy = done - arrive
-    jitter = np.abs(np.diff(arrive) - period_s)
-    return {
-        "rate_hz": round(1.0 / period_s, 6), "steps": int(len(arrive)),
-        "overrun_ratio": float(np.mean(busy > period_s)),
-        "jitter_p99_us": float(np.percentile(jitter, 99) * 1e6),
-        "jitter_p50_us": float(np.percentile(jitter, 50) * 1e6),
-        "compute_p50_us": float(np.percentile(busy, 50) * 1e6),
-        "compute_p99_us": float(np.percentile(busy, 99) * 1e6),
-    }
-
-
 def _hold_signals(sigs: StopSignals) -> None:
     """From here on no signal raises; the one signal that raises may land on this very call
     (the loop ended on a closed link as the stop signal arrived): take it here."""
@@ -122,14 +102,15 @@ def _save_record(fw, rec: RecordWriter, rec_path: Path, out: Path, info: dict) -
     return False
 
 
-def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, arrive: list, done: list,
+def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, timing: LoopTiming | None,
                 sigs: StopSignals, reason: str | None = None) -> bool:
     """Write ``vehicle_<i>.json`` (counters, events, parameters in effect); True if the disk
     is full. ``reason``: a provisional reason (written before the bus closes)."""
     info["signals"] = sigs.received
     if core is not None:
         fw, ap = core.firmware, core.autopilot
-        info.update(events=ap.events, armed=ap.armed, mode=ap.mode.name,
+        info.update(events=list(ap.events), events_summary=ap.events.summary(),
+                    texts_dropped=ap.texts_dropped, armed=ap.armed, mode=ap.mode.name,
                     gcs={**ap.counters, **(gcs.counters() if gcs else {})},
                     params_in_effect={"pos": fw.pos_p._asdict(), "att": fw.att_p._asdict(),
                                       "apf": fw.apf._asdict(), "fobs": fw.fobs_p._asdict(),
@@ -137,8 +118,9 @@ def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, arrive: list,
                     params_changed={n: fw.params.get(n) for n in fw.params.names
                                     if fw.params.get(n) != fw.params.spec(n).default})
         info.update(steps=fw.k, counters=vars(fw.counters), bad_packets=core.decoder.bad,
-                    hil_inbound=core.decoder.counters(), link_events=fw.link_events,
-                    loop=loop_stats(np.array(arrive), np.array(done), fw.dt_nominal),
+                    hil_inbound=core.decoder.counters(), link_events=list(fw.link_events),
+                    link_events_summary=fw.link_events.summary(),
+                    loop=(timing or LoopTiming(fw.dt_nominal)).stats(),
                     bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})
     info["wall_s"] = time.perf_counter() - info["t_start"]
     shown = dict(info, reason=reason) if reason is not None and not info["reason"] else info
@@ -187,8 +169,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": ""}
     core = None
     gcs: GcsLink | None = None
-    arrive: list[float] = []
-    done: list[float] = []
+    timing: LoopTiming | None = None
     bus_stats: dict = {}
     info["t_start"] = time.perf_counter()
     try:
@@ -204,6 +185,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noisy, wait_gcs=wait_gcs)
         fw = core.firmware
         ap = core.autopilot
+        timing = LoopTiming(fw.dt_nominal)
         rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})
         fw.attach_sink(rec, chunk_samples(fw.dt_nominal * fw.log_every))
         if params_file:
@@ -270,8 +252,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                                 bus.publish(res.publish)
                             sock.sendall(res.actuator_bytes)
                             t_done = time.perf_counter()
-                            arrive.append(t_arr)
-                            done.append(t_done)
+                            timing.add(t_arr, t_done)
                             snap = core.snapshot(imu.t_usec, (t_done - t_arr) / fw.dt_nominal)
                             ap.watch(snap)
                             for b in ap.pack(ap.telemetry(snap, wall_s=time.monotonic())):
@@ -285,7 +266,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                 if rec is not None:
                     no_space = _save_record(core.firmware, rec, rec_path, out, info) or no_space
                     rec = None
-                no_space = _write_info(out, info, core, gcs, bus_stats, arrive, done, sigs,
+                no_space = _write_info(out, info, core, gcs, bus_stats, timing, sigs,
                                        reason=_reason_in_flight()) or no_space
         info["ok"] = True
     except StopError as exc:
@@ -299,7 +280,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         _hold_signals(sigs)
         if core is not None and rec is not None:
             no_space = _save_record(core.firmware, rec, rec_path, out, info) or no_space
-        no_space = _write_info(out, info, core, gcs, bus_stats, arrive, done, sigs) or no_space
+        no_space = _write_info(out, info, core, gcs, bus_stats, timing, sigs) or no_space
         try:
             print(f"vehicle {i}: {info['reason'] or 'done'}", flush=True,
                   file=sys.stdout if info["ok"] else sys.stderr)
