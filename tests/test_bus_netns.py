@@ -8,9 +8,12 @@ up. Vehicle 0 classifies its newest frame of vehicle 1 every period with the fir
 before the cut (plus scheduling slack on a loaded machine) and "fresh" again after the link
 returns, with no frame accepted out of order.
 
-Needs root and must run in a private network namespace (it creates interfaces): skipped unless
-the test's namespace holds nothing but ``lo``, e.g.
-``unshare -n sh -c 'ip link set lo up && python -m pytest tests/test_bus_netns.py'``.
+It creates interfaces, so it needs root and a private network namespace. In one already (the
+namespace holds nothing but ``lo``, e.g. under ``unshare -n sh -c 'ip link set lo up && python -m
+pytest tests/test_bus_netns.py'``) it runs there; otherwise, as root, it runs itself again in a
+namespace of its own (``unshare -n``, bounded in time), so a plain ``pytest`` (CI, ``.ci/run``)
+runs it too. Skipped, saying why, only without root or without ``unshare``/``ip``/``nsenter`` or
+when the kernel refuses a new namespace.
 """
 
 from __future__ import annotations
@@ -40,9 +43,23 @@ PORT = 17590
 A, B = "10.77.0.1", "10.77.0.2"
 
 
+#: set in the environment of the test's own re-run inside ``unshare -n`` (no further re-run)
+INNER_ENV = "FLIGHTSTACK_NETNS_INNER"
+#: the re-run's bound (s): interpreter, Zenoh and the 8 s flight of frames, on a loaded machine
+INNER_TIMEOUT_S = 180
+
+
+def _why_not_root_netns() -> str:
+    """'' if this process can make network namespaces and interfaces, else why not."""
+    if os.geteuid() != 0:
+        return "needs root (it creates a network namespace and a veth pair)"
+    missing = [t for t in ("ip", "unshare", "nsenter") if shutil.which(t) is None]
+    return f"needs {', '.join(missing)} (not found)" if missing else ""
+
+
 def _private_netns() -> bool:
-    if os.geteuid() != 0 or not shutil.which("ip") or not shutil.which("unshare") \
-            or not shutil.which("nsenter"):
+    """Root with the tools, in a namespace holding nothing but ``lo`` (and this test's veth)."""
+    if _why_not_root_netns():
         return False
     out = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True, check=False)
     names = {ln.split(":")[1].strip().split("@")[0] for ln in out.stdout.splitlines() if ":" in ln}
@@ -85,13 +102,51 @@ def _ip(*args: str, pid: int | None = None) -> None:
     subprocess.run(cmd, check=True, capture_output=True, timeout=10)
 
 
-@pytest.mark.skipif(not _private_netns(), reason="needs root in a private network namespace")
 def test_link_cut_is_detected_within_3_periods_and_recovers(tmp_path, capsys):
     """GIVEN vehicles 0 and 1 in two namespaces over a veth pair, 10 ms bus period
     WHEN the link is down for 1 s THEN no frame arrives while it is down, vehicle 0's newest
     frame of 1 turns stale 3-4 periods after the last one (+ the sampling loop's longest pause:
     a loaded 2-core machine deschedules it), and fresh again once the link is back (within
-    5 s); accepted seqs only ever increase, nothing is dropped as forged or out of window."""
+    5 s); accepted seqs only ever increase, nothing is dropped as forged or out of window.
+    Outside a private namespace (as root) the same test runs again inside a new one."""
+    if _private_netns():
+        _link_cut(tmp_path, capsys)
+        return
+    if os.environ.get(INNER_ENV):
+        pytest.fail("the re-run inside `unshare -n` does not see a private network namespace")
+    why = _why_not_root_netns()
+    if why:
+        pytest.skip(why)
+    probe = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True,
+                           timeout=10, check=False)
+    if probe.returncode != 0:
+        pytest.skip(f"the kernel refuses a new network namespace: {probe.stderr.strip()}")
+    node = f"{Path(__file__).resolve()}::test_link_cut_is_detected_within_3_periods_and_recovers"
+    script = 'ip link set lo up && exec "$0" -m pytest -q -s -p no:cacheprovider "$1"'
+    env = dict(os.environ, **{INNER_ENV: "1"},
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    # a new session: on the timeout the whole re-run (pytest and its child) is killed by group
+    res = subprocess.Popen(["unshare", "-n", "sh", "-c", script, sys.executable, node],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                           cwd=REPO, start_new_session=True)
+    try:
+        out, _ = res.communicate(timeout=INNER_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(res.pid, signal.SIGKILL)
+        out, _ = res.communicate()
+        pytest.fail(f"the re-run in a private namespace took over {INNER_TIMEOUT_S} s:\n{out}")
+    finally:
+        if res.poll() is None:
+            os.killpg(res.pid, signal.SIGKILL)
+            res.wait()
+    with capsys.disabled():
+        print(f"\n(re-run in its own network namespace)\n{out}")
+    assert res.returncode == 0, out
+    assert " passed" in out and "skipped" not in out, out
+
+
+def _link_cut(tmp_path: Path, capsys) -> None:
+    """The test's body, in a private network namespace."""
     key_file = tmp_path / "bus.key"
     key = write_key_file(key_file)
     cfg_b = _json5(tmp_path / "b.json5", B, A)
@@ -146,6 +201,10 @@ def test_link_cut_is_detected_within_3_periods_and_recovers(tmp_path, capsys):
             except subprocess.TimeoutExpired:
                 os.kill(child.pid, signal.SIGKILL)
                 child.wait(5.0)
+        # the veth pair (its far end dies with the child's namespace, this end with it; delete
+        # it anyway, so a namespace running more tests is left as it was)
+        subprocess.run(["ip", "link", "del", "fsA"], capture_output=True, timeout=10,
+                       check=False)
     assert cut_at is not None and back_at is not None, child.stderr.read().decode()
     # The firmware's rule on ages in bus periods. Vehicle 1 runs its own clock, one frame per
     # period, so the age of the newest frame at time t is the periods since that frame was first
