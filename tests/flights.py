@@ -81,3 +81,26 @@ def wait_in_flight(proc: subprocess.Popen, out: Path, t_min: float = 0.5,
                         f"t = {t_min} s:\n{stdout}")
         time.sleep(0.1)
     pytest.fail(f"the flight did not reach t = {t_min} s within {timeout_s:g} s")
+
+
+def assert_records_cover_the_flight(out: Path, n: int = 4, within_s: float = 0.1) -> None:
+    """Every record of the run folder ``out`` is there and readable: ``sitl_truth.npz``,
+    ``sitl.json``, each ``vehicle_<i>.npz`` and ``vehicle_<i>.json``, ``telemetry.npz``, no
+    ``.rec`` left unconverted; and they cover the same flight: every vehicle's first and last
+    sample within ``within_s`` of the SITL's."""
+    import numpy as np
+
+    assert not list(out.glob("*.rec")), sorted(p.name for p in out.glob("*.rec"))
+    t_sitl = np.load(out / "sitl_truth.npz")["t"]
+    assert len(t_sitl) > 1
+    json.loads((out / "sitl.json").read_text())
+    for i in range(n):
+        with np.load(out / f"vehicle_{i}.npz") as rec:
+            arrays = {k: rec[k] for k in rec.files}       # every array readable
+        t_i = arrays["t"]
+        assert all(len(v) == len(t_i) for v in arrays.values()), i
+        json.loads((out / f"vehicle_{i}.json").read_text())
+        assert abs(t_i[0] - t_sitl[0]) <= within_s + 1e-9, (i, t_i[0], t_sitl[0])
+        assert abs(t_i[-1] - t_sitl[-1]) <= within_s + 1e-9, (i, t_i[-1], t_sitl[-1])
+    tel = np.load(out / "telemetry.npz")
+    assert abs(tel["t"][-1] - t_sitl[-1]) <= within_s + 1e-9

@@ -16,6 +16,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -126,6 +127,27 @@ def test_sigterm_to_run_stops_children_and_writes_metrics(scenario_file, tmp_pat
         kill_pids(pids.values())
 
 
+def test_sighup_to_run_stops_children_and_writes_metrics(scenario_file, tmp_path):
+    """GIVEN a run in flight WHEN `run` gets SIGHUP (its terminal closed)
+    THEN every child is stopped (gone within 5 s), the records and metrics.json are written,
+    and `run` exits 129 (128 + SIGHUP)."""
+    proc = _start(scenario_file, tmp_path)
+    pids: dict = {}
+    try:
+        pids = wait_in_flight(proc, tmp_path)
+        proc.send_signal(signal.SIGHUP)
+        assert _wait_gone(pids.values(), 10.0) <= 5.0
+        stdout = _finish(proc, pids)
+        assert proc.returncode == 129, stdout
+        assert "did not stop" not in stdout and "Traceback" not in stdout, stdout
+        assert not any(pid_alive(p) for p in pids.values())
+        _assert_records_complete(tmp_path)
+        m = json.loads((tmp_path / "metrics.json").read_text())
+        assert m["completed"] is False and 0.5 < m["duration_s"] < 60
+    finally:
+        kill_pids(pids.values())
+
+
 def test_kill9_of_run_takes_the_children_down(scenario_file, tmp_path):
     """GIVEN a run in flight WHEN `run` itself is killed (SIGKILL)
     THEN every child gets SIGTERM from the kernel (PR_SET_PDEATHSIG) and ends within 5 s with
@@ -167,11 +189,26 @@ def test_kill9_of_the_sitl_keeps_its_truth(scenario_file, tmp_path):
         kill_pids(pids.values())
 
 
+def _lines_with_times(proc: subprocess.Popen) -> tuple[list, threading.Thread]:
+    """Read ``proc``'s output in a thread: the list fills with (monotonic time, line)."""
+    got: list[tuple[float, str]] = []
+
+    def read() -> None:
+        for line in proc.stdout:
+            got.append((time.monotonic(), line))
+
+    th = threading.Thread(target=read, daemon=True)
+    th.start()
+    return got, th
+
+
 def test_vehicle_dead_before_connecting_ends_the_run_fast(scenario_file, tmp_path):
     """GIVEN a run starting WHEN a vehicle dies before it connects (SIGKILL as soon as it exists)
-    THEN `run` says so once, naming it, and ends within 5 s with exit 1."""
+    THEN `run` reports it on the console within 5 s, once, naming it and its cause (the exit
+    status), and ends within 5 s with exit 1."""
     proc = _start(scenario_file, tmp_path)
     pids: dict = {}
+    lines, reader = _lines_with_times(proc)
     try:
         deadline = time.monotonic() + 300
         while not (tmp_path / "pids.json").is_file() and time.monotonic() < deadline:
@@ -179,12 +216,20 @@ def test_vehicle_dead_before_connecting_ends_the_run_fast(scenario_file, tmp_pat
         pids = json.loads((tmp_path / "pids.json").read_text())
         os.kill(pids["vehicle_1"], signal.SIGKILL)
         t0 = time.monotonic()
-        stdout = _finish(proc, pids, timeout=60)
-        assert time.monotonic() - t0 <= 5.0 + 1.0   # + reaping and gathering nothing
+        proc.wait(timeout=60)
+        t_end = time.monotonic()
+        reader.join(10.0)
+        stdout = "".join(line for _, line in lines)
+        said = [t for t, line in lines if "vehicle_1 exited with status -9" in line]
+        assert said and said[0] - t0 <= 5.0, (said, t0, stdout)
+        assert t_end - t0 <= 5.0, (t_end - t0, stdout)
         assert proc.returncode == 1, stdout
         assert stdout.count("vehicle_1 exited with status -9") == 1, stdout
         assert "exited with status 1" not in stdout, stdout
     finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
         kill_pids(pids.values())
 
 

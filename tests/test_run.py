@@ -17,7 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from flights import finish, kill_pids, paper_on_ports, pid_alive, wait_in_flight
+from flights import (
+    assert_records_cover_the_flight,
+    finish,
+    kill_pids,
+    paper_on_ports,
+    pid_alive,
+    wait_in_flight,
+)
 
 from flightstack.scenario import load_scenario
 
@@ -150,7 +157,9 @@ def test_router_bus_gives_the_same_flight(scenario_file, idle_run, tmp_path):
 def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
     """GIVEN a long `run` in flight
     WHEN it gets SIGINT (Ctrl-C)
-    THEN every child is gone within 5 s and the run folder holds what was flown so far."""
+    THEN every child is gone within 5 s and the run folder holds what was flown so far: every
+    record (the SITL's and each vehicle's) present, readable and covering the same flight to
+    within 0.1 s of each other."""
     proc = _start_long_run(scenario_file, tmp_path)
     pids: dict = {}
     try:
@@ -167,6 +176,7 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
         assert m["completed"] is False and 0.5 < m["duration_s"] < 120
         tel = np.load(tmp_path / "telemetry.npz")
         assert len(tel["t"]) > 50
+        assert_records_cover_the_flight(tmp_path)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -176,18 +186,29 @@ def test_ctrl_c_stops_everything_and_keeps_the_record(scenario_file, tmp_path):
 
 def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
     """GIVEN a `run` in flight WHEN one vehicle process is killed (SIGKILL)
-    THEN `run` exits 1 naming it, the others stop, and the SITL's record is written."""
+    THEN `run` exits 1 naming it, the others stop, the SITL's record and metrics.json are
+    written, and the killed vehicle's record (its `.rec`, converted by `run`) lost at most the
+    last 0.1 s: it reaches within 0.1 s of the SITL's progress when it was killed and of the
+    SITL's record (lockstep: the SITL cannot fly past the dead vehicle's last answer)."""
     proc = _start_long_run(scenario_file, tmp_path)
     pids: dict = {}
     try:
-        pids = wait_in_flight(proc, tmp_path)
+        pids = wait_in_flight(proc, tmp_path, t_min=1.0)
+        t_status = json.loads((tmp_path / "status.json").read_text())["t_s"]
         os.kill(pids["vehicle_2"], signal.SIGKILL)
         stdout, _ = proc.communicate(timeout=120)
         assert proc.returncode == 1
         assert "vehicle_2" in stdout
         sitl = json.loads((tmp_path / "sitl.json").read_text())
         assert "vehicle 2" in sitl["reason"]
-        assert (tmp_path / "sitl_truth.npz").is_file()
+        t_sitl = np.load(tmp_path / "sitl_truth.npz")["t"]
+        m = json.loads((tmp_path / "metrics.json").read_text())
+        assert m["completed"] is False
+        assert not (tmp_path / "vehicle_2.rec").exists()
+        t_killed = np.load(tmp_path / "vehicle_2.npz")["t"]
+        assert t_sitl[-1] >= t_status
+        assert t_killed[-1] >= t_status - 0.1 - 1e-9, (t_killed[-1], t_status)
+        assert t_killed[-1] >= t_sitl[-1] - 0.1 - 1e-9, (t_killed[-1], t_sitl[-1])
         assert not any(pid_alive(p) for p in pids.values())
     finally:
         if proc.poll() is None:
