@@ -118,7 +118,8 @@ class compile_progress:  # noqa: N801  (a context manager used like a function)
     ``with compile_progress(functions):`` prints, when the first function compiles, a header and
     then ``compiling kernels: k/total NAME`` as each function starts compiling (k counts
     distinct functions; one line each, or one line rewritten when ``stream`` is a terminal),
-    and at the end how many compiled in how long. Prints nothing when everything came from the
+    and at the end how many compiled in how long (not when the block ends in an exception:
+    :meth:`doing` names what was under way). Prints nothing when everything came from the
     cache. total is the number of kernel functions; a flight need not call all of them.
     """
 
@@ -183,8 +184,19 @@ class compile_progress:  # noqa: N801  (a context manager used like a function)
 
             event.unregister("numba:compile", self._listener)
             self._listener = None
-        if self.names:
-            end = "\n" if self._tty() else ""
-            print(f"{end}  compiled {len(self.names)} of {self.total} kernel functions in "
-                  f"{time.perf_counter() - self._t0:.1f} s", file=self.stream, flush=True)
+        if not self.names:
+            return False
+        end = "\n" if self._tty() else ""
+        if exc[0] is not None:   # interrupted: the caller says so (:meth:`doing`)
+            print(end, end="", file=self.stream, flush=True)
+            return False
+        print(f"{end}  compiled {len(self.names)} of {self.total} kernel functions in "
+              f"{time.perf_counter() - self._t0:.1f} s", file=self.stream, flush=True)
         return False
+
+    def doing(self) -> str:
+        """What was under way, for a message about an interruption: ``compiling kernels (3 of
+        88)``, or ``loading the kernels`` when none compiled (the disk cache)."""
+        if self.names:
+            return f"compiling kernels ({len(self.names)} of {self.total})"
+        return "loading the kernels"

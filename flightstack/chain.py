@@ -39,6 +39,8 @@ from flightstack.distributed import (
 )
 from flightstack.euler import body_torque_from_euler
 from flightstack.observers import (
+    ForceObserverState,
+    TorqueObserverState,
     force_observer_init,
     force_observer_step,
     torque_observer_init,
@@ -134,6 +136,38 @@ class Telemetry(NamedTuple):
     sigma: np.ndarray
 
 
+class FlightCarry(NamedTuple):
+    """What a flight carries from one control step to the next (the loop state of
+    :func:`fly_steps`): a flight flown in pieces is the flight flown at once, bit for bit."""
+
+    k: int                   # the next control step
+    n_log: int               # samples logged so far
+    state: PlantState
+    fobs: ForceObserverState
+    tobs: TorqueObserverState
+    filt_x: np.ndarray       # (N, 3) command filter state
+    filt_xd: np.ndarray      # (N, 3)
+    in_any: np.ndarray       # (N,) field switches
+    in_obs: np.ndarray       # (N,)
+    slide: np.ndarray        # (N, 3)
+    int_tau_p: np.ndarray    # (N, 3) integral of tau_Theta - p over the last period
+    omega_cmd: np.ndarray    # (N, 4) rotor commands, held over the period
+    sat: np.ndarray          # (N, 4)
+    Theta_d: np.ndarray      # (N, 3)
+    tau_B: np.ndarray        # (N, 3)
+    thrust: np.ndarray       # (N,)
+    p_prev: np.ndarray       # (N, 3) what the bus carried at the last position step
+    v_prev: np.ndarray       # (N, 3)
+    r_prev: np.ndarray       # (N, 3)
+    x_prev: np.ndarray       # (N, 3)
+    u_ff: np.ndarray         # (N, 3) position-step outputs, held between position steps
+    u_W: np.ndarray          # (N, 3)
+    sigma: np.ndarray        # (N,)
+    e_w: np.ndarray          # (N, 3)
+    r_new: np.ndarray        # (N, 3)
+    x_new: np.ndarray        # (N, 3)
+
+
 def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf, ktau, arm_l,
         tel):
     """Fly the whole scenario from plant ``state``; fill ``tel``; return the final plant state.
@@ -141,40 +175,68 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
     Returns ``(state, n_logged, ok)``; ``ok`` is False when a non-finite value appeared (the
     flight stops there, everything logged so far is kept).
     """
+    carry, ok = fly_steps(fly_start(state, cfg), cfg.n_steps + 1, cfg, traj, plant, apf_p,
+                          fobs_p, tobs_p, pos_p, att_p, saf_p, kf, ktau, arm_l, tel)
+    return carry.state, carry.n_log, ok
+
+
+def fly_start(state, cfg):
+    """The :class:`FlightCarry` of a flight from plant ``state``, before its first step."""
     n = state.p_W.shape[0]
-    npairs = n * (n - 1) // 2
-    dt = cfg.dt_control
-    hp = dt / cfg.substeps
     fobs = force_observer_init(state.v_W, np.zeros((n, 3)))
     tobs = torque_observer_init(state.Theta, state.Theta_dot, cfg.inertia, np.zeros((n, 3)))
     filt_x = np.zeros((n, 3))
-    filt_xd = np.zeros((n, 3))
     for i in range(n):
         filt_x[i] = state.Theta[i]
         filt_x[i, 2] = cfg.psi_d
-    in_any = np.zeros(n)
-    in_obs = np.zeros(n)
-    slide = np.zeros((n, 3))
-    int_tau_p = np.zeros((n, 3))
-    omega_cmd = state.omega.copy()
-    sat = np.zeros((n, 4), dtype=np.bool_)
-    Theta_d_all = np.zeros((n, 3))
-    tau_B_cmd = np.zeros((n, 3))
-    thrust_cmd = np.zeros(n)
-    n_log = 0
-    ok = True
     # what the bus carried at step k-1 (before the first step: the start, at rest)
-    p_prev = state.p_W.copy()
-    v_prev = np.zeros((n, 3))
-    r_prev = np.zeros((n, 3))
-    x_prev = np.zeros((n, 3))
-    # position-step outputs, held between position steps
-    u_ff = np.zeros((n, 3))
-    u_all = np.zeros((n, 3))
-    sig_all = np.ones(n)
-    e_all = np.zeros((n, 3))
-    r_new = np.zeros((n, 3))
-    x_new = np.zeros((n, 3))
+    return FlightCarry(0, 0, state, fobs, tobs, filt_x, np.zeros((n, 3)), np.zeros(n),
+                       np.zeros(n), np.zeros((n, 3)), np.zeros((n, 3)), state.omega.copy(),
+                       np.zeros((n, 4), dtype=np.bool_), np.zeros((n, 3)), np.zeros((n, 3)),
+                       np.zeros(n), state.p_W.copy(), np.zeros((n, 3)), np.zeros((n, 3)),
+                       np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)), np.ones(n),
+                       np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
+              ktau, arm_l, tel):
+    """Fly the control steps ``carry.k .. k_end - 1`` (at most to the flight's last step
+    ``cfg.n_steps``); fill ``tel``; return ``(carry, ok)``.
+
+    The returned carry's ``k`` is where the next call goes on; the flight is over when it
+    exceeds ``cfg.n_steps`` or when ``ok`` is False (a non-finite value appeared: the flight
+    stops there, everything logged so far is kept).
+    """
+    n = carry.state.p_W.shape[0]
+    npairs = n * (n - 1) // 2
+    dt = cfg.dt_control
+    hp = dt / cfg.substeps
+    state = carry.state
+    fobs = carry.fobs
+    tobs = carry.tobs
+    filt_x = carry.filt_x
+    filt_xd = carry.filt_xd
+    in_any = carry.in_any
+    in_obs = carry.in_obs
+    slide = carry.slide
+    int_tau_p = carry.int_tau_p
+    omega_cmd = carry.omega_cmd
+    sat = carry.sat
+    Theta_d_all = carry.Theta_d
+    tau_B_cmd = carry.tau_B
+    thrust_cmd = carry.thrust
+    n_log = carry.n_log
+    ok = True
+    p_prev = carry.p_prev
+    v_prev = carry.v_prev
+    r_prev = carry.r_prev
+    x_prev = carry.x_prev
+    u_ff = carry.u_ff
+    u_all = carry.u_W
+    sig_all = carry.sigma
+    e_all = carry.e_w
+    r_new = carry.r_new
+    x_new = carry.x_new
     # disturbance work buffers of the plant substeps (filled per substep, read-only downstream)
     d0 = np.empty((n, 3))
     dm = np.empty((n, 3))
@@ -182,7 +244,8 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
     q0 = np.empty((n, 3))
     qm = np.empty((n, 3))
     q1 = np.empty((n, 3))
-    for k in range(cfg.n_steps + 1):
+    k_stop = min(k_end, cfg.n_steps + 1)
+    for k in range(carry.k, k_stop):
         t = k * dt
         base = 2 * k * cfg.substeps
         d_now = traj.d_half[base]
@@ -351,4 +414,8 @@ def fly(state, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_p, saf_p, kf,
             f_next = tau_p_integrand(state, plant)
             int_tau_p = int_tau_p + 0.5 * hp * (f_prev + f_next)
             f_prev = f_next
-    return state, n_log, ok
+    after = FlightCarry(k_stop, n_log, state, fobs, tobs, filt_x, filt_xd, in_any, in_obs,
+                        slide, int_tau_p, omega_cmd, sat, Theta_d_all, tau_B_cmd, thrust_cmd,
+                        p_prev, v_prev, r_prev, x_prev, u_ff, u_all, sig_all, e_all, r_new,
+                        x_new)
+    return after, ok

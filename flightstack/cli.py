@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -231,6 +232,23 @@ def _default_out(args: argparse.Namespace, name: str) -> Path:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
+    """``sim`` (and ``sim --firmware``) under :class:`flightstack.record.CommandSignals`:
+    SIGINT, SIGTERM or SIGHUP end the flight (the run folder holds what was flown) and exit
+    128 + the signal's number; before anything was flown they exit so at once."""
+    from flightstack.record import CommandSignals
+
+    sigs = CommandSignals().install()
+    try:
+        return _sim(args, sigs)
+    except KeyboardInterrupt as exc:
+        why = f" {exc}" if str(exc) else ""
+        print(f"interrupted ({sigs.first_name or 'SIGINT'}){why}", file=sys.stderr)
+        return 128 + int(sigs.first or signal.SIGINT)
+    finally:
+        sigs.restore()
+
+
+def _sim(args: argparse.Namespace, sigs) -> int:
     from flightstack.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -249,7 +267,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                               "engineered variant (no --dt / --variant literal)")
         metrics = run_replay(scenario, out, duration_s=args.duration, noise=args.noise,
                              progress=not args.no_progress, csv=args.csv,
-                             plots=not args.no_plots)
+                             plots=not args.no_plots, signals=sigs)
     else:
         if args.noise is not None:
             raise ConfigError("--noise/--ideal", "noise", args.noise,
@@ -257,9 +275,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         metrics = run_sim(scenario, out, duration_s=args.duration, dt_control_s=args.dt,
                           variant=args.variant, ideal_force=args.ideal_force,
                           progress=not args.no_progress, csv=args.csv,
-                          plots=not args.no_plots)
+                          plots=not args.no_plots, signals=sigs)
     print(f"flightstack sim: scenario {scenario.name}, run folder {out}")
     print(format_summary(metrics))
+    if sigs.received:
+        if metrics.get("stop_reason"):
+            print(f"{metrics['stop_reason']}: the flight stopped at t = "
+                  f"{_fmt(metrics.get('duration_s'))} s; {out} holds what was flown "
+                  f"(`flightstack report {out}` draws the plots)", file=sys.stderr)
+        return 128 + int(sigs.first)
     if metrics.get("completed") is False:
         print(f"error: the flight did not complete (the chain stopped on an invalid state); "
               f"{out} holds what was logged", file=sys.stderr)

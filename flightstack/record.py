@@ -10,8 +10,9 @@ reading. At a clean end the process converts its record into the ``.npz`` of the
 (written to a temporary name, then renamed) and removes the ``.rec``; ``flightstack run``
 converts whatever ``.rec`` a killed process left.
 
-Also here: the signal discipline of the child processes (:class:`StopSignals`) and
-:func:`die_with_parent` (Linux ``prctl(PR_SET_PDEATHSIG)``).
+Also here: the signal discipline of the child processes (:class:`StopSignals`), that of a
+command calling compiled kernels in its own process (:class:`CommandSignals`: ``sim``, the
+parent of ``run``) and :func:`die_with_parent` (Linux ``prctl(PR_SET_PDEATHSIG)``).
 """
 
 from __future__ import annotations
@@ -216,6 +217,94 @@ class _Deferred:
             if not (s._raised or s.writing):
                 s._raised = True
                 raise StopError(name)
+        return False
+
+
+def compiling_now() -> bool:
+    """True while this thread holds numba's compiler lock: numba is compiling a kernel or loading
+    it from its disk cache (Python code, not a compiled call). Imports nothing."""
+    lock = sys.modules.get("numba.core.compiler_lock")
+    return lock is not None and lock.global_compiler_lock.is_locked()
+
+
+#: Signals that stop a command (SIGINT: Ctrl-C; SIGTERM: kill, systemd; SIGHUP: the terminal).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class CommandSignals:
+    """SIGINT/SIGTERM/SIGHUP of a command that calls compiled kernels in its own process
+    (``sim``, ``sim --firmware``, the parent of ``run``).
+
+    While ``raise_now`` is set, the first signal raises KeyboardInterrupt (a BaseException: it
+    passes numba's ``except Exception`` untouched), except inside :meth:`deferred`, where it is
+    held and raised on leaving the block (the reason: :class:`StopSignals`). Inside
+    :meth:`deferred` it still raises at once while numba compiles or loads a kernel
+    (:func:`compiling_now`), so a cold compile stops promptly. Every later signal, and every
+    signal once ``raise_now`` is cleared, is only recorded (``received``, signal numbers).
+    """
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self.raise_now = True
+        self._defer = 0
+        self._held = False
+        self._previous: dict = {}
+        self._guard = _Held(self)
+
+    def install(self) -> CommandSignals:
+        for sig in STOP_SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def restore(self) -> None:
+        """Put back the handlers :meth:`install` replaced."""
+        for sig, h in self._previous.items():
+            signal.signal(sig, h)
+        self._previous = {}
+
+    def _handler(self, signum, _frame) -> None:
+        self.received.append(signum)
+        if not self.raise_now:
+            return
+        if self._defer and not compiling_now():
+            self._held = True
+            return
+        self.raise_now = False
+        raise KeyboardInterrupt
+
+    def deferred(self) -> _Held:
+        """Context manager: a stop signal arriving inside is held (unless numba is compiling)
+        and raises KeyboardInterrupt on leaving the outermost block (while ``raise_now``)."""
+        return self._guard
+
+    @property
+    def first(self) -> int | None:
+        """The number of the first signal received (None: none yet)."""
+        return self.received[0] if self.received else None
+
+    @property
+    def first_name(self) -> str:
+        """The name of the first signal received ('' when none)."""
+        return signal.Signals(self.first).name if self.received else ""
+
+
+class _Held:
+    """The (reentrant) context manager of :meth:`CommandSignals.deferred`."""
+
+    def __init__(self, sigs: CommandSignals) -> None:
+        self._sigs = sigs
+
+    def __enter__(self) -> None:
+        self._sigs._defer += 1
+
+    def __exit__(self, exc_type, _exc, _tb) -> bool:
+        s = self._sigs
+        s._defer -= 1
+        if s._defer == 0 and s._held:
+            s._held = False
+            if s.raise_now and exc_type is None:
+                s.raise_now = False
+                raise KeyboardInterrupt
         return False
 
 

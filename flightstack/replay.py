@@ -18,11 +18,15 @@ from sitl.core import SitlCore
 
 
 def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
-           progress=None):
+           progress=None, signals=None):
     """Fly ``scn`` through the firmware path in one process.
 
     Returns ``(sitl_core, vehicle_cores, info)``; ``progress(t_s)`` is called now and then.
+    With ``signals`` (a :class:`flightstack.record.CommandSignals`) the flight runs deferred
+    and a stop signal ends it before the next world step: ``info["stopped"]`` is then the
+    signal's name (else None). A signal while numba compiles raises KeyboardInterrupt.
     """
+    import contextlib
     kern = firmware_kernel(True)   # what each vehicle process compiles (no plant, no chain)
     sitl = SitlCore(scn, duration_s=duration_s, noise=noise)
     # the vehicles' sensors are as noisy as the SITL makes them
@@ -33,16 +37,26 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
         if s.world.k % 500 == 0:
             progress(s.world.t)
 
+    def stop() -> bool:
+        return bool(signals.received)
+
     t0 = time.perf_counter()
-    ok = lockstep(sitl, vehicles, tick=tick if progress is not None else None)
-    info = {"wall_s": time.perf_counter() - t0, "ok": ok, "t_end_s": sitl.world.t}
+    with signals.deferred() if signals is not None else contextlib.nullcontext():
+        ok = lockstep(sitl, vehicles, tick=tick if progress is not None else None,
+                      stop=stop if signals is not None else None)
+        stopped = signals.first_name if signals is not None and signals.received else None
+        if stopped is not None:
+            signals.raise_now = False   # handled here: the flight ends, its record is kept
+    info = {"wall_s": time.perf_counter() - t0, "ok": ok, "t_end_s": sitl.world.t,
+            "stopped": stopped}
     return sitl, vehicles, info
 
 
 def lockstep(sitl: SitlCore, vehicles: list[VehicleCore], *, tick=None, before=None,
-             after=None) -> bool:
+             after=None, stop=None) -> bool:
     """Fly ``sitl`` and ``vehicles`` in lockstep, in memory, until the SITL is done (the loop of
-    :func:`replay`); False when the world could not go on.
+    :func:`replay`); False when the world could not go on or ``stop()`` (asked before each
+    world step) answered True.
 
     Each world step: ``tick(sitl)``, then the SITL's bytes of the step to every vehicle; per
     IMU sample of vehicle ``i`` (``v = vehicles[i]``): ``before(i, v, imu)``, its step with the
@@ -56,6 +70,8 @@ def lockstep(sitl: SitlCore, vehicles: list[VehicleCore], *, tick=None, before=N
     prev: dict[int, bytes] = {}
     accepted: dict[int, object] = {}   # sender -> its last accepted NeighbourState
     while True:
+        if stop is not None and stop():
+            return False
         if tick is not None:
             tick(sitl)
         out_bytes = sitl.begin_step()
@@ -108,8 +124,14 @@ def collect(scn, sitl: SitlCore, vehicles, info: dict, mode: str, wall_s: float)
 
 
 def run_replay(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
-               progress: bool = True, csv: bool = False, plots: bool = True) -> dict:
-    """``flightstack sim --firmware``: replay the firmware path and write the run folder."""
+               progress: bool = True, csv: bool = False, plots: bool = True,
+               signals=None) -> dict:
+    """``flightstack sim --firmware``: replay the firmware path and write the run folder.
+
+    ``signals`` (a :class:`flightstack.record.CommandSignals`): a stop signal in flight ends it
+    and the run folder holds what was flown, ``metrics.json`` with ``completed`` false and
+    ``stop_reason`` ``interrupted (SIGINT)``, no plots; before anything was flown it raises
+    KeyboardInterrupt naming that."""
     import sys
     from pathlib import Path
 
@@ -120,9 +142,25 @@ def run_replay(scn, out_dir, *, duration_s: float | None = None, noise: bool | N
 
     kernel(True)  # compile (or load the cache) before timing: the SITL's kernels
     firmware_kernel(True)  # and the vehicles'
-    sitl, vehicles, info = replay(scn, duration_s=duration_s, noise=noise,
-                                  progress=show if progress else None)
+    try:
+        sitl, vehicles, info = replay(scn, duration_s=duration_s, noise=noise,
+                                      progress=show if progress else None, signals=signals)
+    except KeyboardInterrupt:
+        if progress:
+            print(file=sys.stderr)
+        raise KeyboardInterrupt("before the flight was recorded (numba compiling or loading "
+                                "the kernels); nothing was written") from None
     if progress:
         print(file=sys.stderr)
+    if signals is not None:
+        signals.raise_now = False   # from here on a signal only counts: the folder is written
+    stopped = info["stopped"]
+    if stopped is not None and sitl.world.n_logged == 0:
+        raise KeyboardInterrupt("before the first sample; nothing was flown")
     tel, meta = collect(scn, sitl, vehicles, info, "sim-firmware", info["wall_s"])
-    return write_run_folder(Path(out_dir), tel, meta, draw=plots, csv=csv)
+    if stopped is None:
+        return write_run_folder(Path(out_dir), tel, meta, draw=plots, csv=csv)
+    meta["duration_s"] = float(tel["t"][-1])   # what was flown
+    meta["stop_reason"] = f"interrupted ({stopped})"
+    return write_run_folder(Path(out_dir), tel, meta, {"stop_reason": meta["stop_reason"]},
+                            draw=False, csv=csv)
