@@ -110,10 +110,14 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     with compiling(progress) as comp:
         _, warm = fly_scenario(scenario, duration_s=0.01, dt_control_s=dt_control_s,
                                variant=variant, signals=signals)
-    if warm["stopped"] is not None:
-        doing = comp.doing() if comp is not None else "loading the kernels"
-        raise KeyboardInterrupt(f"while {doing}; nothing was flown")
+        if warm["stopped"] is not None:   # raised inside: no "compiled N of M" summary
+            doing = comp.doing() if comp is not None else "loading the kernels"
+            raise KeyboardInterrupt(f"while {doing}; nothing was flown")
     compile_s = time.perf_counter() - t0
+    if progress:
+        flown = duration_s if duration_s is not None else scenario.duration_s
+        print(f"flying {flown:g} s of simulated time (Ctrl-C stops and keeps what was flown) "
+              f"...", file=sys.stderr, flush=True)
     tel, info = fly_scenario(scenario, duration_s=duration_s, dt_control_s=dt_control_s,
                              variant=variant, signals=signals)
     if signals is not None:
