@@ -18,7 +18,7 @@ from pathlib import Path
 
 from flightstack import __version__
 from flightstack.errors import ConfigError
-from flightstack.record import PARENT_ENV
+from flightstack.record import PARENT_ENV, CommandSignals, StopError
 
 #: Subcommands that are declared but not implemented yet -> the issue that tracks them.
 
@@ -235,8 +235,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     """``sim`` (and ``sim --firmware``) under :class:`flightstack.record.CommandSignals`:
     SIGINT, SIGTERM or SIGHUP end the flight (the run folder holds what was flown) and exit
     128 + the signal's number; before anything was flown they exit so at once."""
-    from flightstack.record import CommandSignals
-
     sigs = CommandSignals().install()
     try:
         return _sim(args, sigs)
@@ -351,7 +349,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
         print(f"error: {args.dir}: not a run folder (no such directory)", file=sys.stderr)
         return 2
     from flightstack.report import draw_report
+    from flightstack.run import RUN_JSON, recover
 
+    if not (args.dir / "metrics.json").is_file() and (args.dir / RUN_JSON).is_file():
+        print(f"{args.dir}: no metrics.json (the run's parent was killed): gathering the "
+              f"records the processes left ...", file=sys.stderr, flush=True)
+        try:
+            metrics = recover(args.dir)
+        except RuntimeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        print(f"recovered: metrics.json of t = 0 .. {_fmt(metrics.get('duration_s'))} s "
+              f"(completed: {_fmt(metrics.get('completed'))})", file=sys.stderr)
     for path in draw_report(args.dir):
         print(path)
     return 0
@@ -418,12 +427,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = build_parser().parse_args(argv)
     if args.command in ("sitl", "vehicle", "router") and os.environ.get(PARENT_ENV):
-        # started by `run`: leave without the interpreter's teardown
+        # started by `run`: leave without the interpreter's teardown. Until the child installs
+        # its own stop handling (after importing numba, Zenoh, ...) a stop signal raises here:
+        # one log line and 128 + the signal's number, no traceback
+        starting = CommandSignals().install()
         try:
             code = _child(args)
         except ConfigError as exc:
             print(f"error: {exc}", file=sys.stderr)
             code = 2
+        except (KeyboardInterrupt, StopError) as exc:
+            name = starting.first_name or str(exc)
+            who = f"vehicle {args.id}" if args.command == "vehicle" else args.command
+            print(f"{who}: stopped by {name} while starting, before the flight (nothing "
+                  f"flown)", file=sys.stderr)
+            code = 128 + int(signal.Signals[name] if name in signal.Signals.__members__
+                             else signal.SIGINT)
         _exit_now(code)
     try:
         if args.command == "sim":

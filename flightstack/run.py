@@ -33,11 +33,23 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.errors import ConfigError
-from flightstack.record import EXIT_NO_SPACE, PARENT_ENV, is_no_space, load_record, read_record
+from flightstack.record import (
+    EXIT_NO_SPACE,
+    PARENT_ENV,
+    CommandSignals,
+    is_no_space,
+    load_record,
+    read_record,
+)
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ, TRUTH_REC
 
 #: The per-run swarm key `run` draws when none is given (hex, mode 0600; docs/security.md).
 BUS_KEY = "bus.key"
+#: What `run` writes first into the run folder: the scenario file, the vehicles and how to
+#: recover a run whose parent died before writing metrics.json (:func:`recover`).
+RUN_JSON = "run.json"
+RECOVER_HINT = ("no metrics.json here means the run's parent was killed (kill -9): "
+                "`flightstack report DIR` gathers the records the processes left")
 #: Ctrl-C must leave no child after 5 s: SIGINT, this long to finish and write the records,
 #: then SIGKILL (the remaining second covers the kill and the reaping).
 STOP_GRACE_S = 4.0
@@ -57,10 +69,6 @@ RUN_RSS_MB = 300.0
 #: ... and what its report step (the records gathered into telemetry.npz, metrics, the plots'
 #: forked workers) adds per vehicle and logged sample [MB]: measured 1.1 kB (docs/reliability.md).
 REPORT_MB_PER_VEHICLE_SAMPLE = 2.0 / 1024
-
-#: Signals that stop a run (SIGINT: Ctrl-C; SIGTERM: kill, systemd; SIGHUP: the terminal closed).
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
 
 def _child_cmd(kind: str, scenario_path: Path, out: Path, extra: list[str]) -> list[str]:
     # -P: the working directory is not put on sys.path, so a child imports the very package
@@ -86,35 +94,6 @@ def _spawn(cmd: list[str], log, env: dict[str, str]) -> subprocess.Popen:
     # SIGINT (a second one used to abort a child's writing of its record)
     return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                             env=env, process_group=0)
-
-
-class _Signals:
-    """SIGINT/SIGTERM/SIGHUP of ``run``: before the children start a signal raises
-    KeyboardInterrupt; afterwards it is only recorded, and the main loop stops the run."""
-
-    def __init__(self) -> None:
-        self.received: list[int] = []
-        self.raise_now = True
-        self._previous = {}
-
-    def install(self) -> _Signals:
-        for sig in STOP_SIGNALS:
-            self._previous[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def restore(self) -> None:
-        for sig, h in self._previous.items():
-            signal.signal(sig, h)
-
-    def _handler(self, signum, _frame) -> None:
-        self.received.append(signum)
-        if self.raise_now:
-            self.raise_now = False
-            raise KeyboardInterrupt
-
-    @property
-    def first(self) -> int | None:
-        return self.received[0] if self.received else None
 
 
 def _record_state(out: Path, name: str) -> str:
@@ -258,12 +237,13 @@ def _read_json(path: Path) -> dict:
 
 
 def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True,
-           csv: bool = False) -> dict:
+           csv: bool = False, recovered: bool = False) -> dict:
     """Merge the processes' records in ``out`` into the run folder; return the metrics.
 
     A record that only survives as its incremental ``.rec`` (a process killed before it could
     convert it) is converted first; ``sitl.json`` missing (the SITL killed) is rebuilt from the
-    truth record. Raises RuntimeError when nothing usable is left.
+    truth record. ``recovered``: gathered after the run's parent died (:func:`recover`),
+    said in ``metrics.json`` (``recovered``). Raises RuntimeError when nothing usable is left.
     """
     from flightstack.gather import assemble, run_meta, write_run_folder
     from flightstack.sim import build
@@ -322,8 +302,31 @@ def gather(scn, out: Path, n: int, *, mode: str = "run", draw: bool = True,
             "neighbour_missing": [v.get("counters", {}).get("neighbour_missing") for v in vinfo],
             "realtime": bool(sitl_info.get("realtime"))}
     meta["loop"] = loop
-    return write_run_folder(out, tel, meta, {"stop_reason": sitl_info.get("reason")}, draw=draw,
-                            csv=csv)
+    extra = {"stop_reason": sitl_info.get("reason")}
+    if recovered:
+        extra["recovered"] = ("gathered by `flightstack report` from the records left: the "
+                              "run's parent ended before writing metrics.json (incomplete run)")
+    return write_run_folder(out, tel, meta, extra, draw=draw, csv=csv)
+
+
+def recover(out: Path) -> dict:
+    """Gather the run folder ``out`` whose ``run`` parent died before writing ``metrics.json``
+    (kill -9: the children wrote their records, nobody gathered them), from its
+    :data:`RUN_JSON`; return the metrics. Raises RuntimeError when that is not possible."""
+    from flightstack.scenario import load_scenario
+
+    info = _read_json(out / RUN_JSON)
+    if not info.get("scenario"):
+        raise RuntimeError(f"{out}: no metrics.json and no {RUN_JSON} naming the scenario: "
+                           f"not a folder `flightstack run` started")
+    scn = load_scenario(info["scenario"])
+    return gather(scn, out, int(info["n_vehicles"]), draw=False, recovered=True)
+
+
+def _flown(out: Path) -> bool:
+    """True when the SITL recorded a sample in ``out`` (the flight started)."""
+    truth = load_record(out / TRUTH_NPZ)
+    return truth is not None and len(truth.get("t", ())) > 0
 
 
 def _params_check(scn, params_file: str) -> None:
@@ -411,6 +414,9 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                   out / "metrics.json", out / BUS_KEY, *out.glob("vehicle_*.npz"),
                   *out.glob("vehicle_*.rec"), *out.glob("vehicle_*.json")]:
         stale.unlink(missing_ok=True)
+    (out / RUN_JSON).write_text(json.dumps({
+        "scenario": str(Path(scn.path).resolve()), "n_vehicles": n, "duration_s": duration,
+        "instance": instance, "pid": os.getpid(), "recover": RECOVER_HINT}, indent=2) + "\n")
     from comms.buskey import read_key_file, write_key_file
 
     if bus_key is None and scn.firmware.bus_key:
@@ -422,21 +428,26 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         key_file = out / BUS_KEY
         write_key_file(key_file)
 
-    sigs = _Signals().install()
+    sigs = CommandSignals().install()
     procs: dict[str, subprocess.Popen] = {}
     logs = []
     failed_first: dict[str, str] = {}
     no_space = False
     t_start = time.perf_counter()
     status = EXIT_FAILED
+    comp = None   # the compile progress, for a message about an interrupted compile
+    stage = "loading the kernels"   # what a signal before the children start interrupts
     try:
         try:
             if progress:
                 print("compiling / loading the kernels ...", file=sys.stderr, flush=True)
             from flightstack.sim import compiling
 
-            with compiling(progress):   # compiles every kernel the children call
+            # compiles every kernel the children call; deferred: a signal raises only while
+            # numba compiles, never in a compiled call (record.CommandSignals)
+            with compiling(progress) as comp, sigs.deferred():
                 replay(scn, duration_s=0.01, noise=noise)
+            stage = "starting the processes"
             extra = []
             if duration_s is not None:
                 extra += ["--duration", repr(float(duration_s))]
@@ -501,9 +512,14 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             p = procs[name]
             print(f"{name} exited with status {p.returncode}: {why or '(empty log)'} (log "
                   f"{out / (name + '.log')})", file=sys.stderr)
-        if sigs.received:
-            print(f"interrupted ({signal.Signals(sigs.first).name}): stopping every process "
-                  f"...", file=sys.stderr, flush=True)
+        if sigs.received and not procs:
+            doing = comp.doing() if comp is not None and stage == "loading the kernels" \
+                else stage
+            print(f"interrupted ({sigs.first_name}) while {doing}; no process was started",
+                  file=sys.stderr, flush=True)
+        elif sigs.received:
+            print(f"interrupted ({sigs.first_name}): stopping every process ...",
+                  file=sys.stderr, flush=True)
         elif "sitl" in procs and not failed_first and procs["sitl"].returncode == 0:
             # the SITL ended the flight; vehicles leave when their link closes
             deadline = time.monotonic() + 15.0
@@ -535,8 +551,12 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         try:
             metrics = gather(scn, out, n, draw=False, csv=csv)
         except RuntimeError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            status = EXIT_FAILED if stopped_by is None else status
+            if stopped_by is None or _flown(out):
+                print(f"error: {exc}", file=sys.stderr)
+                status = EXIT_FAILED if stopped_by is None else status
+            else:   # the processes were still starting: not the SITL's fault
+                print(f"the run was stopped ({sigs.first_name}) before the flight started: "
+                      f"nothing was flown, no metrics.json", file=sys.stderr)
         except OSError as exc:
             why = "no space left" if is_no_space(exc) else str(exc)
             print(f"error: cannot write the run folder {out}: {why}", file=sys.stderr)

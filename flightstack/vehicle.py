@@ -201,7 +201,9 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         kern = firmware_kernel(True)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
         noisy = scn.sitl.noise if noise is None else bool(noise)
-        core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noisy, wait_gcs=wait_gcs)
+        with sigs.deferred():   # compiled kernels inside (record.StopSignals)
+            core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noisy,
+                               wait_gcs=wait_gcs)
         fw = core.firmware
         ap = core.autopilot
         rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})

@@ -49,7 +49,8 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sigs = StopSignals().install()
-    core = SitlCore(scn, duration_s=duration_s, noise=noise, ground=ground)
+    with sigs.deferred():   # builds the world with compiled kernels (record.StopSignals)
+        core = SitlCore(scn, duration_s=duration_s, noise=noise, ground=ground)
     world = core.world
     try:
         rec = RecordWriter(out / TRUTH_REC, {k: v.shape[1:] for k, v in world.log.items()})
