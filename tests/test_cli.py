@@ -111,7 +111,7 @@ def fake_sim(monkeypatch):
     calls = []
 
     def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=None,
-                ideal_force=False, progress=True, csv=False, plots=True):
+                ideal_force=False, progress=True, csv=False, plots=True, signals=None):
         calls.append(dict(scenario=scenario, out_dir=Path(out_dir), duration_s=duration_s,
                           dt_control_s=dt_control_s, variant=variant, ideal_force=ideal_force,
                           progress=progress, csv=csv, plots=plots))

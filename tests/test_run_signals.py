@@ -106,8 +106,8 @@ def test_signal_while_the_parent_compiles_starts_no_process(scenario_file, tmp_p
         run.finish(out, 1.0)
     assert code == 130, console
     assert "Traceback" not in console
-    assert "interrupted (SIGINT) while compiling kernels (" in console
-    assert console.rstrip().endswith("; no process was started")
+    assert any(ln.startswith("interrupted (SIGINT) while compiling kernels (")
+               and ln.endswith("; no process was started") for ln in console.splitlines())
     assert "compiled " not in console and "stopping every process" not in console
     assert not (out / "pids.json").exists()
 
