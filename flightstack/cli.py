@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -17,7 +18,7 @@ from pathlib import Path
 
 from flightstack import __version__
 from flightstack.errors import ConfigError
-from flightstack.record import PARENT_ENV
+from flightstack.record import PARENT_ENV, CommandSignals, StopError
 
 #: Subcommands that are declared but not implemented yet -> the issue that tracks them.
 
@@ -231,6 +232,21 @@ def _default_out(args: argparse.Namespace, name: str) -> Path:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
+    """``sim`` (and ``sim --firmware``) under :class:`flightstack.record.CommandSignals`:
+    SIGINT, SIGTERM or SIGHUP end the flight (the run folder holds what was flown) and exit
+    128 + the signal's number; before anything was flown they exit so at once."""
+    sigs = CommandSignals().install()
+    try:
+        return _sim(args, sigs)
+    except KeyboardInterrupt as exc:
+        why = f" {exc}" if str(exc) else ""
+        print(f"interrupted ({sigs.first_name or 'SIGINT'}){why}", file=sys.stderr)
+        return 128 + int(sigs.first or signal.SIGINT)
+    finally:
+        sigs.restore()
+
+
+def _sim(args: argparse.Namespace, sigs) -> int:
     from flightstack.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -249,7 +265,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                               "engineered variant (no --dt / --variant literal)")
         metrics = run_replay(scenario, out, duration_s=args.duration, noise=args.noise,
                              progress=not args.no_progress, csv=args.csv,
-                             plots=not args.no_plots)
+                             plots=not args.no_plots, signals=sigs)
     else:
         if args.noise is not None:
             raise ConfigError("--noise/--ideal", "noise", args.noise,
@@ -257,9 +273,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         metrics = run_sim(scenario, out, duration_s=args.duration, dt_control_s=args.dt,
                           variant=args.variant, ideal_force=args.ideal_force,
                           progress=not args.no_progress, csv=args.csv,
-                          plots=not args.no_plots)
+                          plots=not args.no_plots, signals=sigs)
     print(f"flightstack sim: scenario {scenario.name}, run folder {out}")
     print(format_summary(metrics))
+    if sigs.received:
+        if metrics.get("stop_reason"):
+            print(f"{metrics['stop_reason']}: the flight stopped at t = "
+                  f"{_fmt(metrics.get('duration_s'))} s; {out} holds what was flown "
+                  f"(`flightstack report {out}` draws the plots)", file=sys.stderr)
+        return 128 + int(sigs.first)
     if metrics.get("completed") is False:
         print(f"error: the flight did not complete (the chain stopped on an invalid state); "
               f"{out} holds what was logged", file=sys.stderr)
@@ -327,7 +349,18 @@ def _cmd_report(args: argparse.Namespace) -> int:
         print(f"error: {args.dir}: not a run folder (no such directory)", file=sys.stderr)
         return 2
     from flightstack.report import draw_report
+    from flightstack.run import RUN_JSON, recover
 
+    if not (args.dir / "metrics.json").is_file() and (args.dir / RUN_JSON).is_file():
+        print(f"{args.dir}: no metrics.json (the run's parent was killed): gathering the "
+              f"records the processes left ...", file=sys.stderr, flush=True)
+        try:
+            metrics = recover(args.dir)
+        except RuntimeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
+        print(f"recovered: metrics.json of t = 0 .. {_fmt(metrics.get('duration_s'))} s "
+              f"(completed: {_fmt(metrics.get('completed'))})", file=sys.stderr)
     for path in draw_report(args.dir):
         print(path)
     return 0
@@ -394,12 +427,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = build_parser().parse_args(argv)
     if args.command in ("sitl", "vehicle", "router") and os.environ.get(PARENT_ENV):
-        # started by `run`: leave without the interpreter's teardown
+        # started by `run`: leave without the interpreter's teardown. Until the child installs
+        # its own stop handling (after importing numba, Zenoh, ...) a stop signal raises here:
+        # one log line and 128 + the signal's number, no traceback
+        starting = CommandSignals().install()
         try:
             code = _child(args)
         except ConfigError as exc:
             print(f"error: {exc}", file=sys.stderr)
             code = 2
+        except (KeyboardInterrupt, StopError) as exc:
+            name = starting.first_name or str(exc)
+            who = f"vehicle {args.id}" if args.command == "vehicle" else args.command
+            print(f"{who}: stopped by {name} while starting, before the flight (nothing "
+                  f"flown)", file=sys.stderr)
+            code = 128 + int(signal.Signals[name] if name in signal.Signals.__members__
+                             else signal.SIGINT)
         _exit_now(code)
     try:
         if args.command == "sim":
