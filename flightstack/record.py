@@ -45,9 +45,13 @@ def chunk_samples(dt_log_s: float) -> int:
 
 
 class RecordWriter:
-    """Append-only record file; ``append(log, n)`` writes rows ``0..n-1`` of ``log`` and flushes.
+    """Append-only record file; ``append(log, n)`` writes rows ``0..n-1`` of ``log``.
 
-    Raises OSError (ENOSPC, EROFS, ...) from the write like any file; the caller decides.
+    Written unbuffered (each chunk reaches the file system in the call, none waits in a buffer
+    to be written out of order later). A write that fails (ENOSPC, EROFS, ...) leaves the file
+    holding whole rows only: a row torn by the failure is cut off (``ftruncate``), and the
+    record takes no more rows (a gap would follow). The OSError, naming the file, is raised
+    from that append and from every later one; the caller decides. :attr:`failed` keeps it.
     """
 
     def __init__(self, path: str | Path, shapes: Mapping[str, tuple[int, ...]]) -> None:
@@ -55,24 +59,76 @@ class RecordWriter:
         self.names = list(shapes)
         self.shapes = {k: tuple(int(d) for d in shapes[k]) for k in self.names}
         self.rows = 0
+        self.failed: OSError | None = None
+        self._row_bytes = 8 * sum(int(np.prod(s)) for s in self.shapes.values())
         header = {"format": RECORD_FORMAT,
                   "fields": [[k, list(self.shapes[k])] for k in self.names]}
-        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed by close()
-        self._fh.write(json.dumps(header).encode() + b"\n")
-        self._fh.flush()
+        head = json.dumps(header).encode() + b"\n"
+        self._head_bytes = len(head)
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            self._write(head)
+        except OSError as exc:
+            os.close(self._fd)
+            self._fd = -1
+            self.path.unlink(missing_ok=True)   # no headless file
+            raise self._named(exc) from None
+
+    def _named(self, exc: OSError) -> OSError:
+        return OSError(exc.errno, exc.strerror, str(self.path))
+
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view):]
 
     def append(self, log: Mapping[str, np.ndarray], n: int) -> None:
+        if self.failed is not None:
+            raise self.failed
         if n <= 0:
             return
         block = np.concatenate([np.asarray(log[k][:n], dtype="<f8").reshape(n, -1)
                                 for k in self.names], axis=1)
-        self._fh.write(np.ascontiguousarray(block).tobytes())
-        self._fh.flush()
+        try:
+            self._write(np.ascontiguousarray(block).tobytes())
+        except OSError as exc:
+            self.failed = self._named(exc)
+            self._cut_to_whole_rows()
+            raise self.failed from None
         self.rows += n
 
+    def _cut_to_whole_rows(self) -> None:
+        """After a failed write: drop the torn row (keep every whole row that did get in)."""
+        try:
+            size = os.fstat(self._fd).st_size
+            whole = (max(0, size - self._head_bytes) // self._row_bytes
+                     if self._row_bytes else 0)
+            os.ftruncate(self._fd, self._head_bytes + whole * self._row_bytes)
+            self.rows = whole
+        except OSError:   # the reader ignores a torn tail anyway
+            pass
+
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``path`` through a temporary file renamed over it: a full disk leaves the previous
+    version (or nothing), never an empty or cut file; the temporary file is removed."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_record(path: str | Path) -> dict[str, np.ndarray]:
@@ -101,15 +157,25 @@ def read_record(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def record_to_npz(rec: str | Path, npz: str | Path) -> int:
-    """Convert a record file into ``npz`` (atomically: temporary name, then rename); remove the
-    record. Returns the number of samples."""
+    """Convert a record file into ``npz`` and remove the record; returns the number of samples.
+
+    The ``.npz`` is written to a temporary name, synced to the disk (a full disk can surface
+    only at the sync) and checked to list every array before it is renamed into place; only then
+    is the record removed. Any failure (OSError: ENOSPC ...) removes the temporary file and
+    leaves the record as it was."""
     rec, npz = Path(rec), Path(npz)
     arrays = read_record(rec)
     tmp = npz.with_name(npz.name + ".tmp.npz")
     try:
-        np.savez(tmp, **arrays)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        with np.load(tmp) as z:
+            if sorted(z.files) != sorted(arrays):
+                raise OSError(errno.EIO, "incomplete after writing", str(tmp))
         os.replace(tmp, npz)
-    except OSError:
+    except BaseException:
         tmp.unlink(missing_ok=True)   # no half-written file beside the intact record
         raise
     rec.unlink(missing_ok=True)
@@ -124,9 +190,16 @@ def load_record(npz: str | Path) -> dict[str, np.ndarray] | None:
     if not npz.is_file() and rec.is_file():
         try:
             record_to_npz(rec, npz)
-        except (OSError, ValueError) as exc:
+        except ValueError as exc:
             print(f"warning: {rec}: {exc}", file=sys.stderr)
             return None
+        except OSError as exc:   # cannot write the .npz (a full disk): read the record as is
+            print(f"warning: {rec}: not converted ({exc}); read as it is", file=sys.stderr)
+            try:
+                return read_record(rec)
+            except (OSError, ValueError) as exc2:
+                print(f"warning: {rec}: {exc2}", file=sys.stderr)
+                return None
     if not npz.is_file():
         return None
     try:

@@ -14,9 +14,11 @@ reaches only this process, which forwards one SIGINT), asks the kernel for SIGTE
 process dies (``prctl(PR_SET_PDEATHSIG)``), ignores a second signal while it writes its record, and
 writes its telemetry incrementally (:mod:`flightstack.record`). SIGINT, SIGTERM or SIGHUP here
 (once or repeatedly) stop every child and still write ``metrics.json``; the exit status says how
-the run ended: :data:`EXIT_OK`, :data:`EXIT_FAILED`, 2 (bad input), 128 + the signal number when
-stopped by a signal (130 SIGINT, 143 SIGTERM, 129 SIGHUP). A child that fails (exit status,
-the last line of its log) is reported once and ends the flight at once.
+the run ended: :data:`EXIT_OK`, :data:`EXIT_FAILED`, 2 (bad input), :data:`EXIT_DISK_FULL`
+(28: the run folder's disk filled in flight; nothing more is written there, the records stay
+as written and ``flightstack report DIR`` finishes the folder once there is room), 128 + the
+signal number when stopped by a signal (130 SIGINT, 143 SIGTERM, 129 SIGHUP). A child that
+fails (exit status, the last line of its log) is reported once and ends the flight at once.
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ STOP_GRACE_S = 4.0
 
 EXIT_OK = 0
 EXIT_FAILED = 1
+#: the disk of the run folder filled in flight (flightstack.record.EXIT_NO_SPACE, as the
+#: children): the records are kept as written, no metrics.json
+EXIT_DISK_FULL = EXIT_NO_SPACE
 
 #: Resident memory of one vehicle process [MB], measured (docs/reliability.md): Python, numpy,
 #: numba's loaded kernels, pymavlink, Zenoh. 240 MB with filterpy and scipy, ~195 MB without
@@ -166,6 +171,30 @@ def _log_tail(path: Path) -> str:
         return ""
     lines = [ln for ln in lines if ln]
     return lines[-1] if lines else ""
+
+
+def _say_no_space(out: Path, names: list[str]) -> None:
+    """The one console line of a disk that filled in flight (names the processes that hit it)."""
+    free = shutil.disk_usage(out).free if out.is_dir() else 0
+    print(f"error: {out}: No space left on device ({free / 2**20:.1f} MB free): "
+          f"{', '.join(names)} could not write {'its' if len(names) == 1 else 'their'} "
+          f"record; the flight is stopped", file=sys.stderr, flush=True)
+
+
+def _say_kept(out: Path, n: int) -> None:
+    """After a full disk: what the run folder holds, and how to finish it once there is room."""
+    held = []
+    for name in ["sitl", *(f"vehicle_{i}" for i in range(n))]:
+        npz = out / (TRUTH_NPZ if name == "sitl" else f"{name}.npz")
+        f = npz if npz.is_file() else npz.with_suffix(".rec")
+        try:
+            t = (np.load(f)["t"] if f.suffix == ".npz" else read_record(f)["t"])
+        except (OSError, ValueError, KeyError, EOFError):
+            held.append(f"{f.name}: none")
+            continue
+        held.append(f"{f.name}: t = 0 .. {t[-1]:.2f} s" if len(t) else f"{f.name}: empty")
+    print(f"records kept as written ({'; '.join(held)}); no metrics.json: free space on "
+          f"that disk, then run `flightstack report {out}`", file=sys.stderr, flush=True)
 
 
 def _check_out_dir(out: Path) -> None:
@@ -497,7 +526,13 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         if progress:
             line = _progress(out, duration, t_start)
             print((line or "") + "\n", end="", file=sys.stderr)
+        full = [name for name, p in procs.items() if p.poll() == EXIT_NO_SPACE]
+        if full:
+            no_space = True
+            _say_no_space(out, full)
         for name, why in failed_first.items():
+            if name in full:
+                continue
             p = procs[name]
             print(f"{name} exited with status {p.returncode}: {why or '(empty log)'} (log "
                   f"{out / (name + '.log')})", file=sys.stderr)
@@ -521,17 +556,23 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
     # from here on signals are recorded and ignored: the record is being written
     stopped_by = sigs.first
     codes = {k: p.returncode for k, p in procs.items()}
-    no_space = no_space or EXIT_NO_SPACE in codes.values()
-    if codes.get("sitl", 0) != 0 and stopped_by is None and not failed_first:
+    if not no_space and EXIT_NO_SPACE in codes.values():   # hit while stopping
+        no_space = True
+        _say_no_space(out, [k for k, c in codes.items() if c == EXIT_NO_SPACE])
+    if codes.get("sitl", 0) not in (0, EXIT_NO_SPACE) and stopped_by is None \
+            and not failed_first:
         print(f"sitl exited with status {codes['sitl']}: {_log_tail(out / 'sitl.log')}",
               file=sys.stderr)
-    if no_space:
-        print(f"error: {out}: no space left (or read-only): a process could not write its "
-              f"record", file=sys.stderr)
     if stopped_by is None and procs:
         status = EXIT_OK if all(c == 0 for c in codes.values()) else EXIT_FAILED
     metrics = None
-    if procs:
+    if no_space:
+        # nothing more is written on that disk (it would fail, or take the last bytes): the run
+        # folder keeps what the processes wrote, the records as .rec where not converted
+        _say_kept(out, n)
+        if stopped_by is None:
+            status = EXIT_DISK_FULL
+    elif procs:
         try:
             metrics = gather(scn, out, n, draw=False, csv=csv)
         except RuntimeError as exc:

@@ -42,6 +42,7 @@ from flightstack.record import (
     chunk_samples,
     is_no_space,
     record_to_npz,
+    write_text_atomic,
 )
 
 #: While no HIL data arrives, the ground-station link is served this often (s, wall clock).
@@ -97,7 +98,8 @@ def _save_record(fw, rec: RecordWriter, rec_path: Path, out: Path, info: dict) -
         info["samples"] = record_to_npz(rec_path, out / f"vehicle_{info['id']}.npz")
     except (OSError, ValueError) as exc:
         info["ok"] = False
-        info["reason"] += f"; record not written: {exc}"
+        if str(exc) not in info["reason"]:
+            info["reason"] += f"; record not converted: {exc}"
         return is_no_space(exc)
     return False
 
@@ -126,8 +128,8 @@ def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, timing: LoopT
     shown = dict(info, reason=reason) if reason is not None and not info["reason"] else info
     shown = {k: v for k, v in shown.items() if k != "t_start"}
     try:
-        (out / f"vehicle_{info['id']}.json").write_text(json.dumps(shown, indent=2, default=str)
-                                                       + "\n")
+        write_text_atomic(out / f"vehicle_{info['id']}.json",
+                          json.dumps(shown, indent=2, default=str) + "\n")
     except OSError as exc:   # the log is on the full disk too
         return is_no_space(exc)
     return False

@@ -27,6 +27,7 @@ from flightstack.record import (
     chunk_samples,
     is_no_space,
     record_to_npz,
+    write_text_atomic,
 )
 from sitl.core import SitlCore
 
@@ -37,9 +38,8 @@ SITL_JSON = "sitl.json"
 
 
 def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> None:
-    tmp = out / (STATUS_JSON + ".tmp")
-    tmp.write_text(json.dumps({"t_s": t_s, "duration_s": duration_s, "wall_s": wall_s}))
-    os.replace(tmp, out / STATUS_JSON)
+    write_text_atomic(out / STATUS_JSON,
+                      json.dumps({"t_s": t_s, "duration_s": duration_s, "wall_s": wall_s}))
 
 
 def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
@@ -159,7 +159,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
     except OSError as exc:
         if is_no_space(exc):
             no_space = True
-            info["reason"] = f"cannot write the record: {exc}"
+            info["reason"] = f"cannot write the run folder at t = {world.t:.3f} s: {exc}"
         else:
             info["reason"] = f"link error: {exc}"
     except Exception as exc:  # a bug must still leave the record (reported, with traceback)
@@ -186,12 +186,14 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             world.flush_log()
             rec.close()
             info["samples"] = record_to_npz(out / TRUTH_REC, out / TRUTH_NPZ)
-            (out / SITL_JSON).write_text(json.dumps(info, indent=2) + "\n")
+            write_text_atomic(out / SITL_JSON, json.dumps(info, indent=2) + "\n")
             _write_status(out, world.t, world.info["duration_s"], info["fly_wall_s"])
         except OSError as exc:
             no_space = no_space or is_no_space(exc)
             info["ok"] = False
-            info["reason"] += f"; record not written: {exc}"
+            if str(exc) not in info["reason"]:
+                info["reason"] += f"; record not converted: {exc}"
+            info["reason"] += f" ({TRUTH_REC} kept)" if (out / TRUTH_REC).is_file() else ""
         try:
             print(f"sitl: {info['reason']} (t = {world.t:.3f} s)", flush=True,
                   file=sys.stdout if info["ok"] else sys.stderr)
