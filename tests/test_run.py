@@ -206,7 +206,10 @@ def test_crashed_vehicle_is_reported_and_logs_survive(scenario_file, tmp_path):
         assert m["completed"] is False
         assert not (tmp_path / "vehicle_2.rec").exists()
         t_killed = np.load(tmp_path / "vehicle_2.npz")["t"]
-        assert t_sitl[-1] >= t_status
+        # the SITL logs a sample every dt_log, its progress file every control step: its last
+        # sample lies within one log interval of the progress read before the kill
+        dt_log = float(t_sitl[1] - t_sitl[0])
+        assert t_sitl[-1] >= t_status - dt_log - 1e-9, (t_sitl[-1], t_status)
         assert t_killed[-1] >= t_status - 0.1 - 1e-9, (t_killed[-1], t_status)
         assert t_killed[-1] >= t_sitl[-1] - 0.1 - 1e-9, (t_killed[-1], t_sitl[-1])
         assert not any(pid_alive(p) for p in pids.values())
