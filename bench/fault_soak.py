@@ -202,6 +202,8 @@ def one_try(fault: str, rep: int, args) -> dict:
         reader.join(10)
         res["exit"] = proc.returncode
         res.update(check_outcome(fault, out, lines, t0, t_at))
+        if fault in ("kill9_parent", "disk_full"):
+            res["checks"]["recovered_by_report"] = recover(out, base / "filler")
         res["console"] = "".join(ln for _, ln in lines)[-3000:]
     finally:
         if proc.poll() is None:
@@ -213,6 +215,20 @@ def one_try(fault: str, rep: int, args) -> dict:
         if fault == "disk_full" and out.is_dir():   # the tmpfs goes with this namespace
             shutil.copytree(out, work / "run", dirs_exist_ok=True)
     return res
+
+
+def recover(out: Path, filler: Path) -> bool:
+    """What the matrix promises where `run` could not write metrics.json: once the disk has
+    room again (``filler`` removed), ``flightstack report DIR`` gathers the records left into
+    ``metrics.json`` (``recovered``, ``completed`` false) and ``telemetry.npz``."""
+    filler.unlink(missing_ok=True)
+    done = subprocess.run([sys.executable, "-P", "-m", "flightstack", "report", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    if done.returncode != 0 or not (out / "metrics.json").is_file():
+        return False
+    m = json.loads((out / "metrics.json").read_text())
+    return bool(m.get("recovered")) and m.get("completed") is False and \
+        (out / "telemetry.npz").is_file()
 
 
 def check_outcome(fault: str, out: Path, lines, t0: float, t_at: float | None) -> dict:
@@ -249,7 +265,7 @@ def check_outcome(fault: str, out: Path, lines, t0: float, t_at: float | None) -
         checks["metrics_json"] = has_metrics
     if not has_metrics and flew:
         lost.append("metrics.json" + ("" if metrics_promised else
-                                      " (needs `flightstack report DIR`)"))
+                                      " until `flightstack report DIR` (checked)"))
     for f in ["sitl.json", *(f"vehicle_{i}.json" for i in range(N_VEHICLES))]:
         if flew and not (out / f).is_file():
             lost.append(f)
