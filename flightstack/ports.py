@@ -6,12 +6,17 @@ mode). ``--instance K`` adds ``INSTANCE_STRIDE * K`` to every one of them (as PX
 ArduPilot's ``-I`` do), so two runs with different instances fly side by side on one machine.
 Before anything starts, ``run`` checks that the ports are in range, mutually distinct (else the
 scenario is refused, exit 2) and free (else exit 1 naming the port and its user).
+
+Vehicle i dials the SITL's port ``hil_base_port + i`` unless ``FLIGHTSTACK_HIL_DIAL_BASE_PORT``
+(:data:`HIL_DIAL_ENV`) names another base: then it dials that base + i (no instance offset added)
+while the SITL still listens on its own -- room for a relay between them (bench/fuzz_soak.py).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import errno
+import os
 import socket
 from typing import NamedTuple
 
@@ -22,6 +27,10 @@ INSTANCE_STRIDE = 100
 
 #: Highest instance accepted on the command line.
 MAX_INSTANCE = 400
+
+#: Environment variable: the base of the HIL TCP ports the vehicles dial (default: the SITL's
+#: ``firmware.hil_base_port``); ``flightstack run`` passes its environment on to them.
+HIL_DIAL_ENV = "FLIGHTSTACK_HIL_DIAL_BASE_PORT"
 
 
 class Port(NamedTuple):
@@ -42,6 +51,25 @@ def with_instance(scn, instance: int):
                                 bus_base_port=fw.bus_base_port + off,
                                 router_port=fw.router_port + off)
     return dataclasses.replace(scn, firmware=moved)
+
+
+def hil_dial_port(scn, vehicle_id: int, environ=None) -> int:
+    """The HIL TCP port vehicle ``vehicle_id`` connects to: ``$FLIGHTSTACK_HIL_DIAL_BASE_PORT + i``
+    when set, else ``firmware.hil_base_port + i``. Raises ConfigError for a value that is not an
+    integer or puts the port outside 1024..65535."""
+    env = os.environ if environ is None else environ
+    raw = env.get(HIL_DIAL_ENV, "").strip()
+    if not raw:
+        return scn.firmware.hil_base_port + vehicle_id
+    try:
+        base = int(raw)
+    except ValueError:
+        raise ConfigError("environment", HIL_DIAL_ENV, raw, "must be an integer port") from None
+    if not 1024 <= base + vehicle_id <= 65535:
+        raise ConfigError("environment", HIL_DIAL_ENV, raw,
+                          f"vehicle {vehicle_id} would dial port {base + vehicle_id}, outside "
+                          "1024..65535")
+    return base + vehicle_id
 
 
 def run_ports(scn, bus_mode: str) -> list[Port]:

@@ -1,9 +1,11 @@
 """``flightstack vehicle --id I``: one vehicle's firmware process.
 
 Opens its Zenoh bus (peer on loopback by default, or ``--zenoh-config FILE``), waits until every
-other vehicle is reachable, connects to the SITL's TCP 4560+i, sends HEARTBEAT, then runs one
-control step per HIL_SENSOR: bus messages of step k-1 (waited for, bounded), the firmware step
-(:class:`flightstack.firmware.VehicleCore`), publish step k, answer HIL_ACTUATOR_CONTROLS.
+other vehicle is reachable, connects to the SITL's TCP 4560+i (or the port
+``$FLIGHTSTACK_HIL_DIAL_BASE_PORT`` + i names: :func:`flightstack.ports.hil_dial_port`), sends
+HEARTBEAT, then runs one control step per HIL_SENSOR: bus messages of step k-1 (waited for,
+bounded), the firmware step (:class:`flightstack.firmware.VehicleCore`), publish step k, answer
+HIL_ACTUATOR_CONTROLS.
 Loop timing is counted per step in fixed size (:class:`flightstack.chunklog.LoopTiming`). Its
 ground-station link (:class:`comms.gcs.GcsLink`, UDP 18570+i, sysid i+1) is served between
 steps by :class:`flightstack.autopilot.Autopilot` and logged to ``gcs_<i>.tlog``; the loop gives
@@ -34,6 +36,7 @@ from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.kernels import firmware_kernel
 from flightstack.paramfile import load_params
+from flightstack.ports import hil_dial_port
 from flightstack.record import (
     EXIT_NO_SPACE,
     RecordWriter,
@@ -179,6 +182,8 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         signing = read_gcs_key_file(gcs_key_path) if gcs_key_path else None
         info["gcs_key"] = ({"path": str(gcs_key_path), "fingerprint": signing.fingerprint}
                            if signing else None)
+        # the SITL's port, or the one $FLIGHTSTACK_HIL_DIAL_BASE_PORT names (a relay's)
+        info["hil_port"] = hil_port = hil_dial_port(scn, i)
         kern = firmware_kernel(True)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
         noisy = scn.sitl.noise if noise is None else bool(noise)
@@ -222,7 +227,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                 raise StopError(f"peers {needed} not reachable on the bus within "
                                 f"{peer_timeout_s:g} s")
             info["ready_s"] = time.perf_counter() - info["t_start"]
-            sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
+            sock = _connect(hil_port, peer_timeout_s)
             try:
                 sock.sendall(core.heartbeat())
                 t_s = 0.0

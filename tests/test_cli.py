@@ -348,3 +348,23 @@ def test_instance_moves_every_port():
     assert [p.port + 200 for p in a] == [p.port for p in b]
     assert with_instance(scn, 2).firmware.router_port == scn.firmware.router_port + 200
     assert with_instance(scn, 2).firmware.gcs_stream_port == scn.firmware.gcs_stream_port
+
+
+def test_hil_dial_port_defaults_to_the_sitl_port_and_follows_the_environment():
+    """GIVEN no FLIGHTSTACK_HIL_DIAL_BASE_PORT THEN vehicle i dials hil_base_port + i (moved
+    by --instance); GIVEN it THEN that base + i, the SITL's port unchanged; GIVEN a value that
+    is no port THEN a ConfigError naming the variable."""
+    from flightstack.errors import ConfigError
+    from flightstack.ports import HIL_DIAL_ENV, hil_dial_port, run_ports, with_instance
+    from flightstack.scenario import load_scenario
+
+    scn = load_scenario("paper")
+    base = scn.firmware.hil_base_port
+    assert [hil_dial_port(scn, i, {}) for i in range(3)] == [base, base + 1, base + 2]
+    assert hil_dial_port(with_instance(scn, 1), 2, {}) == base + 102
+    env = {HIL_DIAL_ENV: "24610"}
+    assert [hil_dial_port(scn, i, env) for i in range(3)] == [24610, 24611, 24612]
+    assert run_ports(scn, "peer")[0].port == base   # what the SITL binds
+    for bad in ("x", "80", "65535"):
+        with pytest.raises(ConfigError, match=HIL_DIAL_ENV):
+            hil_dial_port(scn, 1, {HIL_DIAL_ENV: bad})
