@@ -123,7 +123,7 @@ class Bus:
         self._counts = {
             "received": 0, "lost": 0, "stale": 0, "malformed": 0, "auth_failed": 0,
             "rejected": 0, "seq_jump": 0, "wrong_epoch": 0, "timeouts": 0, "missed": 0,
-            "hellos": 0,
+            "hellos": 0, "frames": 0,
         }
         self._session = None
         self._entities: list = []
@@ -213,6 +213,7 @@ class Bus:
         return out
 
     def _on_state(self, sample) -> None:
+        self._count("frames")
         frame = self._decode(sample, decode_state, lambda f: f.msg.vehicle_id)
         if frame is None:
             return
@@ -249,6 +250,7 @@ class Bus:
             self._on_state(sample)
 
     def _on_hello(self, sample) -> None:
+        self._count("frames")
         hello = self._decode(sample, decode_hello, lambda h: h.vehicle_id)
         if hello is None:
             return
@@ -424,8 +426,10 @@ class Bus:
 
     def stats(self) -> dict:
         """Counters: received, lost, stale, malformed, auth_failed, rejected, seq_jump,
-        wrong_epoch, timeouts, missed, hellos; and last_seq.
+        wrong_epoch, timeouts, missed, hellos, frames; and last_seq.
 
+        ``frames`` counts every state and hello sample handed to this session (its own
+        included, before any check): what reached it, refused or not.
         ``received`` counts authentic, plausible state frames of other vehicles (accepted or
         not by the sender guard); ``last_seq`` maps each sender to its last accepted seq.
         (``rx="ring"``: frames Zenoh dropped from a full ring are not seen, so not counted.)

@@ -163,6 +163,8 @@ class GcsLink:
         self.key = key
         self.bad = 0
         self.received = 0
+        #: datagrams read from the socket (each may hold several frames, or none whole)
+        self.datagrams = 0
         self.sent = 0
         #: refused by signing: no signature (or MAVLink 1), wrong signature, stale timestamp
         self.unsigned = 0
@@ -275,7 +277,8 @@ class GcsLink:
 
     def counters(self) -> dict:
         """The link's receive counters (``vehicle_<i>.json`` ``gcs``)."""
-        return {"received": self.received, "bad": self.bad, "peers_dropped": self.peers_dropped,
+        return {"datagrams": self.datagrams, "received": self.received, "bad": self.bad,
+                "peers_dropped": self.peers_dropped,
                 "signed": self.key is not None, "unsigned": self.unsigned,
                 "bad_signature": self.bad_signature, "replayed": self.replayed,
                 "clock_errors": self.clock_errors}
@@ -326,6 +329,7 @@ class GcsLink:
         """The messages of one datagram from ``addr``, counted and logged. With a key only the
         authentic ones, and ``addr`` becomes a peer only if one was; without, any datagram
         makes it one."""
+        self.datagrams += 1
         self._log(data)
         self.tick()
         out = []

@@ -307,6 +307,10 @@ def test_lost_stale_malformed_forged_and_rejected_are_counted(rx_mode):
         assert (s["lost"], s["stale"]) == (4, 2)  # 7, 8 skipped by seq 9
         assert s["last_seq"] == {1: 9}
         assert rx.wait_for(7, 0.0)[1].seq == 9   # nothing dropped was kept
+        # every sample handed to the session lands in at most one of these (a state's
+        # verdicts -- stale, wrong_epoch, seq_jump -- are counted within received)
+        assert s["frames"] >= (s["received"] + s["malformed"] + s["auth_failed"] + s["rejected"]
+                               + s["hellos"]), s
 
 
 @pytest.mark.zenoh

@@ -441,7 +441,8 @@ def test_autopilot_never_raises_and_keeps_its_state_sane(paper_scenario, frames)
 def test_gcs_datagram_with_a_lying_length_does_not_swallow_the_next(tmp_path):
     """GIVEN the vehicle's GCS UDP link WHEN a datagram holds a frame whose length byte claims
     more than the datagram carries, then a genuine PING arrives THEN the PING is decoded (a
-    datagram is parsed on its own) and the torn frame is counted as bad."""
+    datagram is parsed on its own), the torn frame is counted as bad and both datagrams as
+    read."""
     import socket
     import time
 
@@ -461,3 +462,4 @@ def test_gcs_datagram_with_a_lying_length_does_not_swallow_the_next(tmp_path):
             got += link.poll()
             time.sleep(0.01)
     assert [m.get_type() for m in got] == ["PING"] and link.bad == 1
+    assert link.counters()["datagrams"] == 2 and link.counters()["received"] == 1
