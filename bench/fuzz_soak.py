@@ -3,9 +3,10 @@
 Flies the paper scenario twice on moved ports inside a private network namespace (the script
 re-executes itself under ``unshare -n`` unless it is already in one): once clean, once while
 
-- **HIL TCP** (each vehicle's link, both directions): ``bench/fuzz_inject/sitecustomize.py``
-  puts mutated frames into the byte stream the vehicle's and the SITL's HIL decoders read,
-  between the genuine frames (the port takes one client, so no second one can reach it);
+- **HIL TCP** (each vehicle's link, both directions): the vehicles dial a relay in this
+  process (``FLIGHTSTACK_HIL_DIAL_BASE_PORT``, default ``--hil-port`` + 50) that connects to the
+  SITL's port and forwards the genuine byte stream both ways unchanged, writing mutated frames
+  into each TCP stream at frame boundaries (:class:`HilRelay`, :class:`RelayLeg`);
 - **GCS UDP** (each vehicle's port): this process sends mutated datagrams -- CRC-valid commands
   and PARAM_SETs with values the autopilot must refuse, and the same with CRC, length or id
   broken, torn, or garbage;
@@ -14,8 +15,13 @@ re-executes itself under ``unshare -n`` unless it is already in one): once clean
   non-finite values, another epoch, another vehicle's id, version 1 or a wrong length;
 
 and checks: every process ended normally (0 crashes), every float the vehicles and the SITL
-recorded is finite (nothing non-finite reached a law), and -- every injected frame being one
-that must be refused -- the fuzzed flight's records are bit-identical to the clean flight's.
+recorded is finite and the firmware counted no non-finite command, no sensor step on held values
+and the SITL no held answer (nothing non-finite reached a law), the vehicles dialled the relays,
+and -- every injected frame being one that must be refused -- the fuzzed flight's records are
+bit-identical to the clean (relay-less) flight's. ``per_port`` in the report: per port what was
+sent, what the receivers read (HIL: frames the relay wrote into the streams; GCS: datagrams the
+vehicles read, ``gcs.datagrams``; bus: samples the vehicles' sessions were handed beyond the
+clean flight's, ``bus.frames``), what they refused or dropped.
 Prints a JSON report (also ``--report FILE``); exit status 0 when every check holds.
 
     python bench/fuzz_soak.py --frames 100000 --duration 10      # docs/reliability.md
@@ -29,6 +35,7 @@ import json
 import math
 import os
 import random
+import select
 import shutil
 import signal
 import socket
@@ -42,9 +49,13 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-INJECT_DIR = REPO / "bench" / "fuzz_inject"
 N_VEHICLES = 4
 DT_S = 0.002
+#: MAVLink message ids the relay reads in the genuine streams
+HEARTBEAT_ID = 0
+HIL_SENSOR_ID = 107
+#: flightstack.ports.HIL_DIAL_ENV: the base port the vehicles dial (the relays')
+HIL_DIAL_ENV = "FLIGHTSTACK_HIL_DIAL_BASE_PORT"
 
 
 # ------------------------------------------------------------------------------------------
@@ -100,6 +111,265 @@ def flight_t(out: Path) -> float:
         return float(json.loads((out / "status.json").read_text())["t_s"])
     except (OSError, ValueError, KeyError):
         return -1.0
+
+
+# ------------------------------------------------------------------------------------------
+# HIL TCP: a man-in-the-middle relay per vehicle
+
+
+class HilFrames:
+    """Mutated HIL frames, every one a frame the receiving end must refuse (as a faulty or
+    hostile peer on the link would write them between the genuine frames): garbage, frames
+    whose CRC, length or message id is wrong, and CRC-valid frames whose stamp is a duplicate,
+    a jump or (towards the SITL) no step's (odd microseconds), with absurd or non-finite
+    values. Nothing a genuine peer could send, so a flight that refuses them all is
+    bit-identical to a clean one."""
+
+    def __init__(self, rng: random.Random) -> None:
+        from comms.hil import JUMP_MAX_US, mav
+        from comms.mavframe import DEFINITIONS
+
+        self.rng, self.mav, self.definitions, self.jump_us = rng, mav, DEFINITIONS, JUMP_MAX_US
+        self.tx = mav.MAVLink(None, srcSystem=1, srcComponent=51)
+
+    def absurd(self) -> float:
+        return self.rng.choice((math.nan, math.inf, -math.inf, 1e30, -1e9, 1e7))
+
+    def mutate(self, frame: bytes) -> bytes:
+        """A CRC-valid frame made invalid: CRC flipped, torn (length lies), length beyond the
+        definition, or an id this end does not read."""
+        rng, b = self.rng, bytearray(frame)
+        how = rng.randrange(4)
+        if how == 0:
+            b[-1 - rng.randrange(2)] ^= 1 + rng.randrange(255)
+        elif how == 1:
+            return bytes(b[:rng.randrange(1, len(b) - 1)])
+        elif how == 2:
+            top = self.definitions[b[7] | (b[8] << 8) | (b[9] << 16)][0]
+            if top < 255:
+                b[1] = rng.randrange(top + 1, 256)
+            else:
+                b[-1] ^= 0x55
+        else:
+            b[7] = (b[7] + 1 + rng.randrange(200)) & 0xFF
+        return bytes(b)
+
+    def garbage(self) -> bytes:
+        rng = self.rng
+        b = bytearray(rng.randbytes(rng.randrange(1, 64)))
+        if rng.random() < 0.5:
+            b[rng.randrange(len(b))] = 0xFD
+        return bytes(b)
+
+    def to_vehicle(self, t: int) -> bytes:
+        """One frame for the vehicle, ``t`` the stamp of the last HIL_SENSOR it was sent (us)."""
+        rng, mav, absurd = self.rng, self.mav, self.absurd
+        far = t + 2 * self.jump_us + rng.randrange(10**9)
+        kind = rng.randrange(7)
+        if kind == 0:
+            return self.garbage()
+        if kind == 1:   # HIL_SENSOR: a repeated or a jumping stamp, values absurd or not
+            m = mav.MAVLink_hil_sensor_message(rng.choice((t, far)), absurd(), 0.0, -9.8,
+                                               absurd(), 0.0, 0.0, 0.2, 0.0, 0.4, 1013.0,
+                                               0.0, absurd(), 20.0, 0x1BFF, 0)
+        elif kind == 2:   # HIL_GPS: stamp of the last step (time ok at most) and no fix / lat
+            m = mav.MAVLink_hil_gps_message(rng.choice((t, far)), rng.choice((0, 1, 3)),
+                                            rng.choice((910000000, -2000000000)), 85455940,
+                                            490000, 50, 50, 0, 0, 0, 0, 0, 16, 0, 0)
+        elif kind == 3:   # truth: the last step's stamp again, or a jump; quaternion absurd
+            m = mav.MAVLink_hil_state_quaternion_message(
+                rng.choice((t, far)), [absurd(), 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 473977420,
+                85455940, 490000, 0, 0, 0, 0, 0, 0, 0, 0)
+        elif kind == 4:   # leader, far in the future
+            m = mav.MAVLink_follow_target_message(
+                far // 1000 % (1 << 32), 7, 473977420, 85455940, absurd(), [absurd(), 0, 0],
+                [0, 0, 0], [1, 0, 0, 0], [0, 0, 0], [0, 0, 0], 0)
+        elif kind == 5:   # obstacle, far in the future
+            m = mav.MAVLink_obstacle_distance_3d_message(
+                far // 1000 % (1 << 32), 0, mav.MAV_FRAME_LOCAL_NED, 0, absurd(), 0.0, 0.0,
+                0.0, 10.0)
+        else:             # a message the vehicle does not read
+            m = mav.MAVLink_param_set_message(1, 1, b"MPC_XY_P", absurd(), 9)
+        b = m.pack(self.tx)
+        return self.mutate(b) if rng.random() < 0.6 else b
+
+    def to_sitl(self, _t: int) -> bytes:
+        """One frame for the SITL: answers for no step (odd stamps)."""
+        rng, mav = self.rng, self.mav
+        kind = rng.randrange(3)
+        if kind == 0:
+            return self.garbage()
+        stamp = 2 * rng.randrange(1 << 40) + 1
+        controls = [rng.choice((0.5, self.absurd(), 1.5, -0.2)) for _ in range(4)] + [0.0] * 12
+        b = mav.MAVLink_hil_actuator_controls_message(stamp, controls, 160,
+                                                      rng.choice((1, 3))).pack(self.tx)
+        return self.mutate(b) if kind == 2 else b
+
+
+class RelayLeg:
+    """One direction of a relayed HIL link: the genuine bytes go on unchanged and in order;
+    whole genuine frames are forwarded the moment their last byte is in (only the unfinished
+    frame at a chunk's end waits for its rest, which the receiver could not use before either).
+    Before each chunk's frames, when the receiver's framer holds nothing (no torn frame of ours
+    pending), ``per_chunk`` mutated frames go first -- at a frame boundary, as the in-process
+    injector of the earlier soak put them; after the chunk, 30 % of the time, half a frame, so
+    the next chunk's genuine bytes must resynchronise the receiver."""
+
+    def __init__(self, make, ready, per_chunk: int, rng: random.Random) -> None:
+        self.make, self.ready, self.per_chunk, self.rng = make, ready, per_chunk, rng
+        self.buf = bytearray()
+        self.torn_pending = False
+        self.unframed = False     # the genuine stream did not parse: pass through, no injection
+        self.t_imu = -1           # the last genuine HIL_SENSOR's stamp (towards the vehicle)
+        self.heartbeats = 0       # genuine HEARTBEATs (towards the SITL)
+        self.n = {"genuine_frames": 0, "genuine_bytes": 0, "injected_frames": 0,
+                  "torn_frames": 0, "injected_bytes": 0}
+        self._unsent = dict.fromkeys(self.n, 0)   # what the last on_data made, until written
+
+    def _split(self) -> int:
+        """The length of the whole genuine frames at the start of ``buf``."""
+        b, i = self.buf, 0
+        while i < len(b):
+            if b[i] != 0xFD:
+                self.unframed = True
+                return len(b)
+            if i + 3 > len(b):
+                break
+            size = 12 + b[i + 1] + (13 if b[i + 2] & 0x01 else 0)
+            if i + size > len(b):
+                break
+            msg_id = b[i + 7] | (b[i + 8] << 8) | (b[i + 9] << 16)
+            if msg_id == HIL_SENSOR_ID:   # time_usec: the payload's first 8 bytes (truncated 0s)
+                self.t_imu = int.from_bytes(bytes(b[i + 10:i + 10 + min(8, b[i + 1])]), "little")
+            elif msg_id == HEARTBEAT_ID:
+                self.heartbeats += 1
+            self._unsent["genuine_frames"] += 1
+            i += size
+        return i
+
+    def on_data(self, data: bytes) -> bytes:
+        """What to write to the receiver for ``data`` from the sender."""
+        self.buf += data
+        if self.unframed:
+            out, self.buf = bytes(self.buf), bytearray()
+            self._unsent["genuine_bytes"] += len(out)
+            return out
+        inject = self.ready(self) and not self.torn_pending
+        t = self.t_imu   # as the receiver last saw it, before this chunk
+        whole = self._split()
+        if whole == 0:
+            return b""
+        genuine = bytes(self.buf[:whole])
+        del self.buf[:whole]
+        self._unsent["genuine_bytes"] += len(genuine)
+        parts = []
+        if inject and not self.unframed:
+            parts = [self.make(t) for _ in range(self.per_chunk)]
+            self._unsent["injected_frames"] += len(parts)
+        parts.append(genuine)
+        self.torn_pending = False
+        if (not self.buf and not self.unframed and self.ready(self)
+                and self.rng.random() < 0.3):
+            f = self.make(self.t_imu)
+            parts.append(f[:max(1, len(f) // 2)])
+            self._unsent["torn_frames"] += 1
+            self.torn_pending = True
+        out = b"".join(parts)
+        self._unsent["injected_bytes"] += len(out) - len(genuine)
+        return out
+
+    def written(self) -> None:
+        """The receiver's socket took what the last on_data / flush made: count it."""
+        for k, v in self._unsent.items():
+            self.n[k] += v
+        self._unsent = dict.fromkeys(self.n, 0)
+
+    def flush(self) -> bytes:
+        """The bytes left at the sender's end of stream (an unfinished frame), unchanged."""
+        out, self.buf = bytes(self.buf), bytearray()
+        self._unsent["genuine_bytes"] += len(out)
+        return out
+
+
+class HilRelay(threading.Thread):
+    """Vehicle ``i``'s HIL link through this process: listens on ``listen_port`` (the port the
+    vehicle dials, ``FLIGHTSTACK_HIL_DIAL_BASE_PORT + i``), connects to the SITL's
+    ``sitl_port`` once the vehicle is in, and relays both directions (:class:`RelayLeg`),
+    TCP_NODELAY on both sockets, nothing held back but unfinished frames. Counts what each
+    leg wrote (``counters``: only what ``sendall`` took)."""
+
+    def __init__(self, vehicle_id: int, listen_port: int, sitl_port: int, per_chunk: int,
+                 seed: int, stop: threading.Event) -> None:
+        super().__init__(daemon=True, name=f"hil-relay-{vehicle_id}")
+        rng = random.Random(seed * 7919 + vehicle_id)
+        frames = HilFrames(rng)
+        self.sitl_port, self.stop = sitl_port, stop
+        # the vehicle: from its fifth step on (the stamps of the first ones are not all
+        # settled); the SITL: once the vehicle's HEARTBEAT has gone through
+        self.to_vehicle = RelayLeg(frames.to_vehicle, lambda leg: leg.t_imu >= 10_000,
+                                   per_chunk, rng)
+        self.to_sitl = RelayLeg(frames.to_sitl, lambda leg: leg.heartbeats > 0, per_chunk, rng)
+        self.error = ""
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind(("127.0.0.1", listen_port))
+        self.listener.listen(1)
+
+    def counters(self) -> dict:
+        return {"to_vehicle": dict(self.to_vehicle.n, unframed=self.to_vehicle.unframed),
+                "to_sitl": dict(self.to_sitl.n, unframed=self.to_sitl.unframed),
+                "error": self.error}
+
+    def run(self) -> None:
+        socks: list[socket.socket] = [self.listener]
+        try:
+            self.listener.settimeout(0.2)
+            while True:
+                try:
+                    veh, _ = self.listener.accept()
+                    break
+                except TimeoutError:
+                    if self.stop.is_set():
+                        return
+            socks.append(veh)
+            deadline = time.monotonic() + 60.0
+            while True:
+                try:
+                    sitl = socket.create_connection(("127.0.0.1", self.sitl_port), timeout=2.0)
+                    break
+                except OSError:
+                    if time.monotonic() > deadline or self.stop.is_set():
+                        raise
+                    time.sleep(0.05)
+            socks.append(sitl)
+            for s in (veh, sitl):
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                s.settimeout(None)
+            legs = {veh: (sitl, self.to_sitl), sitl: (veh, self.to_vehicle)}
+            open_ = [veh, sitl]
+            while open_ and not self.stop.is_set():
+                for src in select.select(open_, [], [], 0.5)[0]:
+                    dst, leg = legs[src]
+                    try:
+                        data = src.recv(65536)
+                    except OSError:
+                        data = b""
+                    try:
+                        if data:
+                            dst.sendall(leg.on_data(data))
+                            leg.written()
+                            continue
+                        dst.sendall(leg.flush())
+                        leg.written()
+                        dst.shutdown(socket.SHUT_WR)
+                    except OSError:
+                        pass   # the other end has gone: its side of the flight is over
+                    open_.remove(src)
+        except OSError as exc:
+            self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            for s in socks:
+                s.close()
 
 
 # ------------------------------------------------------------------------------------------
@@ -315,31 +585,85 @@ def non_finite(rec: dict) -> dict[str, int]:
             if v.dtype.kind == "f" and not np.all(np.isfinite(v))}
 
 
-def inbound_counts(out: Path, gcs_sent: list[int], bus_sent: int) -> dict:
-    """Per port: what was injected or sent, and what the processes refused or counted."""
+def inbound_counts(out: Path, relays: list[HilRelay], gcs_sent: list[int], bus_sent: int,
+                   clean: Path) -> dict:
+    """Per port: what was written or sent, what the processes read, refused or dropped."""
     sitl = json.loads((out / "sitl.json").read_text())
     veh = [json.loads((out / f"vehicle_{i}.json").read_text()) for i in range(N_VEHICLES)]
+    veh0 = [json.loads((clean / f"vehicle_{i}.json").read_text()) for i in range(N_VEHICLES)]
     si = sitl["inbound"]
-    rep = {"hil": [], "gcs": [], "bus": []}
+    rep: dict = {"hil": [], "gcs": [], "bus": []}
     for i, v in enumerate(veh):
-        h = v["hil_inbound"]
+        h, r = v["hil_inbound"], relays[i].counters()
         rep["hil"].append({
-            "injected_to_vehicle": h.get("injected", 0), "injected_to_sitl": si["injected"][i],
-            "vehicle_bad_frames": h["bad_frames"], "vehicle_refused": sum(h["refused"].values()),
-            "vehicle_refused_by_reason": h["refused"], "vehicle_imu_held": h["imu_held"],
-            "sitl_bad_frames": si["bad_frames"][i], "sitl_refused_answers":
-                si["refused_answers"][i], "sitl_held_answers": si["held_answers"][i]})
+            "relay": r, "vehicle_bad_frames": h["bad_frames"],
+            "vehicle_refused": sum(h["refused"].values()), "vehicle_refused_by_reason":
+                h["refused"], "vehicle_ignored": h.get("ignored", 0),
+            "vehicle_imu_held": h["imu_held"], "sitl_bad_frames": si["bad_frames"][i],
+            "sitl_refused_answers": si["refused_answers"][i],
+            "sitl_held_answers": si["held_answers"][i]})
         g = v["gcs"]
-        rep["gcs"].append({"sent": gcs_sent[i], "received": g["received"], "bad": g["bad"],
-                           "refused": g["refused"], "ignored": g["ignored"],
-                           "errors": g["errors"]})
-        b = v["bus"]
-        rep["bus"].append({"sent_to_mesh": bus_sent, **{k: b.get(k, 0) for k in (
-            "malformed", "auth_failed", "rejected", "wrong_epoch", "stale", "seq_jump",
-            "received", "timeouts", "missed")}})
+        rep["gcs"].append({"sent": gcs_sent[i], **{k: g.get(k) for k in (
+            "datagrams", "received", "bad", "refused", "ignored", "retries", "errors")}})
+        b, b0 = v["bus"], veh0[i]["bus"]
+        rep["bus"].append({"sent_to_mesh": bus_sent, "frames_clean": b0.get("frames"),
+                           **{k: b.get(k, 0) for k in (
+            "frames", "malformed", "auth_failed", "rejected", "wrong_epoch", "stale",
+            "seq_jump", "received", "hellos", "timeouts", "missed")}})
+        # the firmware's own view of non-finite values: its non-finite command fault (one
+        # event per step, exact count), sensor steps flown on held values, SITL held answers
+        rep.setdefault("firmware_non_finite", []).append({
+            "non_finite_command_steps": v.get("events_summary", {}).get("by_kind", {}).get(
+                "fault", 0), "imu_held": h["imu_held"], "sitl_held_answers":
+                si["held_answers"][i]})
     rep["sitl_stale_answers"] = si["stale_answers"]
     rep["ok"] = [sitl["ok"]] + [v["ok"] for v in veh]
+    rep["hil_ports"] = [v.get("hil_port") for v in veh]
     return rep
+
+
+def port_summary(rep: dict, crashed: bool, non_finite: dict, identical: bool) -> dict:
+    """Per port (summed over the vehicles, and the smallest vehicle's figure): sent,
+    delivered or read, refused or dropped; the flight's crashes, non-finite, bit-identical."""
+    inb = rep["inbound"]
+    hil = [h["relay"] for h in inb["hil"]]
+
+    def written(leg):
+        return leg["injected_frames"] + leg["torn_frames"]
+
+    flight = {"crashes": int(crashed), "non_finite_recorded": sum(non_finite.values()),
+              "non_finite_firmware": sum(f["non_finite_command_steps"] + f["imu_held"]
+                                         + f["sitl_held_answers"]
+                                         for f in inb["firmware_non_finite"]),
+              "bit_identical": identical}
+    g, b = inb["gcs"], inb["bus"]
+    return {
+        "hil_tcp": {
+            "sent_per_vehicle": [written(r["to_vehicle"]) + written(r["to_sitl"]) for r in hil],
+            "written_to_vehicle": [written(r["to_vehicle"]) for r in hil],
+            "written_to_sitl": [written(r["to_sitl"]) for r in hil],
+            "genuine_frames_relayed": [r["to_vehicle"]["genuine_frames"]
+                                       + r["to_sitl"]["genuine_frames"] for r in hil],
+            "refused_by_vehicle": [h["vehicle_bad_frames"] + h["vehicle_refused"]
+                                   for h in inb["hil"]],
+            "refused_by_sitl": [h["sitl_bad_frames"] + h["sitl_refused_answers"]
+                                for h in inb["hil"]],
+            "sitl_stale_answers": inb["sitl_stale_answers"], **flight},
+        "gcs_udp": {
+            "sent_per_vehicle": [x["sent"] for x in g],
+            "read_by_vehicle": [x["datagrams"] for x in g],
+            "not_read": [x["sent"] - (x["datagrams"] or 0) for x in g],
+            "refused": [(x["bad"] or 0) + (x["refused"] or 0) + (x["ignored"] or 0) for x in g],
+            "errors": [x["errors"] for x in g], **flight},
+        "bus": {
+            "sent_to_mesh": b[0]["sent_to_mesh"],
+            "arrived_at_vehicle_beyond_clean": [x["frames"] - (x["frames_clean"] or 0)
+                                                for x in b],
+            "refused": [x["malformed"] + x["auth_failed"] + x["rejected"] + x["wrong_epoch"]
+                        for x in b],
+            "timeouts": [x["timeouts"] for x in b], "missed": [x["missed"] for x in b],
+            **flight},
+    }
 
 
 # ------------------------------------------------------------------------------------------
@@ -352,11 +676,14 @@ def soak(args) -> dict:
     base.mkdir(parents=True)
     scn = scenario_on_ports(base, args.hil_port, args.bus_port, args.gcs_port)
     env = dict(os.environ)
+    env.pop(HIL_DIAL_ENV, None)
     steps = int(round(args.duration / DT_S))
-    # HIL: per decoder feed, so that vehicle + SITL injections reach --frames per port
-    per_call = max(1, math.ceil(args.frames / (2 * max(1, steps - 10))) + 1)
+    relay_port = args.relay_port or args.hil_port + 50
+    # HIL: per chunk the relay forwards (one a step and direction), so that both directions
+    # of each link reach --frames
+    per_chunk = max(1, math.ceil(args.frames / (2 * max(1, steps - 10))) + 1)
     report: dict = {"frames_target_per_port": args.frames, "duration_s": args.duration,
-                    "per_call": per_call}
+                    "per_chunk": per_chunk, "relay_base_port": relay_port}
 
     t0 = time.monotonic()
     clean = base / "clean"
@@ -367,15 +694,16 @@ def soak(args) -> dict:
         return report
     wall = time.monotonic() - t0
 
-    fuzz_env = dict(env, FLIGHTSTACK_FUZZ=json.dumps({"per_call": per_call, "seed": args.seed}),
-                    PYTHONPATH=str(INJECT_DIR) + (os.pathsep + env["PYTHONPATH"]
-                                                  if env.get("PYTHONPATH") else ""))
     fuzzed = base / "fuzzed"
     stop = threading.Event()
+    relays = [HilRelay(i, relay_port + i, args.hil_port + i, per_chunk, args.seed, stop)
+              for i in range(N_VEHICLES)]
+    for r in relays:
+        r.start()
     gcs_sent = [0] * N_VEHICLES
     bus_sent = [0]
     t1 = time.monotonic()
-    proc = start_run(scn, fuzzed, args.duration, fuzz_env)
+    proc = start_run(scn, fuzzed, args.duration, dict(env, **{HIL_DIAL_ENV: str(relay_port)}))
     # the floods start once the flight does, and are paced to end within half the clean
     # flight's time in the air (the fuzzed one is slower)
     threads = []
@@ -396,28 +724,31 @@ def soak(args) -> dict:
             t.start()
     code, log = finish_run(proc, fuzzed, args.timeout)
     stop.set()
-    for t in threads:
+    for t in threads + relays:
         t.join(timeout=10)
     report["fuzzed"] = {"exit": code, "wall_s": round(time.monotonic() - t1, 1)}
     if code != 0:
         report["fuzzed"]["log"] = log[-3000:]
+        report["relays"] = [r.counters() for r in relays]
         return report
-    report["inbound"] = inbound_counts(fuzzed, gcs_sent, bus_sent[0])
+    report["inbound"] = inbound_counts(fuzzed, relays, gcs_sent, bus_sent[0], clean)
     rc, rf = records(clean), records(fuzzed)
     report["arrays_compared"] = len(rc)
     report["arrays_differing"] = compare(rc, rf)
     report["non_finite_clean"] = non_finite(rc)
     report["non_finite_fuzzed"] = non_finite(rf)
-    hil = report["inbound"]["hil"]
-    report["hil_frames_per_port"] = [h["injected_to_vehicle"] + h["injected_to_sitl"]
-                                     for h in hil]
-    report["gcs_frames_per_port"] = gcs_sent
-    report["bus_frames_per_port"] = bus_sent[0]
+    crashed = not all(report["inbound"]["ok"])
+    report["per_port"] = port_summary(report, crashed, report["non_finite_fuzzed"],
+                                      not report["arrays_differing"])
+    pp = report["per_port"]
     report["checks"] = {
-        "no_crash": all(report["inbound"]["ok"]),
-        "all_finite": not report["non_finite_fuzzed"],
+        "no_crash": not crashed,
+        "all_finite": not report["non_finite_fuzzed"] and not pp["bus"]["non_finite_firmware"],
         "bit_identical": not report["arrays_differing"],
-        "frames_reached": (min(report["hil_frames_per_port"]) >= args.frames
+        "through_the_relay": (report["inbound"]["hil_ports"]
+                              == [relay_port + i for i in range(N_VEHICLES)]
+                              and not any(r.error for r in relays)),
+        "frames_reached": (min(pp["hil_tcp"]["sent_per_vehicle"]) >= args.frames
                            and min(gcs_sent) >= args.frames and bus_sent[0] >= args.frames),
     }
     return report
@@ -429,7 +760,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="simulated flight, s")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", default="/tmp/fuzz_soak", help="run folders (replaced)")
-    ap.add_argument("--hil-port", type=int, default=24560)
+    ap.add_argument("--hil-port", type=int, default=24560, help="the SITL's HIL base port")
+    ap.add_argument("--relay-port", type=int,
+                    help="the relays' base port, the one the vehicles dial (default hil + 50)")
     ap.add_argument("--bus-port", type=int, default=27460)
     ap.add_argument("--gcs-port", type=int, default=28670)
     ap.add_argument("--timeout", type=float, default=1800.0, help="per flight, s")
