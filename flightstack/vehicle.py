@@ -162,6 +162,9 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     ``gcs_key``: the MAVLink 2 signing key file of the ground-station link; default the
     scenario's ``firmware.gcs_key``; without either the link is unsigned.
     """
+    # the SITL's port, or the one $FLIGHTSTACK_HIL_DIAL_BASE_PORT names (a relay's); a bad
+    # value is refused before anything is written (ConfigError: exit 2)
+    hil_port = hil_dial_port(scn, vehicle_id)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sigs = StopSignals().install()
@@ -169,7 +172,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     rec_path = out / f"vehicle_{i}.rec"
     rec = None
     no_space = False
-    info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": ""}
+    info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": "", "hil_port": hil_port}
     core = None
     gcs: GcsLink | None = None
     timing: LoopTiming | None = None
@@ -182,8 +185,6 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         signing = read_gcs_key_file(gcs_key_path) if gcs_key_path else None
         info["gcs_key"] = ({"path": str(gcs_key_path), "fingerprint": signing.fingerprint}
                            if signing else None)
-        # the SITL's port, or the one $FLIGHTSTACK_HIL_DIAL_BASE_PORT names (a relay's)
-        info["hil_port"] = hil_port = hil_dial_port(scn, i)
         kern = firmware_kernel(True)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
         noisy = scn.sitl.noise if noise is None else bool(noise)
