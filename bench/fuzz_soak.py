@@ -24,8 +24,8 @@ vehicles read, ``gcs.datagrams``; bus: samples the vehicles' sessions were hande
 clean flight's, ``bus.frames``), what they refused or dropped.
 Prints a JSON report (also ``--report FILE``); exit status 0 when every check holds.
 
-    python bench/fuzz_soak.py --frames 100000 --duration 10      # docs/reliability.md
-    python bench/fuzz_soak.py --frames 3000 --duration 1.5       # tests/test_fuzz_soak.py
+    python bench/fuzz_soak.py --frames 100000 --duration 30      # docs/reliability.md
+    python bench/fuzz_soak.py --frames 2000 --duration 1.5       # tests/test_fuzz_soak.py
 """
 
 from __future__ import annotations
