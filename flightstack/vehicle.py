@@ -1,9 +1,11 @@
 """``flightstack vehicle --id I``: one vehicle's firmware process.
 
 Opens its Zenoh bus (peer on loopback by default, or ``--zenoh-config FILE``), waits until every
-other vehicle is reachable, connects to the SITL's TCP 4560+i, sends HEARTBEAT, then runs one
-control step per HIL_SENSOR: bus messages of step k-1 (waited for, bounded), the firmware step
-(:class:`flightstack.firmware.VehicleCore`), publish step k, answer HIL_ACTUATOR_CONTROLS.
+other vehicle is reachable, connects to the SITL's TCP 4560+i (or the port
+``$FLIGHTSTACK_HIL_DIAL_BASE_PORT`` + i names: :func:`flightstack.ports.hil_dial_port`), sends
+HEARTBEAT, then runs one control step per HIL_SENSOR: bus messages of step k-1 (waited for,
+bounded), the firmware step (:class:`flightstack.firmware.VehicleCore`), publish step k, answer
+HIL_ACTUATOR_CONTROLS.
 Loop timing is counted per step in fixed size (:class:`flightstack.chunklog.LoopTiming`). Its
 ground-station link (:class:`comms.gcs.GcsLink`, UDP 18570+i, sysid i+1) is served between
 steps by :class:`flightstack.autopilot.Autopilot` and logged to ``gcs_<i>.tlog``; the loop gives
@@ -34,6 +36,7 @@ from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
 from flightstack.kernels import firmware_kernel
 from flightstack.paramfile import load_params
+from flightstack.ports import hil_dial_port
 from flightstack.record import (
     EXIT_NO_SPACE,
     RecordWriter,
@@ -161,6 +164,9 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     ``gcs_key``: the MAVLink 2 signing key file of the ground-station link; default the
     scenario's ``firmware.gcs_key``; without either the link is unsigned.
     """
+    # the SITL's port, or the one $FLIGHTSTACK_HIL_DIAL_BASE_PORT names (a relay's); a bad
+    # value is refused before anything is written (ConfigError: exit 2)
+    hil_port = hil_dial_port(scn, vehicle_id)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sigs = StopSignals().install()
@@ -168,7 +174,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     rec_path = out / f"vehicle_{i}.rec"
     rec = None
     no_space = False
-    info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": ""}
+    info: dict = {"id": i, "pid": os.getpid(), "ok": False, "reason": "", "hil_port": hil_port}
     core = None
     gcs: GcsLink | None = None
     timing: LoopTiming | None = None
@@ -224,7 +230,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                 raise StopError(f"peers {needed} not reachable on the bus within "
                                 f"{peer_timeout_s:g} s")
             info["ready_s"] = time.perf_counter() - info["t_start"]
-            sock = _connect(scn.firmware.hil_base_port + i, peer_timeout_s)
+            sock = _connect(hil_port, peer_timeout_s)
             try:
                 sock.sendall(core.heartbeat())
                 t_s = 0.0
