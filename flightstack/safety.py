@@ -74,7 +74,7 @@ class SafetyParams(NamedTuple):
     #: Extension P: the obstacle field's reach beyond its danger radius while P is on, m
     #: (capped at the sensing radius; <= 0 = the sensing radius)
     p_band: float
-    #: Extension P: weight of the vehicle's own side in the push-out direction (0..1)
+    #: Extension P: weight of the vehicle's own side in the push-out direction
     p_bias: float
     #: Extension P: bound on the projected slot's speed relative to the slot, m/s
     p_rate_max: float

@@ -25,8 +25,12 @@ from mixers.airframe import PlantParams, initial_state
 
 #: Extension P: the projected slot lies this far beyond an obstacle's field and hysteresis, m
 PROJECTION_SLACK_M = 0.1
-#: Extension P: weight of the vehicle's own side in the push-out direction
-PROJECTION_BIAS = 0.5
+#: Extension P: weight of the vehicle's own side in the push-out direction (measured: 0.5
+#: threw vehicles farther, docs/equations.md section 5)
+PROJECTION_BIAS = 5.0
+#: Extension P: bound on the projected slot's rate fed forward, m/s (measured: 5 m/s threw
+#: vehicles farther, docs/equations.md section 5)
+PROJECTION_RATE_MAX_MPS = 0.5
 #: Extension S: closing speed added to an obstacle's estimated velocity, m/s (the chain's
 #: differenced path is exact; the firmware's 0.1 s difference of exact fixes is within ~1 %)
 OBSTACLE_SPEED_MARGIN_MPS = 0.3
@@ -90,12 +94,14 @@ def safety_params(scn, cfg, att) -> object:
         raise ConfigError(scn.path, "engineered.tilt_max_deg", en.tilt_max_deg,
                           f"the vehicle has no braking authority left (tilt, thrust cap and "
                           f"ua3_min give {capacity:.3g} m/s^2)")
-    return SafetyParams(en.safety_filter, en.brake_frac * capacity, en.t_react_s, en.gamma,
-                        en.safety_margin_m, math.sqrt(3.0) * obstacle_speed_bound(scn),
-                        capacity * en.accel_max_frac, en.slide_mps, en.escape_error_m,
-                        en.escape_gain, 60, PROJECTION_SLACK_M if en.slot_projection else 0.0,
-                        PROJECTION_BIAS, 2.0 * en.slide_mps, en.obstacle_band_m,
-                        en.projection_horizon_s, OBSTACLE_SPEED_MARGIN_MPS)
+    return SafetyParams(
+        enabled=en.safety_filter, a_brake=en.brake_frac * capacity, t_react=en.t_react_s,
+        gamma=en.gamma, margin=en.safety_margin_m,
+        chi_obs=math.sqrt(3.0) * obstacle_speed_bound(scn), a_max=capacity * en.accel_max_frac,
+        v_slide=en.slide_mps, e_escape=en.escape_error_m, k_escape=en.escape_gain, iters=60,
+        p_slack=PROJECTION_SLACK_M if en.slot_projection else 0.0, p_band=en.obstacle_band_m,
+        p_bias=PROJECTION_BIAS, p_rate_max=PROJECTION_RATE_MAX_MPS,
+        p_horizon=en.projection_horizon_s, v_obs_margin=OBSTACLE_SPEED_MARGIN_MPS)
 
 
 def vehicle_setup(scn, *, duration_s=None, dt_control_s=None, variant=None) -> VehicleSetup:

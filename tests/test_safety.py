@@ -412,3 +412,28 @@ def test_obstacle_rows_use_the_estimated_velocity():
         p_i = p_i + v_i * 0.002
         d_min = min(d_min, float(np.linalg.norm(p_i - c)) - 2.0)
     assert d_min > 1.0 and p_i[0] < -1.0
+
+
+def test_every_engineered_key_reaches_its_safety_field(paper_scenario):
+    """GIVEN the paper scenario with every [engineered] key of Extensions S, D and P set to a
+    value of its own WHEN the vehicle's safety parameters are built THEN each lands in the
+    field it names (the parameters were once passed by position in the wrong order: the
+    band went to the rate bound and the rate bound to the side bias), and the constants
+    sit where docs/equations.md section 5 says."""
+    import dataclasses
+    import math
+
+    from flightstack import setup
+
+    en = dataclasses.replace(paper_scenario.engineered, t_react_s=0.37, gamma=2.9,
+                             safety_margin_m=0.41, slide_mps=1.7, escape_error_m=0.63,
+                             escape_gain=2.3, obstacle_band_m=0.27, projection_horizon_s=1.1)
+    scn = dataclasses.replace(paper_scenario, engineered=en)
+    sp = setup.vehicle_setup(scn).saf
+    assert (sp.t_react, sp.gamma, sp.margin) == (0.37, 2.9, 0.41)
+    assert (sp.v_slide, sp.e_escape, sp.k_escape) == (1.7, 0.63, 2.3)
+    assert (sp.p_band, sp.p_horizon) == (0.27, 1.1)
+    assert sp.p_slack == setup.PROJECTION_SLACK_M and sp.p_bias == setup.PROJECTION_BIAS
+    assert sp.p_rate_max == setup.PROJECTION_RATE_MAX_MPS
+    assert sp.v_obs_margin == setup.OBSTACLE_SPEED_MARGIN_MPS
+    assert math.isclose(sp.chi_obs, math.sqrt(3.0) * setup.obstacle_speed_bound(scn))
