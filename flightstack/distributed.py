@@ -61,6 +61,7 @@ from flightstack.safety import (
     escape_acceleration,
     projected_slot,
     safe_acceleration,
+    transit_bodies,
 )
 from mixers.allocation import speeds_from_wrench
 
@@ -271,8 +272,10 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         # hysteresis, s' = s + shift; the own-slot surface (Extension F) then reads
         # e = X_i - s', e_dot = X_dot_i - s'_dot
         clear = apf_p.delta_obs + pos_p.hysteresis + saf_p.p_slack
-        shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, cfg.h[i], obs,
-                                           clear, saf_p)
+        # ... and off the paths of neighbours crossing the formation
+        bodies, m_o = transit_bodies(i, p_W, v_W, v_t, obs, apf_p.d_uav, apf_p.d_obs, clear)
+        shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, cfg.h[i], bodies,
+                                           clear, saf_p, m_o)
         h_form = cfg.h.copy()
         h_form[i] = cfg.h[i] + shift
         v_form = v_form.copy()

@@ -425,11 +425,13 @@ def _push_out(s, p_i, v_rel, c, big_r, bias, lean, horizon):
     al = lean[0] * v_hat[0] + lean[1] * v_hat[1] + lean[2] * v_hat[2]
     l_perp = lean - al * v_hat
     l_n = np.sqrt(l_perp[0] ** 2 + l_perp[1] ** 2 + l_perp[2] ** 2)
-    if l_n > 1e-9:
-        # the vehicle's side, leaning LEAN_M towards the outside of the formation: a tie-break
-        # that holds while the vehicle is within a few decimetres of the line
-        x_perp = x_perp + (LEAN_M / l_n) * l_perp
     x_n = np.sqrt(x_perp[0] ** 2 + x_perp[1] ** 2 + x_perp[2] ** 2)
+    if l_n > 1e-9 and x_n < LEAN_M:
+        # the vehicle's side, leaning towards the outside of the formation by what it lacks
+        # of LEAN_M: a tie-break while the vehicle is within LEAN_M of the line, none beyond
+        # (a vehicle clearly on one side keeps it: the nearer way round)
+        x_perp = x_perp + ((LEAN_M - x_n) / l_n) * l_perp
+        x_n = np.sqrt(x_perp[0] ** 2 + x_perp[1] ** 2 + x_perp[2] ** 2)
     if x_n > 1e-9:
         # the vehicle's own side, fading out at the shell: w = d_perp + b (R - |d*|) x_perp/|.|
         w = w + bias * (big_r - la_n) / x_n * x_perp
@@ -469,19 +471,62 @@ def _obstacle_velocity(obs, m, v_max):
     return v
 
 
-def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon, v_max):
-    """The slot ``s`` (velocity ``v_s``) pushed out of every shell, the obstacles advanced by
-    ``dt`` along their velocities."""
+def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon, v_max, n_clip):
+    """The slot ``s`` (velocity ``v_s``) pushed out of every shell, the bodies advanced by
+    ``dt`` along their velocities (those of the first ``n_clip`` rows, the obstacles, clipped to
+    ``v_max``)."""
     out = s.copy()
     for _sweep in range(2):
         for m in range(obs.shape[0]):
-            v_o = _obstacle_velocity(obs, m, v_max)
+            v_o = _obstacle_velocity(obs, m, v_max if m < n_clip else np.inf)
             out = _push_out(out, p_i, v_s - v_o, obs[m, :3] + dt * v_o, obs[m, 3] + clear,
                             bias, lean, horizon)
     return out
 
 
-def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp):
+#: Extension P for neighbours: a neighbour moving faster than this relative to the leader
+#: (m/s) is in transit, and its shell grows from 0 to full over the next 1 m/s
+TRANSIT_MPS = 1.0
+
+
+def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, d_obs, clear):
+    """Extension P's bodies for vehicle ``i``: the obstacles ``obs`` (M, 4 or 7) as rows
+    ``[centre, radius, velocity]`` (at rest without velocity columns), then one row per
+    vehicle ``j`` (``p_W``/``v_W`` (N, 3), the states vehicle i knows): a neighbour crossing the
+    formation on its way to its slot, whose path a slot in its way is moved off.
+
+    The shell of neighbour j has radius ``w_j (d_uav + clear - d_obs)`` (d_uav plus the margin
+    an obstacle's shell keeps beyond its danger radius), ``w_j = clip(|v_j - v_t| -
+    TRANSIT_MPS, 0, 1)``: 0 for a vehicle holding its slot (it moves with the leader) and for
+    vehicle i itself, so formation neighbours never push each other's slots; growing
+    continuously with the speed at which j crosses the formation. The row's radius is that
+    shell minus ``clear`` (:func:`projected_slot` adds it back). Returns ``(bodies (M + N, 7),
+    M)``: M is the ``n_clip`` of :func:`projected_slot` (the obstacles' velocities are clipped
+    to chi, the neighbours' are their own).
+    """
+    m_o = obs.shape[0]
+    n = p_W.shape[0]
+    bodies = np.zeros((m_o + n, 7))
+    for m in range(m_o):
+        for c in range(obs.shape[1]):
+            bodies[m, c] = obs[m, c]
+    for j in range(n):
+        # (a zero shell: R = 0 holds no slot)
+        bodies[m_o + j, 3] = -clear
+        if j == i:
+            continue
+        dv = v_W[j] - v_t
+        # w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)
+        w_j = min(1.0, max(0.0, np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) - TRANSIT_MPS))
+        for c in range(3):
+            bodies[m_o + j, c] = p_W[j, c]
+            bodies[m_o + j, 4 + c] = v_W[j, c]
+        # r_j = w_j (d_uav + clear - d_obs) - clear
+        bodies[m_o + j, 3] = w_j * (d_uav + clear - d_obs) - clear
+    return bodies, m_o
+
+
+def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp, n_clip=-1):
     """Extension P: the slot a vehicle tracks, moved out of every obstacle's field before the
     obstacle reaches it (docs/equations.md, section 5).
 
@@ -491,10 +536,13 @@ def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp):
     relative to the body: ``s' = s + k n``, ``|s' - c| = R``, ``k = -p + sqrt(R^2 - |d|^2 +
     p^2)`` (``d = s - c``, ``p = d . n``); ``n`` is the unit of the slot's offset across that
     motion ``d - (d . v) v`` (``v = (v_slot - v_o) / max(|v_slot - v_o|, 0.5)``) plus
-    ``sp.p_bias (R - |d|)`` towards the vehicle's own side, which leans ``LEAN_M`` towards
-    the outside of the formation (``h_i``, the slot's offset from the leader, across the
-    motion): a slot running straight through the centre under a vehicle on the same line
-    goes round on the outside, not on whichever side noise puts the vehicle. ``k = 0`` on the
+    ``sp.p_bias (R - |d|)`` towards the vehicle's own side, which leans towards the outside of
+    the formation (``h_i``, the slot's offset from the leader, across the motion) by what the
+    vehicle's offset from the line lacks of ``LEAN_M``: a slot running straight through the
+    centre under a vehicle on the same line goes round on the outside, not on whichever side
+    noise puts the vehicle, while a vehicle clearly off the line goes round its own, nearer,
+    side. Rows from ``n_clip`` on (default: none) are bodies whose velocities are not clipped
+    to chi: the neighbours in transit of :func:`transit_bodies`. ``k = 0`` on the
     shell, so ``s'`` is continuous where the slot enters, and sliding over the shell on one side
     it never jumps to the other (a nearest-point projection flips across the body when the
     slot runs through its centre). ``s' = s`` where no shell holds the slot, and when
@@ -509,15 +557,17 @@ def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp):
     if clear <= 0.0 or obs.shape[0] == 0:
         return shift, rate
     v_max = sp.chi_obs / np.sqrt(3.0)
+    if n_clip < 0:
+        n_clip = obs.shape[0]
     shift = _projected(p_slot, v_slot, p_i, obs, 0.0, clear, sp.p_bias, h_i, sp.p_horizon,
-                       v_max) - p_slot
+                       v_max, n_clip) - p_slot
     if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
         return shift, rate
     eps = 0.01
     s2 = p_slot + eps * v_slot
     # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, slot, vehicle and bodies moved
     rate = ((_projected(s2, v_slot, p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
-                        sp.p_horizon, v_max) - s2)
+                        sp.p_horizon, v_max, n_clip) - s2)
             - shift) / eps
     r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
     if r_n > sp.p_rate_max:

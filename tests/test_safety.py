@@ -15,6 +15,7 @@ from flightstack.safety import (
     projected_slot,
     qp_halfspaces,
     safe_acceleration,
+    transit_bodies,
 )
 
 SP = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.0, 10.0, 1.0, 0.5, 2.0, 200, 0.0, 0.0, 0.0, 0.0,
@@ -412,6 +413,82 @@ def test_obstacle_rows_use_the_estimated_velocity():
         p_i = p_i + v_i * 0.002
         d_min = min(d_min, float(np.linalg.norm(p_i - c)) - 2.0)
     assert d_min > 1.0 and p_i[0] < -1.0
+
+
+def test_projected_slot_goes_round_its_own_side_when_clearly_off_the_line():
+    """GIVEN a slot passing a static sphere 0.3 m off its centre on the formation's inner side
+    (-x; the outside is +x), its vehicle on it WHEN it is projected THEN it goes round its own,
+    nearer side (the lean is only a tie-break within LEAN_M of the line): the peak shift is
+    R - 0.3 m, not the R + 0.3 m of the far side."""
+    c = np.array([0.0, 0.0, 10.0])
+    obs = np.array([[*c, 1.0]])
+    big_r = 1.0 + CLEAR
+    v_s = np.array([0.0, 1.5, 0.0])
+    h_i = np.array([3.0, 0.0, 0.0])
+    peak = 0.0
+    for y in np.arange(-3.0, 3.01, 0.05):
+        s = c + np.array([-0.3, y, 0.0])
+        shift, _ = projected_slot(s, Z3, s, v_s, h_i, obs, CLEAR, SPP)
+        if shift.any():
+            assert shift[0] < 0.0
+        peak = max(peak, np.linalg.norm(shift))
+    np.testing.assert_allclose(peak, big_r - 0.3, atol=0.02)
+
+
+def test_transit_bodies_shell_grows_with_the_crossing_speed():
+    """GIVEN vehicle 0 and two neighbours, one holding its slot (moving with the leader), one
+    crossing at speed u relative to the leader WHEN the bodies are built THEN the obstacle rows
+    come first, unchanged; the own row and the slot holder's have a zero shell (radius + clear
+    = 0); the crossing one's shell is clip(u - TRANSIT_MPS, 0, 1) (d_uav + clear - d_obs),
+    continuous in u, with its own position and velocity."""
+    v_t = np.array([1.0, 0.0, 0.5])
+    p_W = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
+    obs = np.array([[9.0, 9.0, 9.0, 1.5, 0.1, 0.0, 0.0]])
+    full = 1.0 + CLEAR - 1.0
+    last = 0.0
+    for u in np.arange(0.0, 3.0, 0.01):
+        v_W = np.array([v_t, v_t, v_t + np.array([0.0, -u, 0.0])])
+        bodies, m_o = transit_bodies(0, p_W, v_W, v_t, obs, 1.0, 1.0, CLEAR)
+        assert m_o == 1 and bodies.shape == (4, 7)
+        np.testing.assert_array_equal(bodies[0], obs[0])
+        assert bodies[1, 3] + CLEAR == 0.0 and bodies[2, 3] + CLEAR == 0.0
+        shell = bodies[3, 3] + CLEAR
+        np.testing.assert_allclose(shell, np.clip(u - 1.0, 0.0, 1.0) * full, atol=1e-12)
+        assert abs(shell - last) <= 0.01 * full + 1e-12
+        last = shell
+        np.testing.assert_array_equal(bodies[3, :3], p_W[2])
+        np.testing.assert_array_equal(bodies[3, 4:], v_W[2])
+
+
+def test_slot_steps_aside_of_a_neighbour_crossing_the_formation():
+    """GIVEN a vehicle holding its slot and a neighbour coming straight at it along -x at
+    4 m/s relative to the leader (on its way to a slot beyond) WHEN the slot is projected off
+    the bodies THEN it moves across the neighbour's path, not along it, by the full shell
+    once the neighbour's closest approach lies within the look-ahead, and not at all while
+    that approach is beyond it; a neighbour moving with the leader moves no slot; an obstacle
+    row's velocity is still clipped to chi while the neighbour's is not."""
+    sp = SPP._replace(p_horizon=1.5, chi_obs=np.sqrt(3.0) * 0.5)
+    v_t = np.array([0.0, 0.0, 2.0])
+    slot = np.array([0.0, 0.0, 10.0])
+    full = 1.0 + CLEAR - 1.0
+    h_i = np.array([0.0, 3.0, 0.0])
+    for x_j, expect in ((12.0, 0.0), (5.0, full), (1.0, full)):
+        p_W = np.array([slot, slot + np.array([x_j, 0.0, 0.0])])
+        v_W = np.array([v_t, v_t + np.array([-4.0, 0.0, 0.0])])
+        bodies, m_o = transit_bodies(0, p_W, v_W, v_t, np.zeros((0, 4)), 1.0, 1.0, CLEAR)
+        shift, rate = projected_slot(slot, v_t, slot, v_t, h_i, bodies, CLEAR, sp, m_o)
+        assert np.all(np.isfinite(rate))
+        np.testing.assert_allclose(np.linalg.norm(shift), expect, atol=1e-9)
+        assert abs(shift[0]) <= 1e-9
+    v_W = np.array([v_t, v_t])
+    bodies, m_o = transit_bodies(0, p_W, v_W, v_t, np.zeros((0, 4)), 1.0, 1.0, CLEAR)
+    shift, _ = projected_slot(slot, v_t, slot, v_t, h_i, bodies, CLEAR, sp, m_o)
+    assert not shift.any()
+    # the same body as an obstacle row of radius 0: its velocity clipped to chi = 0.5 m/s per
+    # component, its closest approach within the look-ahead stays 4.7 m off (shell 2.8 m)
+    obs_row = np.array([[*(slot + np.array([5.0, 0.0, 0.0])), 0.0, -4.0, 0.0, 2.0]])
+    shift_obs, _ = projected_slot(slot, v_t, slot, v_t, h_i, obs_row, CLEAR, sp)
+    assert not shift_obs.any()
 
 
 def test_every_engineered_key_reaches_its_safety_field(paper_scenario):
