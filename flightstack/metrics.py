@@ -161,6 +161,18 @@ def stuck_times(t: np.ndarray, e_form: np.ndarray, v_W: np.ndarray, v_t: np.ndar
     return longest, total
 
 
+def all_finite(tel: Mapping[str, np.ndarray]) -> bool:
+    """True when every logged value is finite; ``dist_obstacle`` may be +inf, which there
+    means that no obstacle is sensed (docs/telemetry.md), not a value gone wrong."""
+    for name, a in tel.items():
+        a = np.asarray(a, float)
+        if name == "dist_obstacle":
+            a = np.where(a == np.inf, 0.0, a)
+        if not np.all(np.isfinite(a)):
+            return False
+    return True
+
+
 def peak_excursion(e_form: np.ndarray) -> float | None:
     """``max_{k,i} (e_form[k, i] - e_form[0, i])`` floored at 0; None without samples."""
     e = np.asarray(e_form, dtype=np.float64)
@@ -271,8 +283,7 @@ def compute_metrics(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -
         "stuck_total_s": None,
         "observer_rms": {"force_N": _rms_norm(d_err), "torque_Nm": _rms_norm(tau_err)},
         "n_samples": int(t.shape[0]),
-        "all_finite": bool(all(np.all(np.isfinite(np.asarray(a, float)))
-                               for a in tel.values())),
+        "all_finite": all_finite(tel),
     }
     if "v_W" in tel and "v_t" in tel:
         longest, total = stuck_times(t, e_form, tel["v_W"], tel["v_t"])

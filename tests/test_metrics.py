@@ -458,3 +458,18 @@ def test_as_stored_is_what_write_json_puts_on_disk(tmp_path):
     stored = as_stored(obj)
     assert stored == json.loads(write_json(tmp_path / "o.json", obj).read_text())
     assert stored == {"a": None, "b": [1, 2], "c": "x/y", "d": True, "e": [None, -1.5]}
+
+
+def test_all_finite_takes_no_obstacle_as_finite():
+    """GIVEN telemetry of a flight without obstacles (dist_obstacle +inf: none sensed) WHEN the
+    metrics are computed THEN all_finite holds; a NaN or -inf there, or +inf in any other
+    series, makes it false."""
+    tel, meta = synthetic(duration=1.0)
+    tel["dist_obstacle"] = np.full(np.shape(tel["dist_leader"]), np.inf)
+    assert compute_metrics(tel, meta)["all_finite"] is True
+    for bad in (np.nan, -np.inf):
+        t2 = {**tel, "dist_obstacle": tel["dist_obstacle"].copy()}
+        t2["dist_obstacle"][3, 1] = bad
+        assert compute_metrics(t2, meta)["all_finite"] is False
+    t3 = {**tel, "dist_leader": np.full(np.shape(tel["dist_leader"]), np.inf)}
+    assert compute_metrics(t3, meta)["all_finite"] is False
