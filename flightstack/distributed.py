@@ -273,7 +273,7 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         # e = X_i - s', e_dot = X_dot_i - s'_dot
         clear = apf_p.delta_obs + pos_p.hysteresis + saf_p.p_slack
         # ... and off the paths of neighbours crossing the formation
-        bodies, m_o = transit_bodies(i, p_W, v_W, v_t, obs, apf_p.d_uav, apf_p.d_obs, clear)
+        bodies, m_o = transit_bodies(i, p_W, v_W, v_t, obs, apf_p.d_uav, clear)
         shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, cfg.h[i], bodies,
                                            clear, saf_p, m_o)
         h_form = cfg.h.copy()

@@ -487,19 +487,22 @@ def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon, v_max, n_clip):
 #: Extension P for neighbours: a neighbour moving faster than this relative to the leader
 #: (m/s) is in transit, and its shell grows from 0 to full over the next 1 m/s
 TRANSIT_MPS = 1.0
+#: Extension P for neighbours: the full shell of a neighbour in transit reaches this far
+#: beyond the UAV danger radius, m (measured: battery-s1-093 2.72 m beyond the initial error
+#: with 0.8 m, 3.00 m with 0.5 m)
+TRANSIT_CLEAR_M = 0.8
 
 
-def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, d_obs, clear):
+def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
     """Extension P's bodies for vehicle ``i``: the obstacles ``obs`` (M, 4 or 7) as rows
     ``[centre, radius, velocity]`` (at rest without velocity columns), then one row per
     vehicle ``j`` (``p_W``/``v_W`` (N, 3), the states vehicle i knows): a neighbour crossing the
     formation on its way to its slot, whose path a slot in its way is moved off.
 
-    The shell of neighbour j has radius ``w_j (d_uav + clear - d_obs)`` (d_uav plus the margin
-    an obstacle's shell keeps beyond its danger radius), ``w_j = clip(|v_j - v_t| -
-    TRANSIT_MPS, 0, 1)``: 0 for a vehicle holding its slot (it moves with the leader) and for
-    vehicle i itself, so formation neighbours never push each other's slots; growing
-    continuously with the speed at which j crosses the formation. The row's radius is that
+    The shell of neighbour j has radius ``w_j (d_uav + TRANSIT_CLEAR_M)``,
+    ``w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)``: 0 for a vehicle holding its slot (it
+    moves with the leader) and for vehicle i itself, so formation neighbours never push each
+    other's slots; growing continuously with the speed at which j crosses the formation. The row's radius is that
     shell minus ``clear`` (:func:`projected_slot` adds it back). Returns ``(bodies (M + N, 7),
     M)``: M is the ``n_clip`` of :func:`projected_slot` (the obstacles' velocities are clipped
     to chi, the neighbours' are their own).
@@ -521,8 +524,8 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, d_obs, clear):
         for c in range(3):
             bodies[m_o + j, c] = p_W[j, c]
             bodies[m_o + j, 4 + c] = v_W[j, c]
-        # r_j = w_j (d_uav + clear - d_obs) - clear
-        bodies[m_o + j, 3] = w_j * (d_uav + clear - d_obs) - clear
+        # r_j = w_j (d_uav + TRANSIT_CLEAR_M) - clear
+        bodies[m_o + j, 3] = w_j * (d_uav + TRANSIT_CLEAR_M) - clear
     return bodies, m_o
 
 

@@ -272,7 +272,7 @@ class EngineeredParams:
                                   doc="Extension P: a slot inside an obstacle's field is "
                                   "tracked pushed out of it, across its motion, before the "
                                   "obstacle reaches the UAV")
-    obstacle_band_m: float = param(default=0.5, unit="m", ge=0.0,
+    obstacle_band_m: float = param(default=0.2, unit="m", ge=0.0,
                                    doc="Extension P: with slot_projection, the obstacle field "
                                    "reaches this far beyond the danger radius (capped at the "
                                    "sensing radius; 0 = the sensing radius)")

@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flightstack.safety import (
+    TRANSIT_CLEAR_M,
     SafetyParams,
     barrier_row,
     blocking_direction,
@@ -439,16 +440,16 @@ def test_transit_bodies_shell_grows_with_the_crossing_speed():
     """GIVEN vehicle 0 and two neighbours, one holding its slot (moving with the leader), one
     crossing at speed u relative to the leader WHEN the bodies are built THEN the obstacle rows
     come first, unchanged; the own row and the slot holder's have a zero shell (radius + clear
-    = 0); the crossing one's shell is clip(u - TRANSIT_MPS, 0, 1) (d_uav + clear - d_obs),
+    = 0); the crossing one's shell is clip(u - TRANSIT_MPS, 0, 1) (d_uav + TRANSIT_CLEAR_M),
     continuous in u, with its own position and velocity."""
     v_t = np.array([1.0, 0.0, 0.5])
     p_W = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
     obs = np.array([[9.0, 9.0, 9.0, 1.5, 0.1, 0.0, 0.0]])
-    full = 1.0 + CLEAR - 1.0
+    full = 1.0 + TRANSIT_CLEAR_M
     last = 0.0
     for u in np.arange(0.0, 3.0, 0.01):
         v_W = np.array([v_t, v_t, v_t + np.array([0.0, -u, 0.0])])
-        bodies, m_o = transit_bodies(0, p_W, v_W, v_t, obs, 1.0, 1.0, CLEAR)
+        bodies, m_o = transit_bodies(0, p_W, v_W, v_t, obs, 1.0, CLEAR)
         assert m_o == 1 and bodies.shape == (4, 7)
         np.testing.assert_array_equal(bodies[0], obs[0])
         assert bodies[1, 3] + CLEAR == 0.0 and bodies[2, 3] + CLEAR == 0.0
@@ -470,18 +471,18 @@ def test_slot_steps_aside_of_a_neighbour_crossing_the_formation():
     sp = SPP._replace(p_horizon=1.5, chi_obs=np.sqrt(3.0) * 0.5)
     v_t = np.array([0.0, 0.0, 2.0])
     slot = np.array([0.0, 0.0, 10.0])
-    full = 1.0 + CLEAR - 1.0
+    full = 1.0 + TRANSIT_CLEAR_M
     h_i = np.array([0.0, 3.0, 0.0])
     for x_j, expect in ((12.0, 0.0), (5.0, full), (1.0, full)):
         p_W = np.array([slot, slot + np.array([x_j, 0.0, 0.0])])
         v_W = np.array([v_t, v_t + np.array([-4.0, 0.0, 0.0])])
-        bodies, m_o = transit_bodies(0, p_W, v_W, v_t, np.zeros((0, 4)), 1.0, 1.0, CLEAR)
+        bodies, m_o = transit_bodies(0, p_W, v_W, v_t, np.zeros((0, 4)), 1.0, CLEAR)
         shift, rate = projected_slot(slot, v_t, slot, v_t, h_i, bodies, CLEAR, sp, m_o)
         assert np.all(np.isfinite(rate))
         np.testing.assert_allclose(np.linalg.norm(shift), expect, atol=1e-9)
         assert abs(shift[0]) <= 1e-9
     v_W = np.array([v_t, v_t])
-    bodies, m_o = transit_bodies(0, p_W, v_W, v_t, np.zeros((0, 4)), 1.0, 1.0, CLEAR)
+    bodies, m_o = transit_bodies(0, p_W, v_W, v_t, np.zeros((0, 4)), 1.0, CLEAR)
     shift, _ = projected_slot(slot, v_t, slot, v_t, h_i, bodies, CLEAR, sp, m_o)
     assert not shift.any()
     # the same body as an obstacle row of radius 0: its velocity clipped to chi = 0.5 m/s per
