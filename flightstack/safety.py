@@ -502,10 +502,10 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
     The shell of neighbour j has radius ``w_j (d_uav + TRANSIT_CLEAR_M)``,
     ``w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)``: 0 for a vehicle holding its slot (it
     moves with the leader) and for vehicle i itself, so formation neighbours never push each
-    other's slots; growing continuously with the speed at which j crosses the formation. The row's radius is that
-    shell minus ``clear`` (:func:`projected_slot` adds it back). Returns ``(bodies (M + N, 7),
-    M)``: M is the ``n_clip`` of :func:`projected_slot` (the obstacles' velocities are clipped
-    to chi, the neighbours' are their own).
+    other's slots; growing continuously with the speed at which j crosses the formation. The
+    row's radius is that shell minus ``clear`` (:func:`projected_slot` adds it back). Returns
+    ``(bodies (M + N, 7), M)``: M is the ``n_clip`` of :func:`projected_slot` (the obstacles'
+    velocities are clipped to chi, the neighbours' are their own).
     """
     m_o = obs.shape[0]
     n = p_W.shape[0]
