@@ -38,7 +38,6 @@ import random
 import shlex
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -46,6 +45,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+# the soaks share their namespace test and scenario files (bench/ is this script's directory)
+from fuzz_soak import in_private_netns, scenario_on_ports
 
 REPO = Path(__file__).resolve().parent.parent
 N_VEHICLES = 4
@@ -66,11 +68,6 @@ FAULTS = {
 }
 
 
-def in_private_netns() -> bool:
-    """True when loopback is the only network interface (``unshare -n``)."""
-    return [name for _, name in socket.if_nameindex()] == ["lo"]
-
-
 def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -78,16 +75,6 @@ def pid_alive(pid: int) -> bool:
             return fh.read().split()[2] != "Z"
     except OSError:
         return False
-
-
-def scenario_on_ports(d: Path, hil: int, bus: int, gcs: int) -> Path:
-    src = REPO / "scenarios"
-    shutil.copy(src / "quad_1200g.toml", d / "quad_1200g.toml")
-    text = (src / "paper.toml").read_text()
-    text += (f"\n[firmware]\nhil_base_port = {hil}\nbus_base_port = {bus}\n"
-             f"gcs_base_port = {gcs}\ngcs_stream_port = 0\n")
-    (d / "paper.toml").write_text(text)
-    return d / "paper.toml"
 
 
 def fill(path: Path) -> None:

@@ -243,7 +243,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"interrupted ({sigs.first_name or 'SIGINT'}){why}", file=sys.stderr)
         return 128 + int(sigs.first or signal.SIGINT)
     finally:
-        sigs.restore()
+        if not sigs.received:
+            # (once stopped, the command is ending: later signals only count, as the
+            # handlers do now; the previous ones would end it by the signal, exit -2)
+            sigs.restore()
 
 
 def _sim(args: argparse.Namespace, sigs) -> int:

@@ -243,7 +243,7 @@ class StopSignals:
         self._raised = False
         self._defer = 0
         self._pending: str | None = None
-        self._guard = _Deferred(self)
+        self._guard = _Deferral(self)
 
     def install(self) -> StopSignals:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -262,7 +262,7 @@ class StopSignals:
         self._raised = True
         raise StopError(name)
 
-    def deferred(self) -> _Deferred:
+    def deferred(self) -> _Deferral:
         """Context manager: no signal raises inside; a stop signal that arrived meanwhile
         raises :class:`StopError` on leaving (unless the record is being written)."""
         return self._guard
@@ -272,24 +272,30 @@ class StopSignals:
         self.writing = True
         self._raised = True
 
+    def _leave(self, clean: bool) -> None:
+        """Leaving the outermost deferred block: raise the stop held there (if left cleanly)."""
+        if self._pending is not None and clean:
+            name, self._pending = self._pending, None
+            if not (self._raised or self.writing):
+                self._raised = True
+                raise StopError(name)
 
-class _Deferred:
-    """The (reentrant) context manager of :meth:`StopSignals.deferred`."""
 
-    def __init__(self, sigs: StopSignals) -> None:
-        self._sigs = sigs
+class _Deferral:
+    """The (reentrant) context manager of :meth:`StopSignals.deferred` and
+    :meth:`CommandSignals.deferred`: counts the depth; leaving the outermost block calls the
+    owner's ``_leave(clean)`` (``clean``: left without an exception), which raises a held stop."""
+
+    def __init__(self, owner) -> None:
+        self._owner = owner
 
     def __enter__(self) -> None:
-        self._sigs._defer += 1
+        self._owner._defer += 1
 
     def __exit__(self, exc_type, _exc, _tb) -> bool:
-        s = self._sigs
-        s._defer -= 1
-        if s._defer == 0 and s._pending is not None and exc_type is None:
-            name, s._pending = s._pending, None
-            if not (s._raised or s.writing):
-                s._raised = True
-                raise StopError(name)
+        self._owner._defer -= 1
+        if self._owner._defer == 0:
+            self._owner._leave(exc_type is None)
         return False
 
 
@@ -322,7 +328,7 @@ class CommandSignals:
         self._defer = 0
         self._held = False
         self._previous: dict = {}
-        self._guard = _Held(self)
+        self._guard = _Deferral(self)
 
     def install(self) -> CommandSignals:
         for sig in STOP_SIGNALS:
@@ -345,7 +351,7 @@ class CommandSignals:
         self.raise_now = False
         raise KeyboardInterrupt
 
-    def deferred(self) -> _Held:
+    def deferred(self) -> _Deferral:
         """Context manager: a stop signal arriving inside is held (unless numba is compiling)
         and raises KeyboardInterrupt on leaving the outermost block (while ``raise_now``)."""
         return self._guard
@@ -360,24 +366,16 @@ class CommandSignals:
         """The name of the first signal received ('' when none)."""
         return signal.Signals(self.first).name if self.received else ""
 
-
-class _Held:
-    """The (reentrant) context manager of :meth:`CommandSignals.deferred`."""
-
-    def __init__(self, sigs: CommandSignals) -> None:
-        self._sigs = sigs
-
-    def __enter__(self) -> None:
-        self._sigs._defer += 1
-
-    def __exit__(self, exc_type, _exc, _tb) -> bool:
-        s = self._sigs
-        s._defer -= 1
-        if s._defer == 0 and s._held:
-            s._held = False
-            if s.raise_now and exc_type is None:
-                s.raise_now = False
+    def _leave(self, clean: bool) -> None:
+        """Leaving the outermost deferred block: raise the stop held there (while
+        ``raise_now``, if left cleanly)."""
+        if self._held:
+            self._held = False
+            if self.raise_now and clean:
+                self.raise_now = False
                 raise KeyboardInterrupt
+
+
         return False
 
 

@@ -616,7 +616,9 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             if pid is not None:
                 print(f"plots: drawing in the background (pid {pid}, report.log); "
                       f"`flightstack report {out}` redraws them", file=sys.stderr)
-    sigs.restore()
     if sigs.received:
+        # (stopped: `run` is ending, later signals only count; the previous handlers would
+        # end it by the signal, exit -2 instead of 128 + the first one)
         return 128 + int(sigs.first), metrics
+    sigs.restore()
     return status, metrics

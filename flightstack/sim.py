@@ -44,13 +44,15 @@ def compiling(show: bool = True):
 
 
 def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compiled=True,
-                 signals=None):
+                 signals=None, announce=None):
     """Fly ``scn``; return ``(telemetry dict, info dict)`` (info has wall_s, ok, stopped).
 
     The chain flies :data:`FLY_CHUNK_S` of simulated time per call. With ``signals`` (a
     :class:`flightstack.record.CommandSignals`) every call runs deferred, and a stop signal ends
     the flight after the call it arrived in (or at once while numba compiles): ``stopped`` is
-    then the signal's name (else None) and the telemetry what was flown.
+    then the signal's name (else None) and the telemetry what was flown. ``announce`` (a
+    callable, or None) is called once the flight is set up, right before its first step: a
+    signal after the announcement stops a flight, not its set-up.
     """
     b = build(scn, duration_s=duration_s, dt_control_s=dt_control_s, variant=variant)
     info = b.info
@@ -59,6 +61,8 @@ def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compi
     guard = signals.deferred() if signals is not None else contextlib.nullcontext()
     chunk = max(1, int(round(FLY_CHUNK_S / b.cfg.dt_control)))
     n_done, ok, stopped = 0, True, None
+    if announce is not None:
+        announce()
     t0 = time.perf_counter()
     try:
         with guard:
@@ -114,12 +118,15 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
             doing = comp.doing() if comp is not None else "loading the kernels"
             raise KeyboardInterrupt(f"while {doing}; nothing was flown")
     compile_s = time.perf_counter() - t0
-    if progress:
-        flown = duration_s if duration_s is not None else scenario.duration_s
+    flown = duration_s if duration_s is not None else scenario.duration_s
+
+    def announce() -> None:
         print(f"flying {flown:g} s of simulated time (Ctrl-C stops and keeps what was flown) "
               f"...", file=sys.stderr, flush=True)
+
     tel, info = fly_scenario(scenario, duration_s=duration_s, dt_control_s=dt_control_s,
-                             variant=variant, signals=signals)
+                             variant=variant, signals=signals,
+                             announce=announce if progress else None)
     if signals is not None:
         signals.raise_now = False   # from here on a signal only counts: the folder is written
     stopped = info["stopped"]

@@ -53,6 +53,26 @@ class _Sim:
             time.sleep(0.05)
         pytest.fail(f"no {text!r} within {timeout_s:g} s:\n" + "\n".join(self.err))
 
+    def __enter__(self) -> _Sim:
+        return self
+
+    def __exit__(self, *_exc) -> bool:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        return False
+
+    def stop(self, names: list[str], timeout_s: float) -> tuple[int, str, str, float]:
+        """Send the signals ``names`` (0.1 s apart) and wait for the end: exit status, stdout,
+        stderr and the seconds from the first signal to the end."""
+        t_sig = time.monotonic()
+        for i, name in enumerate(names):
+            if i:
+                time.sleep(0.1)
+            self.proc.send_signal(getattr(signal, name))
+        code, stdout, err = self.finish(timeout_s)
+        return code, stdout, err, time.monotonic() - t_sig
+
     def finish(self, timeout_s: float) -> tuple[int, str, str]:
         """Exit status, stdout and stderr (the process is killed if it has not ended)."""
         try:
@@ -98,21 +118,10 @@ def test_signal_in_flight_ends_sim_and_keeps_what_was_flown(tmp_path, repo_root,
     3 s, with telemetry.npz, meta.json and metrics.json (completed false, stop_reason
     "interrupted (SIG...)") of what was flown, no plots and no traceback."""
     out = tmp_path / "run"
-    sim = _Sim(repo_root, ["--scenario", "paper", "--duration", "300", "--out", str(out)])
-    try:
+    with _Sim(repo_root, ["--scenario", "paper", "--duration", "300", "--out", str(out)]) as sim:
         sim.wait_for("flying 300 s of simulated time", 120.0)
         time.sleep(1.0)
-        t_sig = time.monotonic()
-        for i, name in enumerate(signals):
-            if i:
-                time.sleep(0.1)
-            sim.proc.send_signal(getattr(signal, name))
-        code, stdout, err = sim.finish(30.0)
-        took = time.monotonic() - t_sig
-    finally:
-        if sim.proc.poll() is None:
-            sim.proc.kill()
-            sim.proc.wait()
+        code, stdout, err, took = sim.stop(signals, 30.0)
     assert code == 128 + getattr(signal, signals[0]), err
     assert took < 3.0, err
     assert "Traceback" not in err + stdout
@@ -126,19 +135,11 @@ def test_sigint_ends_the_firmware_replay_with_metrics(tmp_path, repo_root, warm_
     progress THEN it exits 130 within 3 s with the run folder of what was flown (metrics.json
     included: before, none)."""
     out = tmp_path / "fw"
-    sim = _Sim(repo_root, ["--firmware", "--scenario", "paper", "--duration", "60", "--no-plots",
-                           "--out", str(out)])
-    try:
+    with _Sim(repo_root, ["--firmware", "--scenario", "paper", "--duration", "60",
+                          "--no-plots", "--out", str(out)]) as sim:
         sim.wait_for("t =   0.00 s", 120.0)
         time.sleep(1.0)
-        t_sig = time.monotonic()
-        sim.proc.send_signal(signal.SIGINT)
-        code, stdout, err = sim.finish(30.0)
-        took = time.monotonic() - t_sig
-    finally:
-        if sim.proc.poll() is None:
-            sim.proc.kill()
-            sim.proc.wait()
+        code, stdout, err, took = sim.stop(["SIGINT"], 30.0)
     assert code == 130, err
     assert took < 3.0, err
     assert "Traceback" not in err + stdout
@@ -152,18 +153,10 @@ def test_sigterm_during_a_cold_compile_exits_143_with_one_line(tmp_path, repo_ro
     env = {k: v for k, v in os.environ.items()
            if k not in ("FLIGHTSTACK_CACHE_DIR", "NUMBA_CACHE_DIR")}
     env["XDG_CACHE_HOME"] = str(tmp_path / "cache")
-    sim = _Sim(repo_root, ["--scenario", "paper", "--duration", "5", "--no-plots", "--out",
-                           str(tmp_path / "run")], env)
-    try:
+    with _Sim(repo_root, ["--scenario", "paper", "--duration", "5", "--no-plots", "--out",
+                          str(tmp_path / "run")], env) as sim:
         sim.wait_for("compiling kernels: 3/", 120.0)
-        t_sig = time.monotonic()
-        sim.proc.send_signal(signal.SIGTERM)
-        code, stdout, err = sim.finish(60.0)
-        took = time.monotonic() - t_sig
-    finally:
-        if sim.proc.poll() is None:
-            sim.proc.kill()
-            sim.proc.wait()
+        code, stdout, err, took = sim.stop(["SIGTERM"], 60.0)
     assert code == 143, err
     assert took < 30.0, err
     assert "Traceback" not in err + stdout
