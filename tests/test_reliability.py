@@ -110,35 +110,19 @@ def test_sigint_twice_keeps_every_record(scenario_file, tmp_path, how):
         kill_pids(pids.values())
 
 
-def test_sigterm_to_run_stops_children_and_writes_metrics(scenario_file, tmp_path):
-    """GIVEN a run in flight WHEN `run` gets SIGTERM
-    THEN no child is left (within 5 s), the records and metrics.json are written, exit 143."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["sigterm", "sighup"])
+def test_sigterm_or_sighup_to_run_stops_children_and_writes_metrics(scenario_file, tmp_path, sig):
+    """GIVEN a run in flight WHEN `run` gets SIGTERM (kill, systemd) or SIGHUP (its terminal
+    closed) THEN every child is stopped (gone within 5 s), the records and metrics.json are
+    written, and `run` exits 128 + the signal (143, 129)."""
     proc = _start(scenario_file, tmp_path)
     pids: dict = {}
     try:
         pids = wait_in_flight(proc, tmp_path)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         assert _wait_gone(pids.values(), 10.0) <= 5.0
         stdout = _finish(proc, pids)
-        assert proc.returncode == 143, stdout
-        _assert_records_complete(tmp_path)
-        assert json.loads((tmp_path / "metrics.json").read_text())["completed"] is False
-    finally:
-        kill_pids(pids.values())
-
-
-def test_sighup_to_run_stops_children_and_writes_metrics(scenario_file, tmp_path):
-    """GIVEN a run in flight WHEN `run` gets SIGHUP (its terminal closed)
-    THEN every child is stopped (gone within 5 s), the records and metrics.json are written,
-    and `run` exits 129 (128 + SIGHUP)."""
-    proc = _start(scenario_file, tmp_path)
-    pids: dict = {}
-    try:
-        pids = wait_in_flight(proc, tmp_path)
-        proc.send_signal(signal.SIGHUP)
-        assert _wait_gone(pids.values(), 10.0) <= 5.0
-        stdout = _finish(proc, pids)
-        assert proc.returncode == 129, stdout
+        assert proc.returncode == 128 + sig, stdout
         assert "did not stop" not in stdout and "Traceback" not in stdout, stdout
         assert not any(pid_alive(p) for p in pids.values())
         _assert_records_complete(tmp_path)
