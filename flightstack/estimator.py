@@ -185,6 +185,26 @@ class PositionVelocityKF:
         # x = F x + B u;  P = F P F^T + Q
         self._kf.predict(u=u)
 
+    def propagation_dt(self, dt: float) -> float:
+        """The period the next propagation uses: F, B and Q are rebuilt for ``dt`` when it
+        differs by more than :data:`DT_REBUILD_TOL` from the period they were built for (as
+        :meth:`predict` does), and that period is returned. For a propagation outside filterpy
+        (:func:`flightstack.fwcore.kf_predict`) on :meth:`arrays`."""
+        if abs(dt - self._dt) > DT_REBUILD_TOL:
+            self._build(_check_dt(dt))
+        return self._dt
+
+    @property
+    def accel_var(self) -> float:
+        """Variance of the acceleration input, (m/s^2)^2 (Q = B B^T accel_var)."""
+        return self._accel_var
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """filterpy's own state ``x`` (6, 1) and covariance ``P`` (6, 6), not copies: a
+        propagation outside filterpy updates them in place (filterpy's update rebinds them, so
+        take them again after an update)."""
+        return self._kf.x, self._kf.P
+
     def update_gps(self, p_W, v_W=None):  # noqa: N803
         """GPS correction with ``z = [p_W, v_W]`` (``v_W=None``: position only, ``z = p_W``).
 

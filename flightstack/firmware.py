@@ -61,13 +61,56 @@ from flightstack.distributed import (
 )
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
+from flightstack.fwcore import (
+    F_ARMED,
+    F_EST_GIVEN,
+    F_FIRST,
+    F_FORMATION,
+    F_GROUNDED,
+    F_HAS_LEADER,
+    F_ORDER,
+    F_POS_VALID,
+    F_POSCTL,
+    F_POSITION,
+    F_PREDICT,
+    F_VALID,
+    F_VMODE,
+    N_FLAGS,
+    N_SCAL,
+    ORDER_PAPER,
+    ORDER_PLUS,
+    S_ACCEL_VAR,
+    S_DT,
+    S_FAR,
+    S_IN_ANY,
+    S_IN_OBS,
+    S_KF_DT,
+    S_LANDED_VZ,
+    S_LANDED_Z,
+    S_LAND_SPEED,
+    S_LAST_E,
+    S_LEADER_T,
+    S_LPF_WN,
+    S_REF_T,
+    S_SIGMA,
+    S_T,
+    S_TAKEOFF_ALT,
+    S_TAKEOFF_SPEED,
+    S_TAU_MOTOR,
+    S_THRUST,
+    VMODE_HOLD,
+    VMODE_LAND,
+    VMODE_TAKEOFF,
+    CoreState,
+)
 from flightstack.kernels import Kernel
+from flightstack.observers import ForceObserverState, TorqueObserverState
 from flightstack.params import param_specs
 from flightstack.paramtable import ParamTable
 from flightstack.position_law import LeaderState
 from flightstack.setup import vehicle_setup
 from mixers.airframe import PlantParams, PlantState
-from mixers.output import OutputParams, initial_output_state, output_step, reorder
+from mixers.output import OutputParams, OutputState, initial_output_state, output_step, reorder
 from mixers.vehicle import MAG_FIELD_W, load_sensors
 
 #: dt clamp from sensor timestamps, s (PX4 clamps its controllers' dt to 0.2-20 ms).
@@ -84,6 +127,9 @@ OBSTACLE_VEL_STALE_S = 0.5
 FIRMWARE_FIELDS = ("t", "Theta_d", "u_W", "thrust_cmd", "tau_B", "omega_cmd", "rotor_sat",
                    "d_hat_W", "tau_d_hat", "sigma", "p_hat_W", "v_hat_W", "Theta_hat", "x_term",
                    "pwm_us", "out_norm", "armed", "mode")
+#: Attributes the stages use that are the compiled core's arrays (see `Firmware._make_core`).
+_CORE_SHARED = ("omega_est", "omega_cmd", "d_hat", "tau_d_hat", "p_known", "v_known", "r_all",
+                "x_all", "obs", "slide", "u_ff", "filt_x", "filt_xd", "out_norm", "pwm_us")
 #: Mode speeds: LAND descent and TAKEOFF climb of the virtual leader, m/s.
 LAND_SPEED = 0.5
 TAKEOFF_SPEED = 1.0
@@ -175,7 +221,7 @@ class Firmware(ChunkedLog):
     """Controller state of vehicle ``vehicle_id`` and its step (see the module docstring)."""
 
     def __init__(self, scn, vehicle_id: int, kern: Kernel, *, noise: bool,
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, stages: bool = False) -> None:
         built = vehicle_setup(scn, duration_s=duration_s)
         cfg = built   # the vehicle and grid fields (mass, inertia, g, dt_control, ...)
         state0, plant, apf, afr, n_log = (built.state0, built.plant, built.apf, built.airframe,
@@ -297,6 +343,10 @@ class Firmware(ChunkedLog):
         self.last_valid = True
         self.last_sat = False
         self.last_e = float("inf")
+        #: True: `step` runs the stage methods (the reference); False: the compiled core
+        self.stages = bool(stages)
+        self.core = self._make_core()
+        self._leader_in_core: LeaderMsg | None = None
 
     # ---------------------------------------------------------------------------------------
     def _apply_params(self) -> None:
@@ -426,6 +476,8 @@ class Firmware(ChunkedLog):
         intake, the mode's setpoint and the position law, then the attitude law, the outputs,
         the status and the log.
         """
+        if not self.stages:
+            return self._step_core(imu, neighbours)
         self._apply_params()   # a PARAM_SET of the last step takes effect now
         est = self.estimate(imu)
         self.rotor_model(est)
@@ -445,6 +497,166 @@ class Firmware(ChunkedLog):
         self.k += 1
         self.counters.steps += 1
         return controls, msg
+
+    # --- the compiled core (`step` unless ``stages``) -----------------------------------------
+    def _make_core(self) -> CoreState:
+        """The compiled core's arrays. The Python attributes the stages use (known tables,
+        rotor speeds, disturbance estimates, law and filter states, outputs) are the same
+        arrays, so both paths read one state (`_core_in` re-joins any a stage rebound)."""
+        z = np.zeros
+        st = CoreState(
+            flags=z(N_FLAGS, dtype=np.int64), scal=z(N_SCAL), Theta=z(3), w_B=z(3), f_B=z(3),
+            Theta_dot=z(3), f_W=z(3), p=self.last_p.copy(), v=z(3), omega_est=self.omega_est,
+            omega_cmd=self.omega_cmd, fo_x_a=z((1, 3)), fo_xe_hat=z((1, 3)),
+            fo_xe_tilde=z((1, 3)), to_int33=z((1, 3)), to_J_a=z((1, 3)), to_theta_e=z((1, 3)),
+            to_theta_e_hat=z((1, 3)), to_theta_e_tilde=z((1, 3)), tau_p_prev=z((1, 3)),
+            d_hat=self.d_hat, tau_d_hat=self.tau_d_hat, p_known=self.p_known,
+            v_known=self.v_known, r_all=self.r_all, x_all=self.x_all, lost=z(self.n),
+            obs=self.obs, leader=z(9), ref_p=z(3), slide=self.slide, u_ff=self.u_ff,
+            filt_x=self.filt_x, filt_xd=self.filt_xd,
+            out_state=np.array(self.out_state.out, dtype=float), controls=z(4),
+            out_norm=self.out_norm, pwm_us=self.pwm_us, Theta_d=z(3), u_W=z(3), tau_B=z(3),
+            sat=z(4))
+        sc = st.scal
+        sc[S_ACCEL_VAR] = self.kf.accel_var
+        sc[S_TAU_MOTOR] = self.tau_motor
+        sc[S_LANDED_Z], sc[S_LANDED_VZ] = LANDED_Z, LANDED_VZ
+        sc[S_TAKEOFF_SPEED], sc[S_LAND_SPEED] = TAKEOFF_SPEED, LAND_SPEED
+        sc[S_FAR] = NO_OBSTACLE_W[0]
+        self._fobs_view = ForceObserverState(st.fo_x_a, st.fo_xe_hat, st.fo_xe_tilde)
+        self._tobs_view = TorqueObserverState(st.to_int33, st.to_J_a, st.to_theta_e,
+                                              st.to_theta_e_hat, st.to_theta_e_tilde)
+        self._out_view = OutputState(out=st.out_state)
+        return st
+
+    def _core_in(self) -> None:
+        """Before a core step: state a stage method rebound (tests drive stages alone) is
+        copied into the core's arrays, and the attributes point at them again."""
+        st = self.core
+        for name in _CORE_SHARED:
+            a, b = getattr(self, name), getattr(st, name)
+            if a is not b:
+                b[...] = a
+                setattr(self, name, b)
+        if self.fobs is not None and self.fobs is not self._fobs_view:
+            for a, b in zip(self.fobs, self._fobs_view):
+                b[...] = a
+        if self.tobs is not None and self.tobs is not self._tobs_view:
+            for a, b in zip(self.tobs, self._tobs_view):
+                b[...] = a
+        if self.tau_p_prev is not None and self.tau_p_prev is not st.tau_p_prev:
+            st.tau_p_prev[...] = self.tau_p_prev
+        if self.out_state is not self._out_view:
+            st.out_state[...] = self.out_state.out
+        sc = st.scal
+        sc[S_IN_ANY], sc[S_IN_OBS], sc[S_LAST_E] = self.in_any, self.in_obs, self.last_e
+        sc[S_SIGMA] = self.sigma
+        sc[S_LPF_WN] = self.lpf_wn
+
+    def _step_core(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]):
+        """`step` through :func:`flightstack.fwcore.firmware_core_step`: in Python only the
+        attitude source, the GPS update (filterpy), the bus intake, the mode's inputs, the bus
+        message, the status and the log."""
+        self._apply_params()   # a PARAM_SET of the last step takes effect now
+        self._core_in()
+        st, kern = self.core, self.kern
+        fl, sc = st.flags, st.scal
+        first = self.t_prev_usec is None
+        if first:
+            dt = self.dt_nominal
+        else:
+            dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
+        self.t_prev_usec = imu.t_usec
+        t = imu.t_usec * 1e-6
+        sc[S_T], sc[S_DT] = t, dt
+        truth = self.truth
+        if self.fw.attitude == "truth" and truth is not None:
+            st.Theta[:] = truth.Theta
+        else:
+            self.att_filter.update(imu.w_B, imu.f_B, imu.m_B, dt)
+            st.Theta[:] = self.att_filter.Theta
+        st.w_B[:] = imu.w_B
+        st.f_B[:] = imu.f_B
+        kf_x, kf_P = self.kf.arrays()  # noqa: N806
+        given = self.fw.estimator == "truth" and truth is not None
+        predict = not (given or first)
+        if given:
+            st.p[:] = truth.p_W
+            st.v[:] = truth.v_W
+        else:
+            if predict:
+                sc[S_KF_DT] = self.kf.propagation_dt(dt)
+            gps = self.gps_pending
+            if gps is not None:
+                # propagate, correct (filterpy), then the rest of the step
+                if predict:
+                    kern.kf_propagate(st, kf_x, kf_P, self.g)
+                    predict = False
+                self.kf.update_gps(gps.p_W, gps.v_W)
+                self.last_gps_s = gps.t_usec * 1e-6
+                self.last_gps = gps
+                self.gps_pending = None
+                kf_x, kf_P = self.kf.arrays()  # noqa: N806
+        fl[F_FIRST], fl[F_EST_GIVEN], fl[F_PREDICT] = first, given, predict
+        pos = self.is_position_step
+        fl[F_POSITION] = pos
+        if pos:
+            self._core_setpoint_inputs(self._intake(neighbours, t))
+        fl[F_GROUNDED] = not self.armed or self.mode == Mode.POSCTL
+        fl[F_ARMED] = self.armed
+        fl[F_POSCTL] = self.mode == Mode.POSCTL
+        fl[F_ORDER] = ORDER_PAPER if self.motor_frame == "paper" else ORDER_PLUS
+        kern.firmware_core_step(st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p,
+                                self.tobs_p, self.pos_p, self.att_p, self.saf_p, self.out_p)
+        # the core's scalars and observer states back on the attributes
+        self.in_any, self.in_obs = float(sc[S_IN_ANY]), float(sc[S_IN_OBS])
+        self.sigma, self.last_e = float(sc[S_SIGMA]), float(sc[S_LAST_E])
+        self.fobs, self.tobs, self.tau_p_prev = self._fobs_view, self._tobs_view, st.tau_p_prev
+        self.out_state = self._out_view
+        msg = None
+        if pos:
+            flags = (FLAG_VALID if fl[F_POS_VALID] else 0) | \
+                (FLAG_IN_FIELD if self.in_any > 0.5 else 0)
+            msg = NeighbourState(self.i, self.bus_seq, t, tuple(st.p), tuple(st.v),
+                                 tuple(st.r_all[self.i]), tuple(st.x_all[self.i]), flags)
+        p_W, v_W = st.p.copy(), st.v.copy()  # noqa: N806
+        if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < LANDED_VZ:
+            self.landed = True
+        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, st.Theta.copy(), \
+            imu.w_B
+        self.last_valid, self.last_sat = bool(fl[F_VALID]), bool(st.sat.any())
+        if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
+            self._log_row(t, st.Theta_d, st.u_W, sc[S_THRUST], st.tau_B, st.sat, st.d_hat,
+                          st.tau_d_hat, p_W, v_W, st.Theta)
+        self.k += 1
+        self.counters.steps += 1
+        return st.controls.copy(), msg
+
+    def _core_setpoint_inputs(self, lost: list[int]) -> None:
+        """The mode's inputs of the core's setpoint (position steps): the lost neighbours,
+        the leader's last FOLLOW_TARGET (counted when missing) or the virtual leader's mode."""
+        st = self.core
+        fl, sc = st.flags, st.scal
+        st.lost[:] = 0.0
+        for j in lost:
+            st.lost[j] = 1.0
+        formation = self.mode == Mode.FORMATION or self.ref_p is None
+        fl[F_FORMATION] = formation
+        if formation:
+            ld = self.leader
+            fl[F_HAS_LEADER] = ld is not None
+            if ld is None:
+                self.counters.leader_missing += 1
+            elif ld is not self._leader_in_core:
+                sc[S_LEADER_T] = ld.t_s
+                st.leader[0:3], st.leader[3:6], st.leader[6:9] = ld.p_W, ld.v_W, ld.a_W
+                self._leader_in_core = ld
+        else:
+            fl[F_VMODE] = (VMODE_TAKEOFF if self.mode == Mode.TAKEOFF else
+                           VMODE_LAND if self.mode == Mode.LAND else VMODE_HOLD)
+            st.ref_p[:] = self.ref_p
+            sc[S_REF_T], sc[S_TAKEOFF_ALT] = self.ref_t, self.takeoff_alt
+
 
     # --- stages (in the order `step` runs them) ----------------------------------------------
     def estimate(self, imu: ImuMsg) -> Estimate:
@@ -527,6 +739,13 @@ class Firmware(ChunkedLog):
         step into the known tables (fresh, or degraded: see `_degraded`), link transitions as
         events, missing neighbours counted, this vehicle's estimate in its own row. Returns the
         lost neighbours."""
+        lost = self._intake(neighbours, est.t)
+        self.p_known[self.i] = est.p_W
+        self.v_known[self.i] = est.v_W
+        return lost
+
+    def _intake(self, neighbours: dict[int, NeighbourState], t: float) -> list[int]:
+        """`take_neighbours` but this vehicle's own row (which needs the step's estimate)."""
         i = self.i
         lost: list[int] = []
         for j, nb in neighbours.items():
@@ -540,15 +759,13 @@ class Firmware(ChunkedLog):
             else:
                 state = self._degraded(j, nb, age, lost)
             if self.link_state.get(j, "fresh") != state:
-                self.link_events.append({"t_s": est.t, "seq": self.bus_seq, "vehicle": j,
+                self.link_events.append({"t_s": t, "seq": self.bus_seq, "vehicle": j,
                                          "state": state, "age_periods": age}, state)
             self.link_state[j] = state
         missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
         if self.k > 0 and missing > 0:
             self.counters.neighbour_missing += missing
         self.last_missing = missing if self.k > 0 else 0
-        self.p_known[i] = est.p_W
-        self.v_known[i] = est.v_W
         return lost
 
     def setpoint(self, est: Estimate, lost: list[int]) -> Setpoint:
@@ -654,30 +871,36 @@ class Firmware(ChunkedLog):
         """Logging: every ``log_every`` steps one sample of `FIRMWARE_FIELDS` (flushed to the
         record sink when the chunk is full)."""
         if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
-            j = self.n_logged
-            lg = self.log
-            lg["t"][j] = est.t
-            lg["Theta_d"][j] = out.Theta_d
-            lg["u_W"][j] = out.u_W
-            lg["thrust_cmd"][j] = out.thrust
-            lg["tau_B"][j] = out.tau_B
-            lg["omega_cmd"][j] = self.omega_cmd
-            lg["rotor_sat"][j] = out.sat
-            lg["d_hat_W"][j] = dist.d_hat
-            lg["tau_d_hat"][j] = dist.tau_d_hat
-            lg["sigma"][j] = self.sigma
-            lg["p_hat_W"][j] = est.p_W
-            lg["v_hat_W"][j] = est.v_W
-            lg["Theta_hat"][j] = est.Theta
-            lg["x_term"][j] = self.x_all[self.i]
-            lg["pwm_us"][j] = self.pwm_us
-            lg["out_norm"][j] = self.out_norm
-            lg["armed"][j] = float(self.armed)
-            lg["mode"][j] = float(self.mode)
-            self.n_logged += 1
-            self.n_recorded += 1
-            if self.sink is not None and self.n_logged == len(lg["t"]):
-                self.flush_log()
+            self._log_row(est.t, out.Theta_d, out.u_W, out.thrust, out.tau_B, out.sat,
+                          dist.d_hat, dist.tau_d_hat, est.p_W, est.v_W, est.Theta)
+
+    def _log_row(self, t, Theta_d, u_W, thrust, tau_B, sat, d_hat, tau_d_hat, p_W, v_W,  # noqa: N803
+                 Theta) -> None:  # noqa: N803
+        """One sample of `FIRMWARE_FIELDS` into the log (flushed when the chunk is full)."""
+        j = self.n_logged
+        lg = self.log
+        lg["t"][j] = t
+        lg["Theta_d"][j] = Theta_d
+        lg["u_W"][j] = u_W
+        lg["thrust_cmd"][j] = thrust
+        lg["tau_B"][j] = tau_B
+        lg["omega_cmd"][j] = self.omega_cmd
+        lg["rotor_sat"][j] = sat
+        lg["d_hat_W"][j] = d_hat
+        lg["tau_d_hat"][j] = tau_d_hat
+        lg["sigma"][j] = self.sigma
+        lg["p_hat_W"][j] = p_W
+        lg["v_hat_W"][j] = v_W
+        lg["Theta_hat"][j] = Theta
+        lg["x_term"][j] = self.x_all[self.i]
+        lg["pwm_us"][j] = self.pwm_us
+        lg["out_norm"][j] = self.out_norm
+        lg["armed"][j] = float(self.armed)
+        lg["mode"][j] = float(self.mode)
+        self.n_logged += 1
+        self.n_recorded += 1
+        if self.sink is not None and self.n_logged == len(lg["t"]):
+            self.flush_log()
 
     def firmware_log(self) -> dict[str, np.ndarray]:
         """The recorded channels, trimmed to the samples logged so far."""
@@ -688,10 +911,12 @@ class VehicleCore:
     """The firmware behind its HIL codec and its autopilot: bytes in, bytes and bus messages out."""
 
     def __init__(self, scn, vehicle_id: int, kern: Kernel, *, noise: bool,
-                 duration_s: float | None = None, wait_gcs: bool = False) -> None:
+                 duration_s: float | None = None, wait_gcs: bool = False,
+                 stages: bool = False) -> None:
         sp = scn.sitl
         tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
-        self.firmware = Firmware(scn, vehicle_id, kern, duration_s=duration_s, noise=noise)
+        self.firmware = Firmware(scn, vehicle_id, kern, duration_s=duration_s, noise=noise,
+                                 stages=stages)
         self.decoder = HilDecoder(tangent)
         self.encoder = ActuatorEncoder(vehicle_id)
         armed = bool(scn.firmware.arm_at_start) and not wait_gcs

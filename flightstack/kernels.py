@@ -28,6 +28,7 @@ KERNEL_MODULES = [
     "sitl.dynamics",
     "flightstack.chain",
     "flightstack.distributed",
+    "flightstack.fwcore",
 ]
 
 #: Simulator-side kernels: the plant and the coupled chain that steps it.

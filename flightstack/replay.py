@@ -18,20 +18,22 @@ from sitl.core import SitlCore
 
 
 def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
-           progress=None, signals=None):
+           progress=None, signals=None, stages: bool = False):
     """Fly ``scn`` through the firmware path in one process.
 
     Returns ``(sitl_core, vehicle_cores, info)``; ``progress(t_s)`` is called now and then.
     With ``signals`` (a :class:`flightstack.record.CommandSignals`) the flight runs deferred
     and a stop signal ends it before the next world step: ``info["stopped"]`` is then the
     signal's name (else None). A signal while numba compiles raises KeyboardInterrupt.
+    ``stages``: the firmware runs its Python stages (the reference) instead of the compiled
+    core (:mod:`flightstack.fwcore`).
     """
     import contextlib
     kern = firmware_kernel(True)   # what each vehicle process compiles (no plant, no chain)
     sitl = SitlCore(scn, duration_s=duration_s, noise=noise)
     # the vehicles' sensors are as noisy as the SITL makes them
-    vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=sitl.world.noise)
-                for i in range(sitl.n)]
+    vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=sitl.world.noise,
+                            stages=stages) for i in range(sitl.n)]
 
     def tick(s: SitlCore) -> None:
         if s.world.k % 500 == 0:

@@ -42,6 +42,7 @@ MODULES: dict[str, tuple[str, str | None]] = {
     "flightstack.safety": ("kernel", None),
     "flightstack.attitude_law": ("kernel", None),
     "flightstack.distributed": ("kernel", None),
+    "flightstack.fwcore": ("kernel", FIRMWARE),
     "mixers": ("kernel", None),
     "mixers.allocation": ("kernel", None),
     "mixers.airframe": ("kernel", None),
