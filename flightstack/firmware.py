@@ -103,7 +103,7 @@ from flightstack.fwcore import (
     VMODE_TAKEOFF,
     CoreState,
 )
-from flightstack.kernels import Kernel
+from flightstack.kernels import Kernel, entry_point
 from flightstack.observers import ForceObserverState, TorqueObserverState
 from flightstack.params import param_specs
 from flightstack.paramtable import ParamTable
@@ -347,6 +347,8 @@ class Firmware(ChunkedLog):
         self.stages = bool(stages)
         self.core = self._make_core()
         self._leader_in_core: LeaderMsg | None = None
+        self._core_entry = None
+        self._core_entry_version = -1
 
     # ---------------------------------------------------------------------------------------
     def _apply_params(self) -> None:
@@ -606,8 +608,13 @@ class Firmware(ChunkedLog):
         fl[F_ARMED] = self.armed
         fl[F_POSCTL] = self.mode == Mode.POSCTL
         fl[F_ORDER] = ORDER_PAPER if self.motor_frame == "paper" else ORDER_PLUS
-        kern.firmware_core_step(st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p,
-                                self.tobs_p, self.pos_p, self.att_p, self.saf_p, self.out_p)
+        args = (st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p, self.tobs_p,
+                self.pos_p, self.att_p, self.saf_p, self.out_p)
+        if self._core_entry_version != self._params_version:
+            # the parameters' NamedTuples were rebuilt: their types may differ
+            self._core_entry = entry_point(kern.firmware_core_step, args)
+            self._core_entry_version = self._params_version
+        self._core_entry(*args)
         # the core's scalars and observer states back on the attributes
         self.in_any, self.in_obs = float(sc[S_IN_ANY]), float(sc[S_IN_OBS])
         self.sigma, self.last_e = float(sc[S_SIGMA]), float(sc[S_LAST_E])

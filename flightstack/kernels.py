@@ -83,3 +83,22 @@ def kernel(compiled: bool = True, modules: list[str] | None = None) -> Kernel:
 def firmware_kernel(compiled: bool = True) -> Kernel:
     """The firmware's kernels (:data:`FIRMWARE_KERNEL_MODULES`), compiled or plain."""
     return kernel(compiled, FIRMWARE_KERNEL_MODULES)
+
+
+def entry_point(f: Callable, args: tuple) -> Callable:
+    """The compiled machine-code entry of kernel function ``f`` for the types of ``args``
+    (compiled now if needed), or ``f`` itself when it is not compiled.
+
+    A numba dispatcher resolves the type of every argument at every call; for NamedTuples of
+    arrays that costs more than the call's work (docs/performance.md: the firmware core step's
+    dispatch was half its time). The entry point only unboxes, so it must be called with
+    arguments of exactly these types (the same dtypes, dimensions and NamedTuple classes):
+    take it again whenever one may have changed.
+    """
+    overloads = getattr(f, "overloads", None)
+    if overloads is None:
+        return f
+    types_ = tuple(f.typeof_pyval(a) for a in args)
+    if types_ not in overloads:
+        f.compile(types_)
+    return overloads[types_].entry_point
