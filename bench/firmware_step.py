@@ -80,7 +80,7 @@ def main() -> int:
     print(f"core / stages: mean {c[0] / s[0]:.3f}, p50 {c[1] / s[1]:.3f}, p99 {c[2] / s[2]:.3f},"
           f" replay RTF {c[3] / s[3]:.3f}")
     worst = 0.0
-    for a, b in zip(logs["stages"], logs["core"]):
+    for a, b in zip(logs["stages"], logs["core"], strict=True):
         for k in a:
             if a[k].size:
                 worst = max(worst, float(np.max(np.abs(a[k] - b[k]))))

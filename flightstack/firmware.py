@@ -26,6 +26,13 @@ driven alone:
    Eq. (46), (50), mixer; pure);
 6. ``outputs``: rotor speeds -> normalised HIL_ACTUATOR_CONTROLS and the output stage (PWM);
    ``update_status`` (what the autopilot reports, landing); ``log_sample``.
+
+In flight the stages after the attitude estimate run as one compiled call,
+:func:`flightstack.fwcore.firmware_core_step`, on preallocated arrays (``Firmware.core``) that
+the stages' attributes share: Python keeps the attitude source, the GPS update (filterpy), the
+bus intake, the mode's inputs, the bus message, the status and the log (`Firmware._step_core`).
+``Firmware(..., stages=True)`` runs the stage methods instead: the reference the core is tested
+against (tests/test_fwcore.py: equal to rounding).
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ from comms.hil import (
     hil_command_as_sent,
     speed_from_hil_command,
 )
+from flightstack import fwcore as fc
 from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
 from flightstack.chunklog import BoundedEvents, ChunkedLog
 from flightstack.distributed import (
@@ -61,48 +69,6 @@ from flightstack.distributed import (
 )
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
-from flightstack.fwcore import (
-    F_ARMED,
-    F_EST_GIVEN,
-    F_FIRST,
-    F_FORMATION,
-    F_GROUNDED,
-    F_HAS_LEADER,
-    F_ORDER,
-    F_POS_VALID,
-    F_POSCTL,
-    F_POSITION,
-    F_PREDICT,
-    F_VALID,
-    F_VMODE,
-    N_FLAGS,
-    N_SCAL,
-    ORDER_PAPER,
-    ORDER_PLUS,
-    S_ACCEL_VAR,
-    S_DT,
-    S_FAR,
-    S_IN_ANY,
-    S_IN_OBS,
-    S_KF_DT,
-    S_LANDED_VZ,
-    S_LANDED_Z,
-    S_LAND_SPEED,
-    S_LAST_E,
-    S_LEADER_T,
-    S_LPF_WN,
-    S_REF_T,
-    S_SIGMA,
-    S_T,
-    S_TAKEOFF_ALT,
-    S_TAKEOFF_SPEED,
-    S_TAU_MOTOR,
-    S_THRUST,
-    VMODE_HOLD,
-    VMODE_LAND,
-    VMODE_TAKEOFF,
-    CoreState,
-)
 from flightstack.kernels import Kernel, entry_point
 from flightstack.observers import ForceObserverState, TorqueObserverState
 from flightstack.params import param_specs
@@ -501,13 +467,13 @@ class Firmware(ChunkedLog):
         return controls, msg
 
     # --- the compiled core (`step` unless ``stages``) -----------------------------------------
-    def _make_core(self) -> CoreState:
+    def _make_core(self) -> fc.CoreState:
         """The compiled core's arrays. The Python attributes the stages use (known tables,
         rotor speeds, disturbance estimates, law and filter states, outputs) are the same
         arrays, so both paths read one state (`_core_in` re-joins any a stage rebound)."""
         z = np.zeros
-        st = CoreState(
-            flags=z(N_FLAGS, dtype=np.int64), scal=z(N_SCAL), Theta=z(3), w_B=z(3), f_B=z(3),
+        st = fc.CoreState(
+            flags=z(fc.N_FLAGS, dtype=np.int64), scal=z(fc.N_SCAL), Theta=z(3), w_B=z(3), f_B=z(3),
             Theta_dot=z(3), f_W=z(3), p=self.last_p.copy(), v=z(3), omega_est=self.omega_est,
             omega_cmd=self.omega_cmd, fo_x_a=z((1, 3)), fo_xe_hat=z((1, 3)),
             fo_xe_tilde=z((1, 3)), to_int33=z((1, 3)), to_J_a=z((1, 3)), to_theta_e=z((1, 3)),
@@ -520,11 +486,11 @@ class Firmware(ChunkedLog):
             out_norm=self.out_norm, pwm_us=self.pwm_us, Theta_d=z(3), u_W=z(3), tau_B=z(3),
             sat=z(4))
         sc = st.scal
-        sc[S_ACCEL_VAR] = self.kf.accel_var
-        sc[S_TAU_MOTOR] = self.tau_motor
-        sc[S_LANDED_Z], sc[S_LANDED_VZ] = LANDED_Z, LANDED_VZ
-        sc[S_TAKEOFF_SPEED], sc[S_LAND_SPEED] = TAKEOFF_SPEED, LAND_SPEED
-        sc[S_FAR] = NO_OBSTACLE_W[0]
+        sc[fc.S_ACCEL_VAR] = self.kf.accel_var
+        sc[fc.S_TAU_MOTOR] = self.tau_motor
+        sc[fc.S_LANDED_Z], sc[fc.S_LANDED_VZ] = LANDED_Z, LANDED_VZ
+        sc[fc.S_TAKEOFF_SPEED], sc[fc.S_LAND_SPEED] = TAKEOFF_SPEED, LAND_SPEED
+        sc[fc.S_FAR] = NO_OBSTACLE_W[0]
         self._fobs_view = ForceObserverState(st.fo_x_a, st.fo_xe_hat, st.fo_xe_tilde)
         self._tobs_view = TorqueObserverState(st.to_int33, st.to_J_a, st.to_theta_e,
                                               st.to_theta_e_hat, st.to_theta_e_tilde)
@@ -541,19 +507,19 @@ class Firmware(ChunkedLog):
                 b[...] = a
                 setattr(self, name, b)
         if self.fobs is not None and self.fobs is not self._fobs_view:
-            for a, b in zip(self.fobs, self._fobs_view):
+            for a, b in zip(self.fobs, self._fobs_view, strict=True):
                 b[...] = a
         if self.tobs is not None and self.tobs is not self._tobs_view:
-            for a, b in zip(self.tobs, self._tobs_view):
+            for a, b in zip(self.tobs, self._tobs_view, strict=True):
                 b[...] = a
         if self.tau_p_prev is not None and self.tau_p_prev is not st.tau_p_prev:
             st.tau_p_prev[...] = self.tau_p_prev
         if self.out_state is not self._out_view:
             st.out_state[...] = self.out_state.out
         sc = st.scal
-        sc[S_IN_ANY], sc[S_IN_OBS], sc[S_LAST_E] = self.in_any, self.in_obs, self.last_e
-        sc[S_SIGMA] = self.sigma
-        sc[S_LPF_WN] = self.lpf_wn
+        sc[fc.S_IN_ANY], sc[fc.S_IN_OBS], sc[fc.S_LAST_E] = self.in_any, self.in_obs, self.last_e
+        sc[fc.S_SIGMA] = self.sigma
+        sc[fc.S_LPF_WN] = self.lpf_wn
 
     def _step_core(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]):
         """`step` through :func:`flightstack.fwcore.firmware_core_step`: in Python only the
@@ -570,7 +536,7 @@ class Firmware(ChunkedLog):
             dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
         self.t_prev_usec = imu.t_usec
         t = imu.t_usec * 1e-6
-        sc[S_T], sc[S_DT] = t, dt
+        sc[fc.S_T], sc[fc.S_DT] = t, dt
         truth = self.truth
         if self.fw.attitude == "truth" and truth is not None:
             st.Theta[:] = truth.Theta
@@ -587,7 +553,7 @@ class Firmware(ChunkedLog):
             st.v[:] = truth.v_W
         else:
             if predict:
-                sc[S_KF_DT] = self.kf.propagation_dt(dt)
+                sc[fc.S_KF_DT] = self.kf.propagation_dt(dt)
             gps = self.gps_pending
             if gps is not None:
                 # propagate, correct (filterpy), then the rest of the step
@@ -599,15 +565,15 @@ class Firmware(ChunkedLog):
                 self.last_gps = gps
                 self.gps_pending = None
                 kf_x, kf_P = self.kf.arrays()  # noqa: N806
-        fl[F_FIRST], fl[F_EST_GIVEN], fl[F_PREDICT] = first, given, predict
+        fl[fc.F_FIRST], fl[fc.F_EST_GIVEN], fl[fc.F_PREDICT] = first, given, predict
         pos = self.is_position_step
-        fl[F_POSITION] = pos
+        fl[fc.F_POSITION] = pos
         if pos:
             self._core_setpoint_inputs(self._intake(neighbours, t))
-        fl[F_GROUNDED] = not self.armed or self.mode == Mode.POSCTL
-        fl[F_ARMED] = self.armed
-        fl[F_POSCTL] = self.mode == Mode.POSCTL
-        fl[F_ORDER] = ORDER_PAPER if self.motor_frame == "paper" else ORDER_PLUS
+        fl[fc.F_GROUNDED] = not self.armed or self.mode == Mode.POSCTL
+        fl[fc.F_ARMED] = self.armed
+        fl[fc.F_POSCTL] = self.mode == Mode.POSCTL
+        fl[fc.F_ORDER] = fc.ORDER_PAPER if self.motor_frame == "paper" else fc.ORDER_PLUS
         args = (st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p, self.tobs_p,
                 self.pos_p, self.att_p, self.saf_p, self.out_p)
         if self._core_entry_version != self._params_version:
@@ -616,13 +582,13 @@ class Firmware(ChunkedLog):
             self._core_entry_version = self._params_version
         self._core_entry(*args)
         # the core's scalars and observer states back on the attributes
-        self.in_any, self.in_obs = float(sc[S_IN_ANY]), float(sc[S_IN_OBS])
-        self.sigma, self.last_e = float(sc[S_SIGMA]), float(sc[S_LAST_E])
+        self.in_any, self.in_obs = float(sc[fc.S_IN_ANY]), float(sc[fc.S_IN_OBS])
+        self.sigma, self.last_e = float(sc[fc.S_SIGMA]), float(sc[fc.S_LAST_E])
         self.fobs, self.tobs, self.tau_p_prev = self._fobs_view, self._tobs_view, st.tau_p_prev
         self.out_state = self._out_view
         msg = None
         if pos:
-            flags = (FLAG_VALID if fl[F_POS_VALID] else 0) | \
+            flags = (FLAG_VALID if fl[fc.F_POS_VALID] else 0) | \
                 (FLAG_IN_FIELD if self.in_any > 0.5 else 0)
             msg = NeighbourState(self.i, self.bus_seq, t, tuple(st.p), tuple(st.v),
                                  tuple(st.r_all[self.i]), tuple(st.x_all[self.i]), flags)
@@ -631,9 +597,9 @@ class Firmware(ChunkedLog):
             self.landed = True
         self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, st.Theta.copy(), \
             imu.w_B
-        self.last_valid, self.last_sat = bool(fl[F_VALID]), bool(st.sat.any())
+        self.last_valid, self.last_sat = bool(fl[fc.F_VALID]), bool(st.sat.any())
         if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
-            self._log_row(t, st.Theta_d, st.u_W, sc[S_THRUST], st.tau_B, st.sat, st.d_hat,
+            self._log_row(t, st.Theta_d, st.u_W, sc[fc.S_THRUST], st.tau_B, st.sat, st.d_hat,
                           st.tau_d_hat, p_W, v_W, st.Theta)
         self.k += 1
         self.counters.steps += 1
@@ -648,21 +614,21 @@ class Firmware(ChunkedLog):
         for j in lost:
             st.lost[j] = 1.0
         formation = self.mode == Mode.FORMATION or self.ref_p is None
-        fl[F_FORMATION] = formation
+        fl[fc.F_FORMATION] = formation
         if formation:
             ld = self.leader
-            fl[F_HAS_LEADER] = ld is not None
+            fl[fc.F_HAS_LEADER] = ld is not None
             if ld is None:
                 self.counters.leader_missing += 1
             elif ld is not self._leader_in_core:
-                sc[S_LEADER_T] = ld.t_s
+                sc[fc.S_LEADER_T] = ld.t_s
                 st.leader[0:3], st.leader[3:6], st.leader[6:9] = ld.p_W, ld.v_W, ld.a_W
                 self._leader_in_core = ld
         else:
-            fl[F_VMODE] = (VMODE_TAKEOFF if self.mode == Mode.TAKEOFF else
-                           VMODE_LAND if self.mode == Mode.LAND else VMODE_HOLD)
+            fl[fc.F_VMODE] = (fc.VMODE_TAKEOFF if self.mode == Mode.TAKEOFF else
+                           fc.VMODE_LAND if self.mode == Mode.LAND else fc.VMODE_HOLD)
             st.ref_p[:] = self.ref_p
-            sc[S_REF_T], sc[S_TAKEOFF_ALT] = self.ref_t, self.takeoff_alt
+            sc[fc.S_REF_T], sc[fc.S_TAKEOFF_ALT] = self.ref_t, self.takeoff_alt
 
 
     # --- stages (in the order `step` runs them) ----------------------------------------------
@@ -881,8 +847,8 @@ class Firmware(ChunkedLog):
             self._log_row(est.t, out.Theta_d, out.u_W, out.thrust, out.tau_B, out.sat,
                           dist.d_hat, dist.tau_d_hat, est.p_W, est.v_W, est.Theta)
 
-    def _log_row(self, t, Theta_d, u_W, thrust, tau_B, sat, d_hat, tau_d_hat, p_W, v_W,  # noqa: N803
-                 Theta) -> None:  # noqa: N803
+    def _log_row(self, t, Theta_d, u_W, thrust, tau_B, sat, d_hat,  # noqa: N803
+                 tau_d_hat, p_W, v_W, Theta) -> None:  # noqa: N803
         """One sample of `FIRMWARE_FIELDS` into the log (flushed when the chunk is full)."""
         j = self.n_logged
         lg = self.log

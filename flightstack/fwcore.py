@@ -308,8 +308,8 @@ def _mode_setpoint(st, cfg):
     return p_apf, p_form, v_form, LeaderState(p_t, v_t, a_t), solo
 
 
-def firmware_core_step(st, kf_x, kf_P, plant, cfg, apf_p, fobs_p, tobs_p, pos_p, att_p,  # noqa: N803
-                       saf_p, out_p):
+def firmware_core_step(st, kf_x, kf_P, plant, cfg, apf_p, fobs_p,  # noqa: N803
+                       tobs_p, pos_p, att_p, saf_p, out_p):
     """One firmware step after the attitude estimate, in place on ``st`` (:class:`CoreState`).
 
     The stages of :meth:`flightstack.firmware.Firmware.step` in its order: Euler rates

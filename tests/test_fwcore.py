@@ -15,7 +15,6 @@ from flightstack import fwcore
 from flightstack.autopilot import Mode
 from flightstack.estimator import PositionVelocityKF
 from flightstack.kernels import entry_point, firmware_kernel
-from flightstack.replay import replay
 from flightstack.scenario import load_scenario
 from mixers.output import OutputParams, OutputState, output_step
 
@@ -112,8 +111,8 @@ def test_output_stage_equals_output_step(compiled):
 
 
 def _flight(scn, duration, stages, before=None):
-    from flightstack.replay import lockstep
     from flightstack.firmware import VehicleCore
+    from flightstack.replay import lockstep
     from sitl.core import SitlCore
     kern = firmware_kernel(True)
     sitl = SitlCore(scn, duration_s=duration, noise=True)
@@ -124,7 +123,7 @@ def _flight(scn, duration, stages, before=None):
 
 
 def _assert_close(a_vs, b_vs, tol):
-    for a, b in zip(a_vs, b_vs):
+    for a, b in zip(a_vs, b_vs, strict=True):
         la, lb = a.firmware.firmware_log(), b.firmware.firmware_log()
         assert la["t"].size > 0
         for k in la:
@@ -168,8 +167,8 @@ def test_core_flies_the_stages_modes_and_a_lost_neighbour():
                 v.autopilot.set_mode(t, mode)
 
     def flight(stages):
-        from flightstack.replay import lockstep
         from flightstack.firmware import VehicleCore
+        from flightstack.replay import lockstep
         from sitl.core import SitlCore
         kern = firmware_kernel(True)
         sitl = SitlCore(scn, duration_s=1.8, noise=True)
