@@ -558,7 +558,7 @@ class Firmware(ChunkedLog):
             if gps is not None:
                 # propagate, correct (filterpy), then the rest of the step
                 if predict:
-                    kern.kf_propagate(st, kf_x, kf_P, self.g)
+                    self._core_entries()[1](st, kf_x, kf_P, self.g)
                     predict = False
                 self.kf.update_gps(gps.p_W, gps.v_W)
                 self.last_gps_s = gps.t_usec * 1e-6
@@ -574,13 +574,8 @@ class Firmware(ChunkedLog):
         fl[fc.F_ARMED] = self.armed
         fl[fc.F_POSCTL] = self.mode == Mode.POSCTL
         fl[fc.F_ORDER] = fc.ORDER_PAPER if self.motor_frame == "paper" else fc.ORDER_PLUS
-        args = (st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p, self.tobs_p,
-                self.pos_p, self.att_p, self.saf_p, self.out_p)
-        if self._core_entry_version != self._params_version:
-            # the parameters' NamedTuples were rebuilt: their types may differ
-            self._core_entry = entry_point(kern.firmware_core_step, args)
-            self._core_entry_version = self._params_version
-        self._core_entry(*args)
+        self._core_entries()[0](st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p,
+                                self.tobs_p, self.pos_p, self.att_p, self.saf_p, self.out_p)
         # the core's scalars and observer states back on the attributes
         self.in_any, self.in_obs = float(sc[fc.S_IN_ANY]), float(sc[fc.S_IN_OBS])
         self.sigma, self.last_e = float(sc[fc.S_SIGMA]), float(sc[fc.S_LAST_E])
@@ -604,6 +599,23 @@ class Firmware(ChunkedLog):
         self.k += 1
         self.counters.steps += 1
         return st.controls.copy(), msg
+
+    def _core_entries(self) -> tuple:
+        """The compiled entries of the core step and of the Kalman propagation alone, for the
+        arguments' types: both compiled at the first step (a ``run`` compiles in its warm-up
+        flight, before the vehicles start: a kernel compiled later, at the first GPS fix,
+        stalled the lockstep), taken again when the parameters' NamedTuples are rebuilt (their
+        types may differ)."""
+        if self._core_entry_version != self._params_version:
+            st, kern = self.core, self.kern
+            kf_x, kf_P = self.kf.arrays()  # noqa: N806
+            self._core_entry = (
+                entry_point(kern.firmware_core_step,
+                            (st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p,
+                             self.tobs_p, self.pos_p, self.att_p, self.saf_p, self.out_p)),
+                entry_point(kern.kf_propagate, (st, kf_x, kf_P, self.g)))
+            self._core_entry_version = self._params_version
+        return self._core_entry
 
     def _core_setpoint_inputs(self, lost: list[int]) -> None:
         """The mode's inputs of the core's setpoint (position steps): the lost neighbours,

@@ -228,3 +228,34 @@ def test_core_state_fields_match_flag_and_scalar_tables():
                                  if k.startswith("F_")) + 1
     assert fwcore.N_SCAL == max(v for k, v in vars(fwcore).items()
                                 if k.startswith("S_")) + 1
+
+
+WARM_UP_CHECK = """
+from flightstack import kernels
+from flightstack.replay import replay
+from flightstack.scenario import load_scenario
+
+def loaded():
+    return {(key, name) for key, k in kernels._COMPILED.items()
+            for name, f in k.functions().items() if getattr(f, "overloads", None)}
+
+scn = load_scenario("paper")
+replay(scn, duration_s=0.01)      # run's warm-up flight
+after_warm_up = loaded()
+replay(scn, duration_s=0.5)       # GPS fixes, position steps, the leader, 250 steps
+missing = sorted(name for _key, name in loaded() - after_warm_up)
+print("MISSING", missing)
+"""
+
+
+def test_run_warm_up_loads_every_kernel_a_flight_calls():
+    """`run` compiles (or loads) the kernels in a 0.01 s replay before the vehicles start; a
+    kernel first called later (the Kalman propagation at the first GPS fix did) compiles in
+    the vehicle mid-flight and stalls the lockstep. In a fresh process: a 0.5 s flight after
+    the warm-up calls no kernel the warm-up did not load."""
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-c", WARM_UP_CHECK], capture_output=True,
+                          text=True, timeout=600, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "MISSING []" in proc.stdout, proc.stdout[-2000:]
