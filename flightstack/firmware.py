@@ -315,6 +315,8 @@ class Firmware(ChunkedLog):
         self._leader_in_core: LeaderMsg | None = None
         self._core_entry = None
         self._core_entry_version = -1
+        if not self.stages:
+            self._core_entries()   # compiled or loaded now, not at the first HIL_SENSOR
 
     # ---------------------------------------------------------------------------------------
     def _apply_params(self) -> None:
