@@ -4,7 +4,8 @@
    no tag; what the bus did before authentication) vs wire v2 (`encode_state` + `decode_state`:
    HMAC-SHA256 tag, plausibility checks);
 2. `Bus` round trips, two peers in one process on loopback (publish -> wait_for -> publish ->
-   wait_for), `rx="callback"` vs `rx="ring"`, interleaved in rounds so that machine load hits
+   wait_for), `rx="callback"` vs `rx="ring"` vs `express=True` (callback mode, the publishers
+   put each sample on the wire at once instead of batching), interleaved in rounds so that machine load hits
    both alike: median and p99 round-trip time, CPU per publish+receive (`time.process_time`,
    both sides' Python and Zenoh threads).
 
@@ -73,9 +74,12 @@ def _wait_all(buses, timeout_s: float) -> bool:
     return all(res)
 
 
-def round_trips(rx: str, n: int, key: BusKey, seq0: int) -> tuple[list[float], float]:
-    with Bus(0, loopback_peer_config(0, 2, BASE_PORT), [1], key=key, rx=rx) as a, \
-            Bus(1, loopback_peer_config(1, 2, BASE_PORT), [0], key=key, rx=rx) as b:
+def round_trips(rx: str, n: int, key: BusKey, seq0: int,
+                express: bool = False) -> tuple[list[float], float]:
+    with Bus(0, loopback_peer_config(0, 2, BASE_PORT), [1], key=key, rx=rx,
+             express=express) as a, \
+            Bus(1, loopback_peer_config(1, 2, BASE_PORT), [0], key=key, rx=rx,
+                express=express) as b:
         if not _wait_all([a, b], 10.0):
             raise RuntimeError("peers did not meet")
         rtts = []
@@ -103,13 +107,15 @@ def main(argv=None) -> int:
     print(f"codec per frame (encode + decode): v1 {c['v1_us']:.2f} us, v2 {c['v2_us']:.2f} us "
           f"(x{c['v2_us'] / c['v1_us']:.2f}); {args.frames} frames")
     key = BusKey.generate()
-    res = {"callback": ([], []), "ring": ([], [])}
+    variants = {"callback": ("callback", False), "ring": ("ring", False),
+                "express": ("callback", True)}
+    res = {name: ([], []) for name in variants}
     for r in range(args.rounds):
-        for rx in ("callback", "ring"):
-            rtts, cpu = round_trips(rx, args.trips, key, 0)
-            res[rx][0].extend(rtts)
-            res[rx][1].append(cpu)
-            print(f"  round {r + 1} {rx:8s}: median {statistics.median(rtts) * 1e3:.3f} ms",
+        for name, (rx, express) in variants.items():
+            rtts, cpu = round_trips(rx, args.trips, key, 0, express)
+            res[name][0].extend(rtts)
+            res[name][1].append(cpu)
+            print(f"  round {r + 1} {name:8s}: median {statistics.median(rtts) * 1e3:.3f} ms",
                   flush=True)
     rows = {}
     for rx, (rtts, cpus) in res.items():
@@ -120,9 +126,11 @@ def main(argv=None) -> int:
     print(f"{'rx':10s} {'median ms':>10s} {'p99 ms':>10s} {'CPU us/msg':>11s}")
     for rx, (med, p99, cpu) in rows.items():
         print(f"{rx:10s} {med * 1e3:10.3f} {p99 * 1e3:10.3f} {cpu * 1e6:11.1f}")
-    cb, ring = rows["callback"], rows["ring"]
-    print(f"ring / callback: median x{ring[0] / cb[0]:.2f}, p99 x{ring[1] / cb[1]:.2f}, "
-          f"CPU x{ring[2] / cb[2]:.2f}")
+    cb = rows["callback"]
+    for name in ("ring", "express"):
+        r = rows[name]
+        print(f"{name} / callback: median x{r[0] / cb[0]:.2f}, p99 x{r[1] / cb[1]:.2f}, "
+              f"CPU x{r[2] / cb[2]:.2f}")
     return 0
 
 

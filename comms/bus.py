@@ -54,6 +54,9 @@ HELLO_PERIOD_S = 0.05
 #: Receive modes of `Bus` (``rx=``): Python callbacks on Zenoh's threads, or Zenoh ring
 #: channels drained by the thread that waits (`Bus.wait_for`, `wait_peers`, `latest`, `stats`).
 RX_MODES = ("callback", "ring")
+#: Publishers put each sample on the wire at once (Zenoh's ``express``) instead of batching it
+#: with others in the transmission queue (docs/performance.md, "The bus hot path").
+EXPRESS = False
 #: Ring capacity in frames (``rx="ring"``): when full, Zenoh drops the oldest. One lockstep step
 #: brings N-1 frames; 256 covers a swarm of 64 for 4 steps or a burst of forged frames.
 RING_CAPACITY = 256
@@ -94,7 +97,7 @@ class Bus:
     def __init__(
         self, vehicle_id: int, config: zenoh.Config, needed_ids, *, key: BusKey,
         history: int = 16, period_s: float | None = None, epoch: int | None = None,
-        rx: str = "callback",
+        rx: str = "callback", express: bool = EXPRESS,
     ) -> None:
         _check_u("vehicle_id", vehicle_id, _U16_MAX)
         if history < 1:
@@ -104,6 +107,7 @@ class Bus:
         if rx not in RX_MODES:
             raise ValueError(f"rx = {rx!r}: must be one of {', '.join(RX_MODES)}")
         self.rx = rx
+        self.express = bool(express)
         self._ring = self._ring_hello = None
         self.vehicle_id = int(vehicle_id)
         self.needed_ids = tuple(sorted({int(j) for j in needed_ids} - {self.vehicle_id}))
@@ -155,9 +159,11 @@ class Bus:
             self._entities.append(
                 s.liveliness().declare_subscriber(ALIVE_WILDCARD, self._on_alive, history=True)
             )
-            self._pub_state = s.declare_publisher(state_key(self.vehicle_id))
+            self._pub_state = s.declare_publisher(state_key(self.vehicle_id),
+                                                  express=self.express)
             self._entities.append(self._pub_state)
-            self._pub_hello = s.declare_publisher(hello_key(self.vehicle_id))
+            self._pub_hello = s.declare_publisher(hello_key(self.vehicle_id),
+                                                  express=self.express)
             self._entities.append(self._pub_hello)
             self._entities.append(s.liveliness().declare_token(alive_key(self.vehicle_id)))
         except BaseException:
