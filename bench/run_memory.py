@@ -8,9 +8,9 @@ Not a test. Run from the repository root, in a network namespace of its own::
 Starts ``python -m flightstack run --scenario S --duration D --no-plots`` (this tree, and the
 source tree ``TREE`` when given, one after the other), samples ``VmRSS`` of
 ``/proc/<pid>/status`` of every ``flightstack vehicle`` / ``flightstack sitl`` child every
-0.1 s, and of the ``flightstack run`` parent itself (whose peak is its report step: gathering
-the records into ``telemetry.npz`` and ``metrics.json``), and prints each process's peak and
-their median per kind.
+0.1 s (bench/proctree.py), and of the ``flightstack run`` parent itself (whose peak is its
+report step: gathering the records into ``telemetry.npz`` and ``metrics.json``), and prints
+each process's peak and their median per kind.
 """
 
 from __future__ import annotations
@@ -18,47 +18,15 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from proctree import run_tree  # noqa: E402
+
 HERE = Path(__file__).resolve().parents[1]
-
-
-def _children(root: int) -> list[int]:
-    out, todo = [], [root]
-    while todo:
-        pid = todo.pop()
-        try:
-            kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-        except OSError:
-            continue
-        out += [int(k) for k in kids]
-        todo += [int(k) for k in kids]
-    return out
-
-
-def _rss_kb(pid: int) -> int | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def _kind(pid: int) -> str | None:
-    try:
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    except OSError:
-        return None
-    for k in (b"vehicle", b"sitl"):
-        if k in argv:
-            return k.decode()
-    return None
 
 
 def measure(tree: Path, scenario: str, duration: float) -> dict[str, list[float]]:
@@ -69,30 +37,11 @@ def measure(tree: Path, scenario: str, duration: float) -> dict[str, list[float]
            repr(duration), "--no-progress", "--out", str(work / "run")]
     if tree == HERE:
         cmd.append("--no-plots")   # the tree before has no such option (and draws them)
-    p = subprocess.Popen(cmd, cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    peak: dict[int, int] = {}
-    kinds: dict[int, str] = {}
-    kinds[p.pid] = "run"
-    while p.poll() is None:
-        r = _rss_kb(p.pid)
-        if r is not None:
-            peak[p.pid] = max(peak.get(p.pid, 0), r)
-        for c in _children(p.pid):
-            k = kinds.get(c) or _kind(c)
-            if k is None:
-                continue
-            kinds[c] = k
-            r = _rss_kb(c)
-            if r is not None:
-                peak[c] = max(peak.get(c, 0), r)
-        time.sleep(0.1)
-    err = p.stderr.read().decode() if p.stderr else ""
-    if p.returncode != 0:
-        print(f"run with {tree} exited {p.returncode}: {err[-500:]}", file=sys.stderr)
-    out: dict[str, list[float]] = {"vehicle": [], "sitl": [], "run": []}
-    for pid, kb in sorted(peak.items()):
-        out[kinds[pid]].append(kb / 1024.0)
-    return out
+    tr = run_tree(cmd, env=env, cwd=work)
+    if tr.returncode != 0:
+        print(f"run with {tree} exited {tr.returncode}: {tr.stderr[-500:]}", file=sys.stderr)
+    return {k: [p.rss_peak_kb / 1024.0 for p in tr.of_kind(k)]
+            for k in ("vehicle", "sitl", "run")}
 
 
 def main(argv: list[str] | None = None) -> int:
