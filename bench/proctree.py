@@ -155,9 +155,11 @@ def _sample(pid: int, procs: dict[int, Proc], t: float) -> None:
     p = procs.get(pid)
     if p is None:
         p = procs[pid] = Proc(pid, None, first_seen_s=t)
-    if p.kind is None:   # (a child seen between fork and exec still shows its parent's argv)
-        p.kind = kind(pid)
-        p.vehicle = vehicle_id(pid) if p.kind == "vehicle" else None
+    # read at every sample: a child seen between its fork and its exec shows its parent's argv
+    k = kind(pid)
+    if k is not None:
+        p.kind = k
+        p.vehicle = vehicle_id(pid) if k == "vehicle" else None
     c = cpu_s(pid)
     if c is None:
         return
