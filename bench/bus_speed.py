@@ -6,7 +6,9 @@
 2. `Bus` round trips, two peers in one process on loopback (publish -> wait_for -> publish ->
    wait_for), `rx="callback"` vs `rx="ring"`, interleaved in rounds so that machine load hits
    both alike: median and p99 round-trip time, CPU per publish+receive (`time.process_time`,
-   both sides' Python and Zenoh threads).
+   both sides' Python and Zenoh threads) and context switches per publish+receive
+   (`getrusage(RUSAGE_SELF)` voluntary + involuntary: every thread of this process, both
+   peers).
 
 Opens Zenoh sessions on 127.0.0.1 (ports 17650-17651): run it in a private network namespace
 when others share the machine:
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import statistics
 import struct
 import sys
@@ -73,13 +76,19 @@ def _wait_all(buses, timeout_s: float) -> bool:
     return all(res)
 
 
-def round_trips(rx: str, n: int, key: BusKey, seq0: int) -> tuple[list[float], float]:
+def _ctx() -> int:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_nvcsw + ru.ru_nivcsw
+
+
+def round_trips(rx: str, n: int, key: BusKey, seq0: int) -> tuple[list[float], float, float]:
     with Bus(0, loopback_peer_config(0, 2, BASE_PORT), [1], key=key, rx=rx) as a, \
             Bus(1, loopback_peer_config(1, 2, BASE_PORT), [0], key=key, rx=rx) as b:
         if not _wait_all([a, b], 10.0):
             raise RuntimeError("peers did not meet")
         rtts = []
         cpu0 = time.process_time()
+        ctx0 = _ctx()
         for k in range(seq0, seq0 + n):
             t0 = time.perf_counter()
             a.publish(_msg(0, k))
@@ -88,9 +97,10 @@ def round_trips(rx: str, n: int, key: BusKey, seq0: int) -> tuple[list[float], f
             a.wait_for(k, 2.0)
             rtts.append(time.perf_counter() - t0)
         cpu = time.process_time() - cpu0
+        ctx = _ctx() - ctx0
         if a.stats()["timeouts"] or b.stats()["timeouts"]:
             raise RuntimeError(f"{rx}: a wait timed out")
-    return rtts, cpu / (2 * n)
+    return rtts, cpu / (2 * n), ctx / (2 * n)
 
 
 def main(argv=None) -> int:
@@ -103,26 +113,28 @@ def main(argv=None) -> int:
     print(f"codec per frame (encode + decode): v1 {c['v1_us']:.2f} us, v2 {c['v2_us']:.2f} us "
           f"(x{c['v2_us'] / c['v1_us']:.2f}); {args.frames} frames")
     key = BusKey.generate()
-    res = {"callback": ([], []), "ring": ([], [])}
+    res = {"callback": ([], [], []), "ring": ([], [], [])}
     for r in range(args.rounds):
         for rx in ("callback", "ring"):
-            rtts, cpu = round_trips(rx, args.trips, key, 0)
+            rtts, cpu, ctx = round_trips(rx, args.trips, key, 0)
             res[rx][0].extend(rtts)
             res[rx][1].append(cpu)
+            res[rx][2].append(ctx)
             print(f"  round {r + 1} {rx:8s}: median {statistics.median(rtts) * 1e3:.3f} ms",
                   flush=True)
     rows = {}
-    for rx, (rtts, cpus) in res.items():
+    for rx, (rtts, cpus, ctxs) in res.items():
         rtts.sort()
         rows[rx] = (statistics.median(rtts), rtts[int(0.99 * (len(rtts) - 1))],
-                    statistics.median(cpus))
+                    statistics.median(cpus), statistics.median(ctxs))
     print(f"\nBus round trip, 2 peers in one process, {args.rounds} x {args.trips} per mode:")
-    print(f"{'rx':10s} {'median ms':>10s} {'p99 ms':>10s} {'CPU us/msg':>11s}")
-    for rx, (med, p99, cpu) in rows.items():
-        print(f"{rx:10s} {med * 1e3:10.3f} {p99 * 1e3:10.3f} {cpu * 1e6:11.1f}")
+    print(f"{'rx':10s} {'median ms':>10s} {'p99 ms':>10s} {'CPU us/msg':>11s} "
+          f"{'ctx sw/msg':>11s}")
+    for rx, (med, p99, cpu, ctx) in rows.items():
+        print(f"{rx:10s} {med * 1e3:10.3f} {p99 * 1e3:10.3f} {cpu * 1e6:11.1f} {ctx:11.2f}")
     cb, ring = rows["callback"], rows["ring"]
     print(f"ring / callback: median x{ring[0] / cb[0]:.2f}, p99 x{ring[1] / cb[1]:.2f}, "
-          f"CPU x{ring[2] / cb[2]:.2f}")
+          f"CPU x{ring[2] / cb[2]:.2f}, context switches x{ring[3] / cb[3]:.2f}")
     return 0
 
 
