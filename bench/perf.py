@@ -293,7 +293,7 @@ def speed_table(rows: list[dict], ns: list[int]) -> list[str]:
                 cell += f" ({raw:.3g})"
             cells.append(cell)
         ratios = [_f(None if rtf(mode, n) is None or rtf(mode, 4) is None
-                     else rtf(mode, n) / rtf(mode, 4), ".2f") for n in ns if n != 4]
+                     else rtf(mode, n) / rtf(mode, 4), ".3g") for n in ns if n != 4]
         lines.append("| `" + mode + "` | " + " | ".join(cells + ratios) + " |")
     for name, a, b in (("sim / run", "sim", "run"), ("replay / run", "replay", "run"),
                        ("realtime / lockstep run", "run --realtime", "run")):
@@ -308,12 +308,13 @@ def resource_table(rows: list[dict]) -> list[str]:
     lines = ["| mode | N | sim s | wall s (command) | CPU s total (sampled / wait4) | CPU s per "
              "process: parent / SITL / vehicle median (max) | ctx switches per step: parent / "
              "SITL / vehicle median (max) | VmHWM MB: parent / SITL / vehicle median | overrun "
-             "ratio per vehicle: median (worst) | p99 jitter us: median (worst) | first step s |",
-             "|---|---:|---:|---:|---|---|---|---|---|---|---:|"]
+             "ratio per vehicle: median (worst) | p99 jitter us: median (worst) | first step s "
+             "| load avg before-after |",
+             "|---|---:|---:|---:|---|---|---|---|---|---|---:|---|"]
     for r in rows:
         if not r.get("ok"):
             lines.append(f"| `{r['mode']}` | {r['n']} | {r['duration_s']:g} | failed "
-                         f"(exit {r['returncode']}) | | | | | | | |")
+                         f"(exit {r['returncode']}) | | | | | | | | |")
             continue
         pk = r["procs"]
         top = pk.get("run") or pk.get("sim")
@@ -337,10 +338,11 @@ def resource_table(rows: list[dict]) -> list[str]:
               if r.get("overrun") else "-")
         jit = (f"{_f(_med(r['jitter_p99_us']), '.0f')} ({_f(_mx(r['jitter_p99_us']), '.0f')})"
                if r.get("jitter_p99_us") else "-")
+        load = "-" if not r.get("load") else f"{r['load'][0]:.1f}-{r['load'][1]:.1f}"
         lines.append(f"| `{r['mode']}` | {r['n']} | {r['duration_s']:g} | "
                      f"{r['command_wall_s']:.1f} | {r['sampled_cpu_s']:.1f} / "
                      f"{r['rusage']['cpu_s']:.1f} | {cpu} | {ctx} | {mem} | {ov} | {jit} | "
-                     f"{_f(r.get('first_step_s'), '.1f')} |")
+                     f"{_f(r.get('first_step_s'), '.1f')} | {load} |")
     return lines
 
 
@@ -389,6 +391,23 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def report(rows: list[dict], cold: dict | None, head: list[str], a) -> int:
+    """Print the tables; write ``a.md`` and the plot ``a.out`` when given."""
+    all_ns = sorted({r["n"] for r in rows})
+    md = list(head) + ["", "Real-time factor (simulated s / wall s); `run`: steady, from the "
+                       "first step on (`status.json`), and in brackets `metrics.json`'s (from "
+                       "before the first step):", ""]
+    md += speed_table(rows, all_ns) + [""] + resource_table(rows) + [""] + cold_lines(cold)
+    text = "\n".join(md)
+    print("\n" + text)
+    if a.md:
+        a.md.write_text(text + "\n")
+    if a.out:
+        plot(rows, a.out, a.title or "flightstack")
+    return 0 if all(r["ok"] for r in rows) and (cold is None or (
+        cold["cold"]["ok"] and cold["warm"]["ok"])) else 1
+
+
 # --------------------------------------------------------------------------------------------
 
 def main(argv: list[str] | None = None) -> int:
@@ -408,7 +427,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="every figure as JSON")
     ap.add_argument("--scenarios", type=Path, default=None,
                     help="write the generated scenarios here (default: a temporary folder)")
+    ap.add_argument("--from-json", type=Path, default=None, metavar="FILE",
+                    help="fly nothing: print the tables (and --md, --out) of a --json file")
+    ap.add_argument("--title", default=None, help="the plot's title")
     a = ap.parse_args(argv)
+    if a.from_json:
+        saved = json.loads(a.from_json.read_text())
+        return report(saved["rows"], saved.get("cold"), saved.get("head", []), a)
     if a.quick:
         a.duration, a.cold = 0.5, False
         a.n = a.n or "4"
@@ -440,8 +465,12 @@ def main(argv: list[str] | None = None) -> int:
                                                   if "sim" in modes and n not in ns]
     for mode, n in jobs:
         dur = rt_dur if mode == "run --realtime" else a.duration
+        la = os.getloadavg()[0]
         r = fly(mode, scns[n], n, dur, work, env)
+        r["load"] = [la, os.getloadavg()[0]]   # 1-minute load average before and after
         rows.append(r)
+        if a.json:   # as it goes: a bench stopped half-way keeps what it measured
+            a.json.write_text(json.dumps({"rows": rows}, indent=1, default=str) + "\n")
         if r["ok"]:
             print(f"{mode:15s} N={n:3d} {dur:g} s: RTF {_f(r['rtf'], '.3g')} (steady "
                   f"{_f(r['rtf_steady'], '.3g')}), command {r['command_wall_s']:.1f} s, "
@@ -451,25 +480,18 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['error'][-400:]}", flush=True)
     cold = cold_start(min(1.0, a.duration), work) if a.cold else None
     load1 = os.getloadavg()
-    all_ns = sorted({r["n"] for r in rows})
     head = [f"Machine: {os.cpu_count()} cores; load average {load0[0]:.2f} at the start, "
-            f"{load1[0]:.2f} at the end; bench {time.perf_counter() - t0:.0f} s wall; "
-            f"{a.duration:g} s simulated per command (`run --realtime`: {rt_dur:g} s)."]
-    md = head + ["", "Real-time factor (simulated s / wall s); `run`: steady, from the first "
-                 "step on (`status.json`), and in brackets `metrics.json`'s (from before the "
-                 "first step):", ""]
-    md += speed_table(rows, all_ns) + [""] + resource_table(rows) + [""] + cold_lines(cold)
-    text = "\n".join(md)
-    print("\n" + text)
-    if a.md:
-        a.md.write_text(text + "\n")
+            f"{load1[0]:.2f} at the end (each command's in the JSON); bench "
+            f"{time.perf_counter() - t0:.0f} s wall; {a.duration:g} s simulated per command "
+            f"(`run --realtime`: {rt_dur:g} s)."]
     if a.json:
         a.json.write_text(json.dumps({"rows": rows, "cold": cold, "load": [load0, load1],
+                                      "head": head, "duration_s": a.duration,
                                       "scenarios": {n: str(p) for n, p in scns.items()}},
                                      indent=1, default=str) + "\n")
-    if a.out:
-        plot(rows, a.out, f"flightstack, {a.duration:g} s per command, load {load0[0]:.1f}"
-             f"-{load1[0]:.1f} on {os.cpu_count()} cores")
+    a.title = a.title or (f"flightstack, {a.duration:g} s per command, load {load0[0]:.1f}"
+                          f"-{load1[0]:.1f} on {os.cpu_count()} cores")
+    report(rows, cold, head, a)
     shutil.rmtree(work, ignore_errors=True)
     return 0 if all(r["ok"] for r in rows) and (cold is None or (
         cold["cold"]["ok"] and cold["warm"]["ok"])) else 1
