@@ -4,10 +4,12 @@
    no tag; what the bus did before authentication) vs wire v2 (`encode_state` + `decode_state`:
    HMAC-SHA256 tag, plausibility checks);
 2. `Bus` round trips, two peers in one process on loopback (publish -> wait_for -> publish ->
-   wait_for), `rx="callback"` vs `rx="ring"` vs `express=True` (callback mode, the publishers
-   put each sample on the wire at once instead of batching), interleaved in rounds so that machine load hits
-   both alike: median and p99 round-trip time, CPU per publish+receive (`time.process_time`,
-   both sides' Python and Zenoh threads).
+   wait_for), `rx="callback"` vs `rx="ring"` vs `express=True` (callback mode, the
+   publishers put each sample on the wire at once instead of batching), interleaved in rounds
+   so that machine load hits all alike: median and p99 round-trip time, CPU per
+   publish+receive (`time.process_time`, both sides' Python and Zenoh threads) and context
+   switches per publish+receive (`getrusage(RUSAGE_SELF)` voluntary + involuntary: every
+   thread of this process, both peers).
 
 Opens Zenoh sessions on 127.0.0.1 (ports 17650-17651): run it in a private network namespace
 when others share the machine:
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import statistics
 import struct
 import sys
@@ -74,8 +77,13 @@ def _wait_all(buses, timeout_s: float) -> bool:
     return all(res)
 
 
+def _ctx() -> int:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_nvcsw + ru.ru_nivcsw
+
+
 def round_trips(rx: str, n: int, key: BusKey, seq0: int,
-                express: bool = False) -> tuple[list[float], float]:
+                express: bool = False) -> tuple[list[float], float, float]:
     with Bus(0, loopback_peer_config(0, 2, BASE_PORT), [1], key=key, rx=rx,
              express=express) as a, \
             Bus(1, loopback_peer_config(1, 2, BASE_PORT), [0], key=key, rx=rx,
@@ -84,6 +92,7 @@ def round_trips(rx: str, n: int, key: BusKey, seq0: int,
             raise RuntimeError("peers did not meet")
         rtts = []
         cpu0 = time.process_time()
+        ctx0 = _ctx()
         for k in range(seq0, seq0 + n):
             t0 = time.perf_counter()
             a.publish(_msg(0, k))
@@ -92,9 +101,10 @@ def round_trips(rx: str, n: int, key: BusKey, seq0: int,
             a.wait_for(k, 2.0)
             rtts.append(time.perf_counter() - t0)
         cpu = time.process_time() - cpu0
+        ctx = _ctx() - ctx0
         if a.stats()["timeouts"] or b.stats()["timeouts"]:
             raise RuntimeError(f"{rx}: a wait timed out")
-    return rtts, cpu / (2 * n)
+    return rtts, cpu / (2 * n), ctx / (2 * n)
 
 
 def main(argv=None) -> int:
@@ -109,28 +119,30 @@ def main(argv=None) -> int:
     key = BusKey.generate()
     variants = {"callback": ("callback", False), "ring": ("ring", False),
                 "express": ("callback", True)}
-    res = {name: ([], []) for name in variants}
+    res = {name: ([], [], []) for name in variants}
     for r in range(args.rounds):
         for name, (rx, express) in variants.items():
-            rtts, cpu = round_trips(rx, args.trips, key, 0, express)
+            rtts, cpu, ctx = round_trips(rx, args.trips, key, 0, express)
             res[name][0].extend(rtts)
             res[name][1].append(cpu)
+            res[name][2].append(ctx)
             print(f"  round {r + 1} {name:8s}: median {statistics.median(rtts) * 1e3:.3f} ms",
                   flush=True)
     rows = {}
-    for rx, (rtts, cpus) in res.items():
+    for rx, (rtts, cpus, ctxs) in res.items():
         rtts.sort()
         rows[rx] = (statistics.median(rtts), rtts[int(0.99 * (len(rtts) - 1))],
-                    statistics.median(cpus))
+                    statistics.median(cpus), statistics.median(ctxs))
     print(f"\nBus round trip, 2 peers in one process, {args.rounds} x {args.trips} per mode:")
-    print(f"{'rx':10s} {'median ms':>10s} {'p99 ms':>10s} {'CPU us/msg':>11s}")
-    for rx, (med, p99, cpu) in rows.items():
-        print(f"{rx:10s} {med * 1e3:10.3f} {p99 * 1e3:10.3f} {cpu * 1e6:11.1f}")
+    print(f"{'rx':10s} {'median ms':>10s} {'p99 ms':>10s} {'CPU us/msg':>11s} "
+          f"{'ctx sw/msg':>11s}")
+    for rx, (med, p99, cpu, ctx) in rows.items():
+        print(f"{rx:10s} {med * 1e3:10.3f} {p99 * 1e3:10.3f} {cpu * 1e6:11.1f} {ctx:11.2f}")
     cb = rows["callback"]
     for name in ("ring", "express"):
         r = rows[name]
         print(f"{name} / callback: median x{r[0] / cb[0]:.2f}, p99 x{r[1] / cb[1]:.2f}, "
-              f"CPU x{r[2] / cb[2]:.2f}")
+              f"CPU x{r[2] / cb[2]:.2f}, context switches x{r[3] / cb[3]:.2f}")
     return 0
 
 
