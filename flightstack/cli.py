@@ -254,10 +254,12 @@ def _sim(args: argparse.Namespace, sigs) -> int:
 
     scenario = load_scenario(args.scenario)
     out = _default_out(args, scenario.name)
-    from flightstack.run import _check_out_dir
+    # (not from flightstack.run: that imports the SITL server, pymavlink and the HIL codecs,
+    # none of which `sim` uses)
     from flightstack.sim import run_sim
+    from flightstack.telemetry import check_out_dir
 
-    _check_out_dir(Path(out))
+    check_out_dir(Path(out))
 
     if args.firmware:
         from flightstack.replay import run_replay

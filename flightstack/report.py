@@ -30,7 +30,7 @@ AXES = ("x", "y", "z")
 
 def _fig(nrows: int, ncols: int = 1, size: tuple[float, float] = (9.0, 7.0),
          **kw: object) -> tuple[Figure, np.ndarray]:
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    fig = Figure(figsize=size, dpi=DPI)
     FigureCanvasAgg(fig)
     axs = fig.subplots(nrows, ncols, squeeze=False, **kw)
     return fig, axs
@@ -39,6 +39,84 @@ def _fig(nrows: int, ncols: int = 1, size: tuple[float, float] = (9.0, 7.0),
 def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     return path
+
+
+#: Space left between a figure's edge and the outermost label, tick label or legend [in].
+EDGE_PAD_IN = 0.08
+#: Space between two neighbouring axes' decorations (labels, titles, tick labels) [in].
+GAP_PAD_IN = 0.12
+#: Space between the suptitle and the top row's decorations [in].
+SUPTITLE_PAD_IN = 0.08
+
+
+def fit_layout(fig: Figure) -> Figure:
+    """Place a figure's grid of axes so that nothing is clipped or overlapping: the margins
+    and the gaps between the rows and the columns are measured from what each axes has around
+    it (tick labels, axis labels, title, a legend placed outside the axes: ``_legend``), then
+    set once with ``subplots_adjust``. A legend inside its axes takes no room; one outside
+    (:data:`LEGEND_OUTSIDE_GID`, to the right) widens the right margin of its column.
+
+    Why not matplotlib's constrained layout: it measures the tight box of every artist of every
+    axes, the curves included, in a draw pass of its own (40 % of a figure's time, profiled);
+    this measures the decorations only (the curves lie inside the axes). Called once a figure
+    is complete (its labels, titles and legends set); for axes in one ``GridSpec`` (every
+    figure here). Returns ``fig``.
+    """
+    axes = [ax for ax in fig.axes if ax.get_visible() and ax.get_subplotspec() is not None]
+    if not axes:
+        return fig
+    renderer = fig.canvas.get_renderer()
+    dpi = fig.dpi
+    w_in, h_in = fig.get_size_inches()
+    grid = axes[0].get_subplotspec().get_gridspec()
+    nrows, ncols = grid.get_geometry()
+    # How far each axes' decorations reach beyond its frame, per side [in].
+    left = np.zeros(ncols)
+    right = np.zeros(ncols)
+    top = np.zeros(nrows)
+    bottom = np.zeros(nrows)
+    for ax in axes:
+        spec = ax.get_subplotspec()
+        tight = ax.get_tightbbox(renderer, bbox_extra_artists=[], for_layout_only=True)
+        frame = ax.get_window_extent(renderer)
+        x1 = tight.x1
+        leg = ax.get_legend()
+        if leg is not None and leg.get_gid() == LEGEND_OUTSIDE_GID:
+            # beside the axes, hanging down over the rows below: only its width counts
+            x1 = max(x1, leg.get_window_extent(renderer).x1)
+        left[spec.colspan.start] = max(left[spec.colspan.start], (frame.x0 - tight.x0) / dpi)
+        right[spec.colspan.stop - 1] = max(right[spec.colspan.stop - 1],
+                                           (x1 - frame.x1) / dpi)
+        top[spec.rowspan.start] = max(top[spec.rowspan.start], (tight.y1 - frame.y1) / dpi)
+        bottom[spec.rowspan.stop - 1] = max(bottom[spec.rowspan.stop - 1],
+                                            (frame.y0 - tight.y0) / dpi)
+    m_left = left[0] + EDGE_PAD_IN
+    m_right = right[-1] + EDGE_PAD_IN
+    m_bottom = bottom[-1] + EDGE_PAD_IN
+    m_top = top[0] + EDGE_PAD_IN
+    sup = fig._suptitle
+    if sup is not None and sup.get_text():
+        m_top = (1.0 - sup.get_position()[1]) * h_in + \
+            sup.get_window_extent(renderer).height / dpi + SUPTITLE_PAD_IN + top[0]
+    if ncols == 1:
+        # A title is centred over its axes (an equal-aspect one too): the column's centre
+        # must be half the widest title from either edge (the legend outside may push the
+        # axes and its title to the left).
+        half = max(ax.title.get_window_extent(renderer).width / dpi / 2.0
+                   for ax in axes) + EDGE_PAD_IN
+        centre = (m_left + w_in - m_right) / 2.0
+        if centre < half:
+            m_left += 2.0 * (half - centre)
+        elif w_in - centre < half:
+            m_right += 2.0 * (half - (w_in - centre))
+    gap_w = max([right[c] + left[c + 1] for c in range(ncols - 1)] or [0.0]) + GAP_PAD_IN
+    gap_h = max([bottom[r] + top[r + 1] for r in range(nrows - 1)] or [0.0]) + GAP_PAD_IN
+    ax_w = (w_in - m_left - m_right - (ncols - 1) * gap_w) / ncols
+    ax_h = (h_in - m_top - m_bottom - (nrows - 1) * gap_h) / nrows
+    fig.subplots_adjust(left=m_left / w_in, right=1.0 - m_right / w_in,
+                        bottom=m_bottom / h_in, top=1.0 - m_top / h_in,
+                        wspace=gap_w / ax_w, hspace=gap_h / ax_h)
+    return fig
 
 
 def _colour(i: int) -> str:
@@ -51,6 +129,8 @@ def _label(i: int) -> str:
 
 #: A legend with more entries than this goes outside the axes (right), so it covers no curve.
 LEGEND_INSIDE_MAX = 8
+#: The ``gid`` of a legend placed outside its axes (:func:`fit_layout` makes room for it).
+LEGEND_OUTSIDE_GID = "legend-outside"
 #: Above this many curves in a distance panel, the curves are drawn light and unlabelled, with
 #: their minimum envelope and the closest pair's curve on top.
 DIST_CURVES_MAX = 10
@@ -60,8 +140,9 @@ def _legend(ax: object, n_entries: int, outside: bool = False) -> None:
     if n_entries <= LEGEND_INSIDE_MAX and not outside:
         ax.legend(fontsize="small", loc="best")
         return
-    ax.legend(fontsize="small", ncol=max(1, (n_entries + 17) // 18), loc="upper left",
-              bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    leg = ax.legend(fontsize="small", ncol=max(1, (n_entries + 17) // 18), loc="upper left",
+                    bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    leg.set_gid(LEGEND_OUTSIDE_GID)
 
 
 def _swarm_limits(tel: Mapping[str, np.ndarray], pad: float) -> tuple[np.ndarray, np.ndarray]:
@@ -137,7 +218,7 @@ def trajectories_3d(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], o
 
 def trajectories_3d_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) -> Figure:
     """The figure of :func:`trajectories_3d`."""
-    fig = Figure(figsize=(9.0, 7.0), dpi=DPI, layout="constrained")
+    fig = Figure(figsize=(9.0, 7.0), dpi=DPI)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(projection="3d")
     _draw_paths(ax, tel, (0, 1, 2))
@@ -172,7 +253,7 @@ def trajectories_3d_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, obj
     ax.set_zlabel("z (up), m")
     ax.set_title(_title(meta, "Trajectories (equal axes)"))
     _legend(ax, tel["p_W"].shape[1] + n_extra)
-    return fig
+    return fit_layout(fig)
 
 
 def _profile(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path,
@@ -223,7 +304,7 @@ def profile_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], c0
     ax.set_title(_title(meta, f"Trajectories, {name} profile"))
     ax.grid(True, alpha=0.3)
     _legend(ax, tel["p_W"].shape[1] + n_extra)
-    return fig
+    return fit_layout(fig)
 
 
 def profile_xz(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
@@ -265,7 +346,7 @@ def formation_errors(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
     _legend(axs[0, 0], e.shape[1])
     fig.suptitle(_title(meta, "Formation errors X_i - X_t - h_i, psi_i - psi_d"
                         " (dotted: end of settle window)"))
-    return _save(fig, out)
+    return _save(fit_layout(fig), out)
 
 
 def _per_axis(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path,
@@ -285,7 +366,7 @@ def _per_axis(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Pa
     _legend(axs[0, 0], a.shape[1])
     note = " (solid: applied, dashed: commanded)" if commanded is not None else ""
     fig.suptitle(_title(meta, what + note))
-    return _save(fig, out)
+    return _save(fit_layout(fig), out)
 
 
 def forces(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
@@ -327,7 +408,7 @@ def rotor_speeds(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out:
         axs[nrows - 1, c].set_xlabel("t, s")
     _legend(axs[0, 0], w.shape[2])
     fig.suptitle(_title(meta, "Rotor speeds (dashed: commanded, red dotted: limits)"))
-    return _save(fig, out)
+    return _save(fit_layout(fig), out)
 
 
 def distances(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
@@ -386,7 +467,7 @@ def distances_figure(tel: Mapping[str, np.ndarray], meta: Mapping[str, object]) 
         _legend(ax, n_entries, outside=envelope)
     axs[2, 0].set_xlabel("t, s")
     fig.suptitle(_title(meta, "Distances (dashed: sensing radius, dotted: danger radius)"))
-    return fig
+    return fit_layout(fig)
 
 
 def observer_errors(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
@@ -410,7 +491,7 @@ def observer_errors(tel: Mapping[str, np.ndarray], meta: Mapping[str, object],
     axs[2, 1].set_xlabel("t, s")
     _legend(axs[0, 0], ef.shape[1])
     fig.suptitle(_title(meta, "Disturbance observer errors"))
-    return _save(fig, out)
+    return _save(fit_layout(fig), out)
 
 
 def potential(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Path) -> Path:
@@ -432,7 +513,7 @@ def potential(tel: Mapping[str, np.ndarray], meta: Mapping[str, object], out: Pa
         ax.grid(True, alpha=0.3)
     _legend(axs[0, 0], 1)
     _legend(axs[1, 0], sigma.shape[1])
-    return _save(fig, out)
+    return _save(fit_layout(fig), out)
 
 
 Plot = Callable[[Mapping[str, np.ndarray], Mapping[str, object], Path], Path]

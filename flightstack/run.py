@@ -43,6 +43,7 @@ from flightstack.record import (
     load_record,
     read_record,
 )
+from flightstack.telemetry import check_out_dir as _check_out_dir
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ, TRUTH_REC
 
 #: The per-run swarm key `run` draws when none is given (hex, mode 0600; docs/security.md).
@@ -174,20 +175,6 @@ def _say_kept(out: Path, n: int) -> None:
         held.append(f"{f.name}: t = 0 .. {t[-1]:.2f} s" if len(t) else f"{f.name}: empty")
     print(f"records kept as written ({'; '.join(held)}); no metrics.json: free space on "
           f"that disk, then run `flightstack report {out}`", file=sys.stderr, flush=True)
-
-
-def _check_out_dir(out: Path) -> None:
-    """Raise ConfigError unless ``out`` is (or can be made) a writable directory."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError("--out", "out", str(out), "exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".flightstack-write-test"
-        probe.write_bytes(b"x")
-        probe.unlink()
-    except OSError as exc:
-        raise ConfigError("--out", "out", str(out),
-                          f"cannot write there: {exc.strerror or exc}") from None
 
 
 def _mem_available_mb() -> float | None:

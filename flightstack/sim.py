@@ -98,7 +98,6 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     """
     from flightstack.gather import run_meta
     from flightstack.metrics import compute_metrics, write_metrics
-    from flightstack.report import start_figures
     from flightstack.telemetry import as_stored, save_telemetry
 
     if ideal_force:
@@ -139,8 +138,11 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
         meta["stop_reason"] = f"interrupted ({stopped})"
     # the plots are drawn by worker processes while the telemetry is written, from the same
     # arrays and the meta as meta.json will hold it (what `flightstack report DIR` reads)
-    pending = start_figures(tel, as_stored(meta),
-                            out) if plots and stopped is None else None
+    pending = None
+    if plots and stopped is None:
+        from flightstack.report import start_figures   # (matplotlib: not for --no-plots)
+
+        pending = start_figures(tel, as_stored(meta), out)
     save_telemetry(out, tel, meta, csv=csv)
     metrics = compute_metrics(tel, meta)
     metrics["completed"] = info["ok"] and stopped is None

@@ -180,6 +180,22 @@ def _check(tel: Mapping[str, object], where: str) -> dict[str, np.ndarray]:
     return out
 
 
+def check_out_dir(out: Path) -> None:
+    """Raise ConfigError unless ``out`` is (or can be made) a writable directory (the run
+    folder of ``sim`` and ``run``, checked before anything is flown)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError("--out", "out", str(out), "exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".flightstack-write-test"
+        probe.write_bytes(b"x")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError("--out", "out", str(out),
+                          f"cannot write there: {exc.strerror or exc}") from None
+
+
 def save_telemetry(run_dir: str | Path, tel: Mapping[str, np.ndarray],
                    meta: Mapping[str, object], csv: bool = False) -> Path:
     """Write ``telemetry.npz`` (compressed), ``meta.json`` and, with ``csv``, ``telemetry.csv``.
@@ -194,11 +210,32 @@ def save_telemetry(run_dir: str | Path, tel: Mapping[str, np.ndarray],
     run_dir.mkdir(parents=True, exist_ok=True)
     arrays = _check(tel, str(run_dir / TELEMETRY_NPZ))
     npz_path = run_dir / TELEMETRY_NPZ
-    np.savez_compressed(npz_path, **arrays)
+    write_npz(npz_path, arrays)
     write_json(run_dir / META_JSON, dict(meta))
     if csv:
         write_csv(run_dir / TELEMETRY_CSV, arrays)
     return npz_path
+
+
+#: zlib level of ``telemetry.npz``'s members. ``np.savez_compressed`` uses zlib's default (6);
+#: level 1 writes the 90 s paper flight's telemetry in a fraction of the time for a slightly
+#: larger file (docs/performance.md, "The whole `flightstack sim` command").
+NPZ_COMPRESS_LEVEL = 1
+
+
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray],
+              level: int = NPZ_COMPRESS_LEVEL) -> Path:
+    """Write ``arrays`` as a compressed ``.npz``: a zip archive of one ``NAME.npy`` member per
+    array (numpy's format, no pickles), deflated at zlib ``level``, what ``np.savez_compressed``
+    writes at its fixed level; ``np.load`` reads it."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=level) as zf:
+        for name, a in arrays.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(a), allow_pickle=False)
+    return Path(path)
 
 
 def csv_columns(tel: Mapping[str, np.ndarray]) -> tuple[list[str], np.ndarray]:

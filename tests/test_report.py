@@ -198,3 +198,48 @@ def test_profile_draws_obstacle_circles_and_3d_has_equal_aspect():
     aspect = np.asarray(ax.get_box_aspect(), float)
     np.testing.assert_allclose(aspect / aspect.max(), ranges / ranges.max(), rtol=1e-6)
     assert ax.get_xlim()[1] < 100.0  # the far obstacle did not stretch the view
+
+
+@pytest.mark.parametrize("n", [4, 16])
+def test_legends_titles_and_labels_lie_inside_the_canvas(tmp_path, monkeypatch, n):
+    """GIVEN N = 4 and N = 16 vehicles (16: the legends go outside the axes, to the right)
+    WHEN every figure is drawn THEN each legend, axes title and axis label lies inside the
+    figure's canvas (nothing clipped by the fixed layout, report.fit_layout)."""
+    import flightstack.report as report
+
+    drawn = {}
+    save = report._save
+
+    def keeping(fig, path):
+        drawn[path.name] = fig
+        return save(fig, path)
+
+    monkeypatch.setattr(report, "_save", keeping)
+    tel, meta = random_telemetry(n, 60)
+    save_telemetry(tmp_path, tel, meta, csv=False)
+    draw_report(tmp_path, workers=1)
+    assert sorted(drawn) == sorted(FIGURES)
+    outside = 0
+    for name, fig in drawn.items():
+        renderer = fig.canvas.get_renderer()
+        canvas = fig.bbox
+        for ax in fig.axes:
+            if not ax.get_visible():
+                continue
+            parts = [ax.title, ax.xaxis.label, ax.yaxis.label]
+            leg = ax.get_legend()
+            if leg is not None:
+                parts.append(leg)
+                outside += leg.get_window_extent(renderer).x0 >= \
+                    ax.get_window_extent(renderer).x1
+            for part in parts:
+                if isinstance(part, report.Figure) or not part.get_visible():
+                    continue
+                box = part.get_window_extent(renderer)
+                if box.width == 0:   # an empty title or label
+                    continue
+                assert (box.x0 >= canvas.x0 and box.x1 <= canvas.x1 and box.y0 >= canvas.y0
+                        and box.y1 <= canvas.y1), (name, getattr(part, "get_text",
+                                                                 lambda: "legend")(), box)
+    # 16 vehicles put the legends of the per-vehicle figures outside their axes
+    assert (outside > 0) == (n == 16)
