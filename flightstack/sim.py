@@ -140,7 +140,7 @@ def run_sim(scenario, out_dir, *, duration_s=None, dt_control_s=None, variant=No
     # arrays and the meta as meta.json will hold it (what `flightstack report DIR` reads)
     pending = None
     if plots and stopped is None:
-        from flightstack.report import start_figures   # (matplotlib: not for --no-plots)
+        from flightstack.report import start_figures  # (matplotlib: not for --no-plots)
 
         pending = start_figures(tel, as_stored(meta), out)
     save_telemetry(out, tel, meta, csv=csv)
