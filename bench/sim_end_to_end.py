@@ -17,8 +17,10 @@ variant alike), ``--reps`` times each:
 
 Every variant first flies 0.5 s untimed (numba's disk cache warm for its tree). Prints the
 median wall time of each, the ratios to ``before`` (or to ``--csv``), the kernel's own
-``wall_s`` (meta.json) and whether the telemetry of every variant is bit-identical
-(``np.array_equal`` over every series of ``telemetry.npz``).
+``wall_s`` (meta.json), the CPU seconds of the command and its plot workers (user + system,
+``RUSAGE_CHILDREN``: the work done, less sensitive to the machine's load than the wall time)
+and whether the telemetry of every variant is bit-identical (``np.array_equal`` over every
+series of ``telemetry.npz``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -39,12 +42,26 @@ import numpy as np
 HERE = Path(__file__).resolve().parents[1]
 
 
-def _cmd(tree: Path, args: list[str], work: Path) -> float:
+#: CPU seconds (user + system) of each command and the processes it waited for (the plot
+#: workers), by variant: less sensitive to the machine's load than the wall time.
+CPU_S: dict[str, list[float]] = {}
+
+
+def _cpu_children() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _cmd(tree: Path, args: list[str], work: Path, name: str | None = None) -> float:
     env = dict(os.environ, PYTHONPATH=str(tree))
+    c0 = _cpu_children()
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "flightstack", *args], cwd=work, env=env, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    if name is not None:
+        CPU_S.setdefault(name, []).append(_cpu_children() - c0)
+    return wall
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,10 +95,10 @@ def main(argv: list[str] | None = None) -> int:
         for name, tree, extra in variants:
             out = work / f"{name.strip('-')}-{rep}"
             shutil.rmtree(out, ignore_errors=True)
-            walls[name].append(_cmd(tree, [*sim, "--out", str(out), *extra], work))
+            walls[name].append(_cmd(tree, [*sim, "--out", str(out), *extra], work, name))
             kernel_s[name].append(json.loads((out / "meta.json").read_text())["wall_s"])
             if name == "--no-plots":
-                walls["report"].append(_cmd(HERE, ["report", str(out)], work))
+                walls["report"].append(_cmd(HERE, ["report", str(out)], work, "report"))
         print(f"rep {rep + 1}/{a.reps}: " + ", ".join(
             f"{k} {v[-1]:.2f} s" for k, v in walls.items()), flush=True)
 
@@ -89,10 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     med = {k: statistics.median(v) for k, v in walls.items()}
     print(f"\nflightstack sim --scenario {a.scenario} --duration {a.duration:g}, "
           f"median of {a.reps}, wall s of the whole command (fresh process each)")
-    print(f"{'variant':12s}{'wall s':>9s}{'/ ' + ref:>12s}{'kernel s':>10s}  runs")
+    cpu = {k: statistics.median(v) for k, v in CPU_S.items()}
+    print(f"{'variant':12s}{'wall s':>9s}{'/ ' + ref:>12s}{'kernel s':>10s}{'cpu s':>8s}"
+          f"{'/ ' + ref:>12s}  runs (wall s)")
     for k, m in med.items():
         ks = f"{statistics.median(kernel_s[k]):10.2f}" if k in kernel_s else f"{'-':>10s}"
-        print(f"{k:12s}{m:9.2f}{m / med[ref]:12.2f}{ks}  "
+        print(f"{k:12s}{m:9.2f}{m / med[ref]:12.2f}{ks}{cpu[k]:8.2f}{cpu[k] / cpu[ref]:12.2f}  "
               + ", ".join(f"{w:.2f}" for w in walls[k]))
 
     files = sorted(work.glob("*/telemetry.npz"))
