@@ -377,3 +377,118 @@ def apf_gradient_rates(p_W, v_W, p_t, v_t, obs, v_o, params):
             for k in range(3):
                 dgrad_o[i, k] += rio[k]
     return dgrad_f, dgrad_t, dgrad_o
+
+
+# --- one vehicle's row, in O(N) -------------------------------------------------------------
+# A vehicle's position step (distributed.vehicle_position_step) needs only its own row of the
+# fields above; computing every row costs O(N^2) per vehicle, O(N^3) per swarm step. These
+# add the same pair terms in the same order as the swarm functions do into row i (pairs
+# (j, i) with j < i subtracted, then (i, j) with j > i added), so they equal those rows bit for
+# bit (tests/test_apf.py).
+
+def apf_gradients_row(i, p_W, p_t, obs, params):  # noqa: N803 - frame suffix
+    """Row ``i`` of :func:`apf_gradients` (Eq. (16)): ``(grad_F[i], grad_T[i], grad_O[i])``."""
+    n = p_W.shape[0]
+    g_f = np.zeros(3)
+    g_o = np.zeros(3)
+    e = np.zeros(3)
+    for j in range(n):
+        if j == i:
+            continue
+        if j < i:
+            for k in range(3):
+                e[k] = p_W[j, k] - p_W[i, k]
+        else:
+            for k in range(3):
+                e[k] = p_W[i, k] - p_W[j, k]
+        # K_F (X_a - X_b) g_ab, pair (a, b) = (min, max) of (i, j)            (14), (16)
+        gab = apf_pair_gradient(e, 0.0, params.d_uav, params.delta_uav, params.kappa_uav)
+        for k in range(3):
+            # grad_{X_b} U_ab = -grad_{X_a} U_ab                                 (13)
+            if j < i:
+                g_f[k] -= gab[k]
+            else:
+                g_f[k] += gab[k]
+    for k in range(3):
+        e[k] = p_W[i, k] - p_t[k]
+    # K_T (X_i - X_t) g_it(||X_i - X_t||)                                       (16)
+    g_t = apf_pair_gradient(e, 0.0, params.d_leader, params.delta_leader, params.kappa_leader)
+    for m in range(obs.shape[0]):
+        for k in range(3):
+            e[k] = p_W[i, k] - obs[m, k]
+        # sum_o K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||                       (16)
+        gio = apf_pair_gradient(e, obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs)
+        for k in range(3):
+            g_o[k] += gio[k]
+    return g_f, g_t, g_o
+
+
+def apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, v_o, params):  # noqa: N803
+    """Row ``i`` of :func:`apf_gradient_rates`: ``(dgrad_F[i], dgrad_T[i], dgrad_O[i])``."""
+    n = p_W.shape[0]
+    d_f = np.zeros(3)
+    d_o = np.zeros(3)
+    e = np.zeros(3)
+    e_dot = np.zeros(3)
+    for j in range(n):
+        if j == i:
+            continue
+        a, b = (j, i) if j < i else (i, j)
+        for k in range(3):
+            e[k] = p_W[a, k] - p_W[b, k]
+            e_dot[k] = v_W[a, k] - v_W[b, k]
+        # d/dt [K_F (X_a - X_b) g_ab]
+        rab = apf_pair_gradient_rate(e, e_dot, 0.0, params.d_uav, params.delta_uav,
+                                     params.kappa_uav)
+        for k in range(3):
+            # d/dt grad_{X_b} U_ab = -d/dt grad_{X_a} U_ab                       (13)
+            if j < i:
+                d_f[k] -= rab[k]
+            else:
+                d_f[k] += rab[k]
+    for k in range(3):
+        e[k] = p_W[i, k] - p_t[k]
+        e_dot[k] = v_W[i, k] - v_t[k]
+    # d/dt [K_T (X_i - X_t) g_it]
+    d_t = apf_pair_gradient_rate(e, e_dot, 0.0, params.d_leader, params.delta_leader,
+                                 params.kappa_leader)
+    for m in range(obs.shape[0]):
+        for k in range(3):
+            e[k] = p_W[i, k] - obs[m, k]
+            e_dot[k] = v_W[i, k] - v_o[k]
+        # d/dt sum_o [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
+        rio = apf_pair_gradient_rate(e, e_dot, obs[m, 3], params.d_obs, params.delta_obs,
+                                     params.kappa_obs)
+        for k in range(3):
+            d_o[k] += rio[k]
+    return d_f, d_t, d_o
+
+
+def apf_distances_row(i, p_W, p_t, obs):  # noqa: N803
+    """Row ``i`` of :func:`apf_distances`: ``(d_uav[i] (N,), d_leader[i], d_obs[i])``."""
+    n = p_W.shape[0]
+    d_uav = np.zeros(n)
+    for j in range(n):
+        if j == i:
+            continue
+        a, b = (j, i) if j < i else (i, j)
+        dx = p_W[a, 0] - p_W[b, 0]
+        dy = p_W[a, 1] - p_W[b, 1]
+        dz = p_W[a, 2] - p_W[b, 2]
+        # ||X_i - X_j||
+        d_uav[j] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    dx = p_W[i, 0] - p_t[0]
+    dy = p_W[i, 1] - p_t[1]
+    dz = p_W[i, 2] - p_t[2]
+    # ||X_i - X_t||
+    d_leader = np.sqrt(dx * dx + dy * dy + dz * dz)
+    d_obs = np.inf
+    for m in range(obs.shape[0]):
+        dx = p_W[i, 0] - obs[m, 0]
+        dy = p_W[i, 1] - obs[m, 1]
+        dz = p_W[i, 2] - obs[m, 2]
+        # s_i = min_o ||X_i - X_o|| - r_o
+        s_im = np.sqrt(dx * dx + dy * dy + dz * dz) - obs[m, 3]
+        if s_im < d_obs:
+            d_obs = s_im
+    return d_uav, d_leader, d_obs

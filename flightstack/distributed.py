@@ -33,10 +33,9 @@ import numpy as np
 
 from flightstack.apf import (
     APFParams,
-    apf_distances,
-    apf_gradient_rates,
-    apf_gradients,
-    apf_potential,
+    apf_distances_row,
+    apf_gradient_rates_row,
+    apf_gradients_row,
 )
 from flightstack.attitude_law import (
     attitude_law,
@@ -50,7 +49,7 @@ from flightstack.mathutil import sig
 from flightstack.position_law import (
     FieldGradients,
     clip_rows,
-    field_membership,
+    field_membership_row,
     q_term,
     q_term_bounded,
     q_term_rate,
@@ -207,7 +206,6 @@ class PositionStepOutput(NamedTuple):
     x: np.ndarray           # [H^-1 r]_i as used (published; the Jacobi state)
     e_w: np.ndarray
     sigma: float
-    U: float                # potential of the swarm as vehicle i knows it
     n_active: int           # barriers of the safety filter that bind (Extension S)
     h_min: float            # smallest barrier value, m/s (inf: filter off)
     slide_axis: np.ndarray  # (3,) Extension D's committed axis (zeros: not sliding)
@@ -246,7 +244,6 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
     """
     p_t, v_t, a_t = lead.p, lead.v, lead.a
     i = cfg.i
-    n = p_W.shape[0]
     zero3 = np.zeros(3)
     projected = saf_p.enabled and pos_p.slot_surface and saf_p.p_slack > 0.0
     if projected and saf_p.p_band > 0.0 and apf_p.d_obs + saf_p.p_band < apf_p.delta_obs:
@@ -254,16 +251,14 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         apf_p = APFParams(apf_p.d_uav, apf_p.delta_uav, apf_p.kappa_uav, apf_p.d_leader,
                           apf_p.delta_leader, apf_p.kappa_leader, apf_p.d_obs,
                           apf_p.d_obs + saf_p.p_band, apf_p.kappa_obs)
-    gF, gT, gO = apf_gradients(p_W, p_t, obs, apf_p)
-    dgF, dgT, dgO = apf_gradient_rates(p_W, v_W, p_t, v_t, obs, zero3, apf_p)
-    d_uav, d_lead, d_obs = apf_distances(p_W, p_t, obs)
-    prev_any = np.zeros(n)
-    prev_obs = np.zeros(n)
-    prev_any[i] = in_any_prev
-    prev_obs[i] = in_obs_prev
-    in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
-                                      apf_p.delta_leader, apf_p.delta_obs, prev_any, prev_obs,
-                                      pos_p.hysteresis)
+    # vehicle i's rows only, O(N) (the swarm functions' rows, bit for bit)
+    gF_i, gT_i, gO_i = apf_gradients_row(i, p_W, p_t, obs, apf_p)  # noqa: N806
+    dgF_i, dgT_i, dgO_i = apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, zero3,  # noqa: N806
+                                                 apf_p)
+    d_uav_i, d_lead_i, d_obs_i = apf_distances_row(i, p_W, p_t, obs)
+    in_any_i, in_obs_i = field_membership_row(i, d_uav_i, d_lead_i, d_obs_i, apf_p.delta_uav,
+                                              apf_p.delta_leader, apf_p.delta_obs,
+                                              in_any_prev, in_obs_prev, pos_p.hysteresis)
     h_form = cfg.h
     p_slot = p_t + cfg.h[i]
     v_slot = v_t.copy()
@@ -282,9 +277,9 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         v_form[i] = v_form[i] - shift_rate
         p_slot = p_slot + shift
         v_slot = v_slot + shift_rate
-    fg_i = FieldGradients(gF[i], gT[i], gO[i], dgF[i], dgT[i], dgO[i])
-    terms = local_formation_terms(i, p_form, v_form, lead, h_form, cfg.H, fg_i, in_any[i],
-                                  in_obs[i], pos_p)
+    fg_i = FieldGradients(gF_i, gT_i, gO_i, dgF_i, dgT_i, dgO_i)
+    terms = local_formation_terms(i, p_form, v_form, lead, h_form, cfg.H, fg_i, in_any_i,
+                                  in_obs_i, pos_p)
     if pos_p.slot_surface:
         # Extension F: the term is (H (x) I3) f(e_w) for the swarm, so [H^-1 (H f)]_i = f_i
         # exactly, for every law: no exchange and no sweep
@@ -307,8 +302,8 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         a_nom = u_ff / cfg.mass
         a_nom[2] -= cfg.g
         # Extension D: slide round a blocking body towards the slot
-        grad_i = gF[i] + gT[i] + gO[i]
-        engaged = in_any[i]
+        grad_i = gF_i + gT_i + gO_i
+        engaged = in_any_i
         if engaged < 0.5:
             # outside every field, but a body across the path to the slot within the safety
             # filter's reach holds the vehicle off: slide round that body
@@ -325,11 +320,10 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
                                                  saf_p)
         u_ff = cfg.mass * a_s
         u_ff[2] += cfg.mass * cfg.g
-    U = apf_potential(p_W, p_t, obs, apf_p)
     # the formation error as flown is to the slot itself (not the projected one)
     e_w = p_W[i] - p_t - cfg.h[i]
-    return PositionStepOutput(u_ff, in_any[i], in_obs[i], terms.r, x_i, e_w,
-                              terms.sigma, U, n_active, h_min, slide_axis)
+    return PositionStepOutput(u_ff, in_any_i, in_obs_i, terms.r, x_i, e_w,
+                              terms.sigma, n_active, h_min, slide_axis)
 
 
 def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg,

@@ -529,7 +529,7 @@ class Firmware(ChunkedLog):
         message, the status and the log."""
         self._apply_params()   # a PARAM_SET of the last step takes effect now
         self._core_in()
-        st, kern = self.core, self.kern
+        st = self.core
         fl, sc = st.flags, st.scal
         first = self.t_prev_usec is None
         if first:

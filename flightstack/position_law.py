@@ -122,6 +122,22 @@ def field_membership(d_uav, d_leader, d_obs, sensing_uav, sensing_leader, sensin
     return in_any, in_obs
 
 
+def field_membership_row(i, d_uav_i, d_leader_i, d_obs_i, sensing_uav, sensing_leader,
+                         sensing_obs, in_any_prev_i, in_obs_prev_i, hysteresis):
+    """Row ``i`` of :func:`field_membership` from vehicle i's distances (``d_uav_i`` (N,), its
+    own entry ignored) and its previous switches: ``(in_any_i, in_obs_i)`` as float 0/1."""
+    m_any = hysteresis if in_any_prev_i > 0.5 else 0.0
+    m_obs = hysteresis if in_obs_prev_i > 0.5 else 0.0
+    inside = d_leader_i < sensing_leader + m_any
+    for j in range(d_uav_i.shape[0]):
+        if j != i and d_uav_i[j] < sensing_uav + m_any:
+            inside = True
+    obs_in = d_obs_i < sensing_obs + m_obs
+    if obs_in or d_obs_i < sensing_obs + m_any:
+        inside = True
+    return (1.0 if inside else 0.0), (1.0 if obs_in else 0.0)
+
+
 def q_term(grad_O, grad_U, v_t, chi, in_obs):
     """Eq. (42): ``q_i = (K_o nabla_Xi U_io / nabla_Xi U) (.) (X_dot_t + chi sign(nabla_Xi U_io))``.
 

@@ -363,3 +363,48 @@ def test_several_obstacles_sum_and_none_is_empty():
     assert np.all(apf_mod.apf_gradients(p_W, p_t, none, PAR)[2] == 0.0)
     assert np.all(np.isinf(apf_mod.apf_distances(p_W, p_t, none)[2]))
     assert apf_mod.apf_potential(p_W, p_t, none, PAR) == 0.0
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_rows_equal_the_swarm_functions_bit_for_bit(compiled):
+    """apf_gradients_row, apf_gradient_rates_row, apf_distances_row and field_membership_row
+    (O(N): what a vehicle's position step uses) equal row i of the swarm functions exactly,
+    for swarms of 1-9 vehicles packed inside each other's fields, 0-3 obstacles, with and
+    without hysteresis."""
+    from flightstack.kernels import kernel
+    k = kernel(compiled)
+    par = apf_params_paper()
+    rng = np.random.default_rng(7)
+    inside = 0
+    for trial in range(60):
+        n = 1 + trial % 9
+        m = trial % 4
+        p = rng.uniform(-3.0, 3.0, size=(n, 3))
+        v = rng.normal(size=(n, 3))
+        p_t, v_t = rng.uniform(-3.0, 3.0, size=3), rng.normal(size=3)
+        obs = np.zeros((m, 7))
+        obs[:, :3] = rng.uniform(-3.0, 3.0, size=(m, 3))
+        obs[:, 3] = rng.uniform(0.2, 1.0, size=m)
+        v_o = rng.normal(size=3) * (trial % 2)
+        g = k.apf_gradients(p, p_t, obs, par)
+        dg = k.apf_gradient_rates(p, v, p_t, v_t, obs, v_o, par)
+        d = k.apf_distances(p, p_t, obs)
+        prev_any = rng.integers(0, 2, size=n).astype(float)
+        prev_obs = rng.integers(0, 2, size=n).astype(float)
+        hyst = [0.0, 0.3][trial % 2]
+        memb = k.field_membership(d[0], d[1], d[2], par.delta_uav, par.delta_leader,
+                                  par.delta_obs, prev_any, prev_obs, hyst)
+        for i in range(n):
+            gi = k.apf_gradients_row(i, p, p_t, obs, par)
+            dgi = k.apf_gradient_rates_row(i, p, v, p_t, v_t, obs, v_o, par)
+            di = k.apf_distances_row(i, p, p_t, obs)
+            for c in range(3):
+                assert np.array_equal(gi[c], g[c][i]), (trial, i, c)
+                assert np.array_equal(dgi[c], dg[c][i]), (trial, i, c)
+            assert np.array_equal(di[0], d[0][i]) and di[1] == d[1][i] and di[2] == d[2][i]
+            mi = k.field_membership_row(i, di[0], di[1], di[2], par.delta_uav,
+                                        par.delta_leader, par.delta_obs, prev_any[i],
+                                        prev_obs[i], hyst)
+            assert mi == (memb[0][i], memb[1][i]), (trial, i)
+        inside += bool(np.any(g[0] != 0.0))
+    assert inside >= 30   # the rows were exercised inside the UAV-UAV fields, not only at zero
