@@ -11,6 +11,12 @@ step, so everything else of the step has arrived before it):
 FOLLOW_TARGET and OBSTACLE_DISTANCE_3D (world rate), HIL_GPS (GPS rate), HIL_STATE_QUATERNION,
 HIL_SENSOR. Vehicle -> SITL: HEARTBEAT once at connection, then HIL_ACTUATOR_CONTROLS answering
 every HIL_SENSOR with the same ``time_usec``.
+
+Fast path (``fast=True``, the default, both ends): the hot messages are packed and decoded by
+:mod:`comms.mavfast` -- the same bytes and field values as pymavlink's (tests/test_hil_fastpath.py),
+without pymavlink's message objects; ``fast=False`` goes through pymavlink for everything.
+HIL_STATE_QUATERNION goes only to vehicles that read it (``HilEncoder(send_state=...)``,
+:func:`vehicle_reads_state`).
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from comms.frames import (
     quat_NF_from_euler,
     velocity_ned_cm_s,
 )
+from comms.mavfast import FastPacker
 from comms.mavframe import MavStream
 from comms.mavlink import mav
 from flightstack.euler import rotation_matrix
@@ -52,23 +59,49 @@ AUTOPILOT_COMPONENT = mav.MAV_COMP_ID_AUTOPILOT1
 TEMPERATURE_C = 20.0
 
 
-class HilEncoder:
-    """SITL side of vehicle ``vehicle_id``'s link: samples -> bytes."""
+def vehicle_reads_state(fw) -> bool:
+    """True when a vehicle flying the scenario's ``[firmware]`` table ``fw`` reads
+    HIL_STATE_QUATERNION: its attitude (``attitude = "truth"``) or its position and velocity
+    (``estimator = "truth"``) come from it (``flightstack.firmware.Firmware.estimate``, the only
+    reader of the decoded truth). Otherwise the SITL does not send it."""
+    return fw.attitude == "truth" or fw.estimator == "truth"
 
-    def __init__(self, vehicle_id: int, tangent: LocalTangent) -> None:
+
+def _packer(msg_id: int, fast: bool):
+    """``pack(link, *fields)``: the fast packer, or pymavlink's message class and ``pack``."""
+    if fast:
+        return FastPacker(msg_id).pack
+    cls = mav.mavlink_map[msg_id]
+    return lambda link, *fields: cls(*fields).pack(link)
+
+
+class HilEncoder:
+    """SITL side of vehicle ``vehicle_id``'s link: samples -> bytes.
+
+    ``send_state``: HIL_STATE_QUATERNION in every step (False for a vehicle that does not read
+    it, :func:`vehicle_reads_state`); ``fast``: the fast packers (byte-identical) or pymavlink.
+    """
+
+    def __init__(self, vehicle_id: int, tangent: LocalTangent, *, send_state: bool = True,
+                 fast: bool = True) -> None:
         self.tangent = tangent
         self.mav = mav.MAVLink(None, srcSystem=vehicle_id + 1, srcComponent=SITL_COMPONENT)
+        self.send_state = send_state
+        self._sensor = _packer(mav.MAVLINK_MSG_ID_HIL_SENSOR, fast)
+        self._gps = _packer(mav.MAVLINK_MSG_ID_HIL_GPS, fast)
+        self._state = _packer(mav.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, fast)
+        self._follow = _packer(mav.MAVLINK_MSG_ID_FOLLOW_TARGET, fast)
+        self._obstacle = _packer(mav.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D, fast)
 
     def sensor(self, t_usec: int, imu) -> bytes:
         """HIL_SENSOR: accelerometer specific force and gyro in FRD, magnetometer, barometer."""
         f_F = flu_to_frd(imu.f_B)
         w_F = flu_to_frd(imu.w_B)
         m_F = flu_to_frd(imu.m_B)
-        msg = mav.MAVLink_hil_sensor_message(
-            t_usec, f_F[0], f_F[1], f_F[2], w_F[0], w_F[1], w_F[2], m_F[0], m_F[1], m_F[2],
-            imu.pressure_hpa, 0.0, imu.pressure_alt_m + self.tangent.alt0_m, TEMPERATURE_C,
-            HIL_SENSOR_UPDATED, 0)
-        return msg.pack(self.mav)
+        return self._sensor(
+            self.mav, t_usec, f_F[0], f_F[1], f_F[2], w_F[0], w_F[1], w_F[2], m_F[0], m_F[1],
+            m_F[2], imu.pressure_hpa, 0.0, imu.pressure_alt_m + self.tangent.alt0_m,
+            TEMPERATURE_C, HIL_SENSOR_UPDATED, 0)
 
     def gps(self, t_usec: int, fix, eph_cm: int) -> bytes:
         """HIL_GPS: 3-D fix, lat/lon degE7, alt mm AMSL, NED velocity cm/s."""
@@ -77,10 +110,8 @@ class HilEncoder:
         vn, ve, vd = velocity_ned_cm_s(fix.v_W)   # int16, saturating
         speed = min(65535, int(round(100.0 * math.hypot(v_N[0], v_N[1]))))
         cog = int(round(math.degrees(math.atan2(v_N[1], v_N[0])) % 360.0 * 100.0)) % 36000
-        msg = mav.MAVLink_hil_gps_message(
-            t_usec, 3, deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt), eph_cm, eph_cm,
-            speed, vn, ve, vd, cog, 16, 0, 0)
-        return msg.pack(self.mav)
+        return self._gps(self.mav, t_usec, 3, deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt),
+                         eph_cm, eph_cm, speed, vn, ve, vd, cog, 16, 0, 0)
 
     def state(self, t_usec: int, s) -> bytes:
         """HIL_STATE_QUATERNION: ground truth (attitude FRD->NED, rates FRD, position, velocity)."""
@@ -90,32 +121,30 @@ class HilEncoder:
         vx, vy, vz = velocity_ned_cm_s(s.truth_v_W)   # int16, saturating
         # kinematic acceleration in the body (FRD mG on the wire, as PX4's simulator sends it)
         ax, ay, az = accel_mg_from_a_B(rotation_matrix(s.truth_Theta).T @ s.truth_a_W)
-        msg = mav.MAVLink_hil_state_quaternion_message(
-            t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2], deg_to_e7(lat),
-            deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0, ax, ay, az)
-        return msg.pack(self.mav)
+        return self._state(self.mav, t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2],
+                           deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0,
+                           ax, ay, az)
 
     def follow_target(self, t_usec: int, p_t, v_t, a_t) -> bytes:
         """FOLLOW_TARGET: the leader's position (degE7, alt m), NED velocity and acceleration."""
         lat, lon, alt = self.tangent.geodetic_from_W(p_t)
         v_N = enu_to_ned(v_t)
         a_N = enu_to_ned(a_t)
-        msg = mav.MAVLink_follow_target_message(
-            t_usec // 1000, FOLLOW_CAPS, deg_to_e7(lat), deg_to_e7(lon), alt,
-            [float(c) for c in v_N], [float(c) for c in a_N], [1.0, 0.0, 0.0, 0.0],
-            [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0)
-        return msg.pack(self.mav)
+        return self._follow(self.mav, t_usec // 1000, FOLLOW_CAPS, deg_to_e7(lat),
+                            deg_to_e7(lon), alt, [float(c) for c in v_N],
+                            [float(c) for c in a_N], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0],
+                            [0.0, 0.0, 0.0], 0)
 
     def obstacle(self, t_usec: int, obstacle_id: int, p_o_W, range_m: float) -> bytes:
         """OBSTACLE_DISTANCE_3D: obstacle ``obstacle_id``'s centre in MAV_FRAME_LOCAL_NED (m)."""
         p_N = enu_to_ned(p_o_W)
-        msg = mav.MAVLink_obstacle_distance_3d_message(
-            t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN, mav.MAV_FRAME_LOCAL_NED,
-            obstacle_id, p_N[0], p_N[1], p_N[2], 0.0, range_m)
-        return msg.pack(self.mav)
+        return self._obstacle(self.mav, t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN,
+                              mav.MAV_FRAME_LOCAL_NED, obstacle_id, p_N[0], p_N[1], p_N[2],
+                              0.0, range_m)
 
     def step(self, s, eph_cm: int, range_m: float) -> bytes:
-        """All messages of one lockstep step for one vehicle, HIL_SENSOR last."""
+        """All messages of one lockstep step for one vehicle, HIL_SENSOR last (and
+        HIL_STATE_QUATERNION only with ``send_state``)."""
         parts = []
         if s.leader is not None:
             parts.append(self.follow_target(s.t_usec, *s.leader))
@@ -123,7 +152,8 @@ class HilEncoder:
                 parts.append(self.obstacle(s.t_usec, m, p_o_W, range_m))
         if s.gps is not None:
             parts.append(self.gps(s.t_usec, s.gps, eph_cm))
-        parts.append(self.state(s.t_usec, s))
+        if self.send_state:
+            parts.append(self.state(s.t_usec, s))
         parts.append(self.sensor(s.t_usec, s.imu))
         return b"".join(parts)
 
@@ -234,9 +264,9 @@ class HilDecoder:
     with a bad stamp, triggers no step.
     """
 
-    def __init__(self, tangent: LocalTangent) -> None:
+    def __init__(self, tangent: LocalTangent, *, fast: bool = True) -> None:
         self.tangent = tangent
-        self.stream = MavStream(VEHICLE_RX_IDS)
+        self.stream = MavStream(VEHICLE_RX_IDS, fast=fast)
         self.ignored = 0
         self.held = 0
         self.refused: dict[str, int] = {}
@@ -385,8 +415,9 @@ class HilDecoder:
 class ActuatorEncoder:
     """Vehicle side: HEARTBEAT and HIL_ACTUATOR_CONTROLS."""
 
-    def __init__(self, vehicle_id: int) -> None:
+    def __init__(self, vehicle_id: int, *, fast: bool = True) -> None:
         self.mav = mav.MAVLink(None, srcSystem=vehicle_id + 1, srcComponent=AUTOPILOT_COMPONENT)
+        self._actuators = _packer(mav.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, fast)
 
     def heartbeat(self, armed: bool) -> bytes:
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_HIL_ENABLED
@@ -404,8 +435,7 @@ class ActuatorEncoder:
         mode = mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
         flags = LOCKSTEP_FLAG if lockstep else 0
         mode |= mav.MAV_MODE_FLAG_HIL_ENABLED
-        msg = mav.MAVLink_hil_actuator_controls_message(t_usec, c, mode, flags)
-        return msg.pack(self.mav)
+        return self._actuators(self.mav, t_usec, c, mode, flags)
 
 
 #: Motor outputs (controls 0..3) lie in [0, 1], the others in [-1, 1] (PX4's convention),
@@ -440,8 +470,8 @@ class ActuatorDecoder:
     is returned with ``valid`` False and counted in ``refused`` (the SITL decides the fallback).
     """
 
-    def __init__(self) -> None:
-        self.stream = MavStream(SITL_RX_IDS)
+    def __init__(self, *, fast: bool = True) -> None:
+        self.stream = MavStream(SITL_RX_IDS, fast=fast)
         self.heartbeats = 0
         self.ignored = 0
         self.refused = 0

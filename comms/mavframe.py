@@ -18,12 +18,20 @@ and the flight stalls until the SITL's step timeout. This framer
 
 Pure (no I/O): :mod:`comms.hil` wraps it for both ends of the HIL link. Each refusal adds one
 to ``bad``; bytes that cannot start a frame add one per run of such bytes.
+
+Fast path (``fast=True``, the default; :mod:`comms.mavfast`): CRCs by fastcrc (or
+:func:`binascii.crc_hqx`) without pymavlink's CRC object, and the hot messages of the HIL link
+(``mavfast.HOT_IDS``) decoded by one ``struct`` call into a :class:`comms.mavfast.FastMessage`
+(the pymavlink message's field names and values). Every other message, and every frame with
+``fast=False``, is decoded by pymavlink's ``decode``. The rules above and the counters are the
+same either way (``tests/test_hil_fastpath.py`` compares the two).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 
+from comms.mavfast import HOT_IDS, FastUnpacker, frame_crc_fast
 from comms.mavlink import mav
 
 STX_V2 = 0xFD
@@ -43,11 +51,16 @@ DEFINITIONS: dict[int, tuple[int, int]] = {
     i: (_max_payload(i), cls.crc_extra) for i, cls in mav.mavlink_map.items()}
 
 
-def frame_crc(frame: bytes | bytearray, crc_extra: int) -> int:
-    """X.25 CRC of a frame's bytes after the start byte and before the CRC, with CRC_EXTRA."""
+def frame_crc_pymavlink(frame: bytes | bytearray, crc_extra: int) -> int:
+    """X.25 CRC of a frame's bytes after the start byte and before the CRC, with CRC_EXTRA,
+    by pymavlink's ``x25crc`` (the codec of record; ``MavStream(fast=False)``)."""
     crc = mav.x25crc(bytes(frame[1:-CRC_LEN]))
     crc.accumulate(bytes((crc_extra,)))
     return crc.crc
+
+
+#: The same CRC by :func:`comms.mavfast.crc_x25` (equal for every input: tests/test_hil_fastpath.py).
+frame_crc = frame_crc_fast
 
 
 class MavStream:
@@ -55,14 +68,21 @@ class MavStream:
 
     ``msg_ids``: the message ids this end accepts (others are refused at the header: the
     smaller the set, the fewer bytes a lying length byte can claim); None = the whole dialect.
+    ``fast``: the fast CRC and the hot messages' fast decode (module docstring); False =
+    pymavlink's CRC and ``decode`` for everything (the reference the fast path is tested and
+    measured against).
     """
 
-    def __init__(self, msg_ids: Iterable[int] | None = None) -> None:
+    def __init__(self, msg_ids: Iterable[int] | None = None, *, fast: bool = True) -> None:
         ids = DEFINITIONS if msg_ids is None else {i: DEFINITIONS[i] for i in msg_ids}
         self.defs: dict[int, tuple[int, int]] = dict(ids)
         self.mav = mav.MAVLink(None)
         self.buf = bytearray()
         self.bad = 0
+        self.fast = fast
+        self._crc = frame_crc_fast if fast else frame_crc_pymavlink
+        self._unpackers: dict[int, FastUnpacker] = (
+            {i: FastUnpacker(i) for i in HOT_IDS if i in self.defs} if fast else {})
 
     # ---------------------------------------------------------------------------------------
     def _header_ok(self, b: bytearray, i: int) -> int:
@@ -84,7 +104,20 @@ class MavStream:
         frame = b[i:i + n]
         msg_id = b[i + 7] | (b[i + 8] << 8) | (b[i + 9] << 16)
         crc = frame[-2] | (frame[-1] << 8)
-        return n if crc == frame_crc(frame, self.defs[msg_id][1]) else 0
+        return n if crc == self._crc(frame, self.defs[msg_id][1]) else 0
+
+    def _message(self, frame: bytearray):
+        """The message of the complete candidate ``frame``, or None when its CRC fails (or
+        pymavlink refuses it). Hot messages: CRC checked here, then the fast decode."""
+        u = self._unpackers.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
+        try:
+            if u is not None:
+                if frame[-2] | (frame[-1] << 8) != frame_crc_fast(frame, u.crc_extra):
+                    return None
+                return u.unpack(frame)
+            return self.mav.decode(frame)
+        except Exception:  # noqa: BLE001 - CRC or payload refused: outside input never raises
+            return None
 
     def _frame_inside(self, b: bytearray, i: int, end: int) -> bool:
         """True if a verified frame starts in ``b[i + 1:end]``."""
@@ -125,10 +158,7 @@ class MavStream:
                 continue
             if len(b) - i < n:
                 break          # wait for the rest
-            try:
-                m = self.mav.decode(bytearray(b[i:i + n]))
-            except Exception:  # noqa: BLE001 - CRC or payload refused: outside input never raises
-                m = None
+            m = self._message(b[i:i + n])
             if m is None:
                 self.bad += 1
                 i += 1

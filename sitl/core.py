@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from comms.frames import LocalTangent
-from comms.hil import ActuatorDecoder, HilEncoder, speed_from_hil_command
+from comms.hil import ActuatorDecoder, HilEncoder, speed_from_hil_command, vehicle_reads_state
 from sitl.sensors import eph_cm
 from sitl.world import World
 
@@ -24,7 +24,11 @@ class SitlCore:
         sp = scn.sitl
         self.tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
         n = self.world.n
-        self.encoders = [HilEncoder(i, self.tangent) for i in range(n)]
+        # HIL_STATE_QUATERNION only to vehicles that read it (every vehicle flies the
+        # scenario's [firmware] table)
+        self.send_state = vehicle_reads_state(scn.firmware)
+        self.encoders = [HilEncoder(i, self.tangent, send_state=self.send_state)
+                         for i in range(n)]
         self.decoders = [ActuatorDecoder() for _ in range(n)]
         self.eph = eph_cm(self.world.sensor_model, self.world.noise)
         self.range_m = sp.obstacle_range_m

@@ -71,6 +71,7 @@ MODULES: dict[str, tuple[str, str | None]] = {
     "comms": ("codec", None),
     "comms.frames": ("codec", None),
     "comms.mavlink": ("codec", None),
+    "comms.mavfast": ("codec", None),
     "comms.mavframe": ("codec", None),
     "comms.hil": ("codec", None),
     "comms.busframe": ("codec", None),
