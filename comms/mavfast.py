@@ -119,7 +119,7 @@ class FastMessage(tuple):
     def get_type(self) -> str:
         return self._type
 
-    def get_msgId(self) -> int:
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
         return self._msg_id
 
     def get_msgbuf(self) -> bytearray:
@@ -131,10 +131,10 @@ class FastMessage(tuple):
     def get_seq(self) -> int:
         return self[-1][4]
 
-    def get_srcSystem(self) -> int:
+    def get_srcSystem(self) -> int:  # noqa: N802 - pymavlink's name
         return self[-1][5]
 
-    def get_srcComponent(self) -> int:
+    def get_srcComponent(self) -> int:  # noqa: N802 - pymavlink's name
         return self[-1][6]
 
     def get_crc(self) -> int:

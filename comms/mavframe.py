@@ -59,7 +59,8 @@ def frame_crc_pymavlink(frame: bytes | bytearray, crc_extra: int) -> int:
     return crc.crc
 
 
-#: The same CRC by :func:`comms.mavfast.crc_x25` (equal for every input: tests/test_hil_fastpath.py).
+#: The same CRC by :func:`comms.mavfast.crc_x25` (equal for every input:
+#: tests/test_hil_fastpath.py).
 frame_crc = frame_crc_fast
 
 

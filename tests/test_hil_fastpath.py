@@ -1,0 +1,371 @@
+"""The HIL link's fast path (comms/mavfast.py) is pymavlink's codec, byte for byte.
+
+Over seeded random messages of every hot type (fields drawn with 0, -0.0, NaN, inf, float32
+extremes, subnormals, integer extremes, and trailing fields zero so MAVLink 2 truncates the
+payload): the fast packer writes pymavlink's frame, the fast decoder returns pymavlink's fields
+(bit for bit, NaN payloads included), the framer with the fast path yields the same messages and
+counts the same refusals as with pymavlink on mutated streams, and the X.25 CRC forms equal
+pymavlink's pure-Python CRC for every length 0..300. Then: the SITL sends no
+HIL_STATE_QUATERNION to a vehicle that does not read it, and that vehicle still flies.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+from dataclasses import replace
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from comms.frames import LocalTangent
+from comms.hil import (
+    SITL_RX_IDS,
+    VEHICLE_RX_IDS,
+    ActuatorDecoder,
+    ActuatorEncoder,
+    HilDecoder,
+    HilEncoder,
+    vehicle_reads_state,
+)
+from comms.mavfast import (
+    HOT_IDS,
+    FastMessage,
+    FastPacker,
+    FastUnpacker,
+    crc_x25,
+    crc_x25_hqx,
+    frame_crc_fast,
+)
+from comms.mavframe import MavStream, frame_crc_pymavlink
+from comms.mavlink import mav
+
+TANGENT = LocalTangent(47.397742, 8.545594, 488.0)
+#: random messages per hot type (each packed and decoded both ways)
+N_PER_TYPE = 2000
+#: random mutated streams fed to both framers
+N_STREAMS = 150
+F32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+F32_TINY = struct.unpack("<f", b"\x01\x00\x00\x00")[0]   # the smallest subnormal
+FLOAT_SPECIALS = (0.0, -0.0, math.nan, -math.nan, math.inf, -math.inf, F32_MAX, -F32_MAX,
+                  F32_TINY, -F32_TINY, 1.0, -1.0, 1e-3, 9.80665)
+
+
+def _bits_equal(a, b) -> bool:
+    """``a`` and ``b`` identical: floats bit for bit (NaN payload, sign of zero), lists item
+    by item, ints by value."""
+    if isinstance(a, list) or isinstance(b, list):
+        return (isinstance(a, list) and isinstance(b, list) and len(a) == len(b)
+                and all(_bits_equal(x, y) for x, y in zip(a, b, strict=True)))
+    if isinstance(a, float) or isinstance(b, float):
+        return (type(a) is type(b) and struct.pack("<d", a) == struct.pack("<d", b))
+    return type(a) is type(b) and a == b
+
+
+def _scalar(rng: random.Random, code: str):
+    """One value for a ``struct`` code: specials and extremes often, else uniform."""
+    if code in "fd":
+        r = rng.random()
+        if r < 0.35:
+            return rng.choice(FLOAT_SPECIALS)
+        if r < 0.45:   # a double that float32 rounds (and, for 'f', its exponent's extremes)
+            return rng.uniform(-1.0, 1.0) * 10.0 ** rng.randint(-40, 38)
+        return rng.uniform(-1e4, 1e4)
+    size = struct.calcsize(code)
+    lo, hi = ((-(1 << (8 * size - 1)), (1 << (8 * size - 1)) - 1) if code.islower()
+              else (0, (1 << (8 * size)) - 1))
+    r = rng.random()
+    if r < 0.4:
+        return rng.choice((lo, hi, 0, 1, -1 if lo else 1))
+    return rng.randint(lo, hi)
+
+
+def _codes(cls) -> list[str]:
+    """The ``struct`` code of each wire element of ``cls`` (arrays expanded)."""
+    import re
+    out = []
+    for count, code in re.findall(r"(\d*)([a-zA-Z])", cls.unpacker.format.lstrip("<")):
+        out += [code] * int(count or 1)
+    return out
+
+
+def random_fields(rng: random.Random, msg_id: int) -> list:
+    """Constructor fields (pymavlink's order) of a random message of ``msg_id``; with
+    probability 1/3 every field from a random wire position on is zero (the payload's tail
+    then truncates)."""
+    cls = mav.mavlink_map[msg_id]
+    codes = _codes(cls)
+    # the wire elements' values, then grouped into the constructor's fields
+    vals = [_scalar(rng, c) for c in codes]
+    if rng.random() < 1 / 3:
+        cut = rng.randrange(len(vals) + 1)
+        vals[cut:] = [0.0 if c in "fd" else 0 for c in codes[cut:]]
+    wire: dict[str, object] = {}
+    k = 0
+    for name, n in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
+        wire[name] = vals[k] if n == 1 else vals[k:k + n]
+        k += n
+    return [wire[name] for name in cls.fieldnames]
+
+
+def random_link(rng: random.Random):
+    link = mav.MAVLink(None, srcSystem=rng.randrange(256), srcComponent=rng.randrange(256))
+    link.seq = rng.randrange(256)
+    return link
+
+
+# ------------------------------------------------------------------------------------------
+# CRC
+
+
+def test_crc_forms_equal_pymavlinks_pure_python_crc_for_every_length():
+    """GIVEN random byte strings of every length 0..300 (5 each, and the all-0x00/0xFF ones)
+    WHEN CRC-16/MCRF4XX is computed by binascii.crc_hqx over bit-reversed bytes and by the
+    CRC the framer uses THEN both equal pymavlink's per-byte Python CRC, also continued from
+    another CRC; and the frame CRC with CRC_EXTRA equals the framer's former one."""
+    rng = random.Random(12)
+    slow = mav._x25crc_slow
+    for n in range(301):
+        for data in [rng.randbytes(n) for _ in range(5)] + [bytes(n), b"\xff" * n]:
+            want = slow(data).crc
+            assert crc_x25_hqx(data) == want, n
+            assert crc_x25(data, 0xFFFF) == want, n
+            assert crc_x25_hqx(bytearray(data)) == want
+            head, tail = data[:n // 3], data[n // 3:]
+            ref = slow(head)
+            ref.accumulate(tail)
+            assert crc_x25_hqx(tail, slow(head).crc) == ref.crc == want
+            if n >= 3:
+                extra = rng.randrange(256)
+                assert frame_crc_fast(data, extra) == frame_crc_pymavlink(data, extra)
+
+
+# ------------------------------------------------------------------------------------------
+# encode and decode, message by message
+
+
+@pytest.mark.parametrize("msg_id", HOT_IDS, ids=lambda i: mav.mavlink_map[i].msgname)
+def test_fast_pack_writes_pymavlinks_bytes(msg_id):
+    """GIVEN N_PER_TYPE random messages of a hot type from links with random sysid, compid
+    and seq WHEN packed by FastPacker and by pymavlink THEN the frames are identical (a value
+    float32 cannot hold raises the same error both ways), and the link's seq is not advanced
+    by either."""
+    rng = random.Random(1000 + msg_id)
+    cls = mav.mavlink_map[msg_id]
+    fast = FastPacker(msg_id)
+    truncated = raised = 0
+    for _ in range(N_PER_TYPE):
+        fields = random_fields(rng, msg_id)
+        link = random_link(rng)
+        seq = link.seq
+        try:
+            want = cls(*fields).pack(link)
+        except (struct.error, OverflowError) as e:
+            with pytest.raises(type(e)):
+                fast.pack(link, *fields)
+            raised += 1
+            continue
+        got = fast.pack(link, *fields)
+        assert got == want, (cls.msgname, fields)
+        assert link.seq == seq
+        truncated += want[1] < cls.unpacker.size
+    assert truncated > N_PER_TYPE // 10 and raised < N_PER_TYPE // 2   # both cases were met
+
+
+@pytest.mark.parametrize("msg_id", HOT_IDS, ids=lambda i: mav.mavlink_map[i].msgname)
+def test_fast_decode_returns_pymavlinks_fields(msg_id):
+    """GIVEN N_PER_TYPE frames pymavlink packed (truncated payloads among them) WHEN decoded
+    by FastUnpacker and by pymavlink THEN every field is identical (floats bit for bit, arrays
+    as lists) and so are the type, id, seq, sysid, compid, CRC and frame bytes."""
+    rng = random.Random(2000 + msg_id)
+    cls = mav.mavlink_map[msg_id]
+    fast = FastUnpacker(msg_id)
+    n = 0
+    while n < N_PER_TYPE:
+        try:
+            frame = cls(*random_fields(rng, msg_id)).pack(random_link(rng))
+        except (struct.error, OverflowError):
+            continue
+        n += 1
+        ref = mav.MAVLink(None).decode(bytearray(frame))
+        got = fast.unpack(bytearray(frame))
+        assert isinstance(got, FastMessage)
+        for name in cls.fieldnames:
+            assert _bits_equal(getattr(got, name), getattr(ref, name)), (name, frame.hex())
+        assert got.get_fieldnames() == ref.get_fieldnames()
+        assert (got.get_type(), got.get_msgId(), got.get_seq(), got.get_srcSystem(),
+                got.get_srcComponent(), got.get_crc()) == (
+            ref.get_type(), ref.get_msgId(), ref.get_seq(), ref.get_srcSystem(),
+            ref.get_srcComponent(), ref.get_crc())
+        assert got.get_msgbuf() == ref.get_msgbuf() == frame
+
+
+# ------------------------------------------------------------------------------------------
+# the framer, fast against pymavlink
+
+
+def _mutate(rng: random.Random, frame: bytes) -> bytes:
+    """A frame broken one way: a flipped bit, a lying length, torn, a foreign id, or junk."""
+    b = bytearray(frame)
+    r = rng.randrange(6)
+    if r == 0:
+        k = rng.randrange(len(b))
+        b[k] ^= 1 << rng.randrange(8)
+    elif r == 1:
+        b[1] = rng.randrange(256)
+    elif r == 2:
+        b = b[:rng.randrange(1, len(b))]
+    elif r == 3:
+        b[7] = rng.randrange(256)
+    elif r == 4:
+        b = bytearray([0xFD]) + rng.randbytes(rng.randrange(40))
+    else:
+        b = bytearray(rng.randbytes(rng.randrange(1, 60)))
+    return bytes(b)
+
+
+@pytest.mark.parametrize("ids", [VEHICLE_RX_IDS, SITL_RX_IDS, None],
+                         ids=["vehicle", "sitl", "dialect"])
+def test_framer_fast_and_pymavlink_yield_the_same_messages_and_counts(ids):
+    """GIVEN N_STREAMS streams of random hot-type frames (and HEARTBEATs) with broken frames
+    and junk between them, cut into random chunks WHEN fed to MavStream with and without the
+    fast path THEN both yield the same messages (type, frame bytes, every field bit for bit)
+    and count the same refusals, with the same bytes pending, after every chunk."""
+    rng = random.Random(7 if ids is None else ids[0] + 7)
+    pool = list(HOT_IDS) + [mav.MAVLINK_MSG_ID_HEARTBEAT]
+    for _ in range(N_STREAMS):
+        parts = []
+        for _ in range(rng.randrange(1, 12)):
+            msg_id = rng.choice(pool)
+            try:
+                f = mav.mavlink_map[msg_id](*random_fields(rng, msg_id)).pack(random_link(rng))
+            except (struct.error, OverflowError):
+                continue
+            parts.append(_mutate(rng, f) if rng.random() < 0.3 else f)
+        data = b"".join(parts)
+        fast, ref = MavStream(ids), MavStream(ids, fast=False)
+        cuts = sorted(rng.randrange(len(data) + 1) for _ in range(rng.randrange(4)))
+        for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True):
+            got, want = fast.feed(data[a:b]), ref.feed(data[a:b])
+            assert [m.get_type() for m in got] == [m.get_type() for m in want]
+            for g, w in zip(got, want, strict=True):
+                assert g.get_msgbuf() == w.get_msgbuf()
+                for name in w.get_fieldnames():
+                    assert _bits_equal(getattr(g, name), getattr(w, name)), name
+            assert (fast.bad, fast.pending) == (ref.bad, ref.pending)
+
+
+# ------------------------------------------------------------------------------------------
+# the HIL codec classes, fast against pymavlink
+
+
+def _sample(rng: random.Random, k: int, gps: bool, leader: bool):
+    """A step's world sample with random (finite) values in the ranges a flight has."""
+    def v(scale):
+        return np.array([rng.uniform(-scale, scale) for _ in range(3)])
+
+    imu = SimpleNamespace(f_B=v(30.0), w_B=v(5.0), m_B=v(0.6),
+                          pressure_hpa=rng.uniform(900.0, 1100.0),
+                          pressure_alt_m=rng.uniform(-5.0, 100.0))
+    return SimpleNamespace(
+        t_usec=k * 2000, imu=imu, truth_Theta=v(1.0), truth_w_B=v(5.0), truth_p_W=v(500.0),
+        truth_v_W=v(20.0), truth_a_W=v(20.0),
+        gps=SimpleNamespace(p_W=v(500.0), v_W=v(20.0)) if gps else None,
+        leader=(v(500.0), v(20.0), v(5.0)) if leader else None,
+        obstacles=[(0, v(50.0)), (1, v(50.0))] if leader else [])
+
+
+def test_hil_codec_fast_and_pymavlink_agree_both_ways():
+    """GIVEN 300 random steps (every message kind, random values, one vehicle's encoder
+    each way) WHEN encoded and decoded with and without the fast path THEN the SITL's and the
+    vehicle's bytes are identical and so is everything the decoders pass on and count."""
+    rng = random.Random(5)
+    enc_f, enc_p = HilEncoder(2, TANGENT), HilEncoder(2, TANGENT, fast=False)
+    dec_f, dec_p = HilDecoder(TANGENT), HilDecoder(TANGENT, fast=False)
+    act_f, act_p = ActuatorEncoder(2), ActuatorEncoder(2, fast=False)
+    sdec_f, sdec_p = ActuatorDecoder(), ActuatorDecoder(fast=False)
+    for k in range(300):
+        s = _sample(rng, k, gps=k % 5 == 0, leader=k % 3 == 0)
+        data = enc_f.step(s, 50, 10.0)
+        assert data == enc_p.step(s, 50, 10.0)
+        got, want = dec_f.feed(data), dec_p.feed(data)
+        assert len(got) == len(want) >= 2
+        for g, w in zip(got, want, strict=True):
+            assert type(g) is type(w)
+            for name, value in vars(w).items():
+                assert np.array_equal(getattr(g, name), value, equal_nan=True), name
+        controls = [rng.choice((0.0, -0.0, 1.0, math.nan, rng.random(), 1.5))
+                    for _ in range(rng.randrange(17))]
+        armed = rng.random() < 0.8
+        answer = act_f.actuators(s.t_usec, controls, armed, lockstep=k % 7 != 0)
+        assert answer == act_p.actuators(s.t_usec, controls, armed, lockstep=k % 7 != 0)
+        (a,), (b,) = sdec_f.feed(answer), sdec_p.feed(answer)
+        assert (a.t_usec, a.armed, a.lockstep, a.valid) == (b.t_usec, b.armed, b.lockstep,
+                                                            b.valid)
+        assert np.array_equal(a.controls, b.controls, equal_nan=True)
+    assert dec_f.counters() == dec_p.counters()
+    assert (sdec_f.refused, sdec_f.bad) == (sdec_p.refused, sdec_p.bad) and sdec_f.refused > 0
+
+
+# ------------------------------------------------------------------------------------------
+# HIL_STATE_QUATERNION only to vehicles that read it
+
+
+def test_state_goes_only_to_vehicles_that_read_it(paper_scenario):
+    """GIVEN the paper scenario (attitude "truth") and variants WHEN the SITL's encoders are
+    made THEN HIL_STATE_QUATERNION is in every step when the firmware reads it (attitude or
+    estimator "truth") and in none when it does not (attitude "filter", estimator "kf")."""
+    from sitl.core import SitlCore
+
+    fw = paper_scenario.firmware
+    cases = {("truth", "kf"): True, ("filter", "truth"): True, ("truth", "truth"): True,
+             ("filter", "kf"): False}
+    assert fw.attitude == "truth" and vehicle_reads_state(fw)
+    for (att, est), reads in cases.items():
+        assert vehicle_reads_state(replace(fw, attitude=att, estimator=est)) is reads
+    scn = replace(paper_scenario, firmware=replace(fw, attitude="filter", estimator="kf"))
+    for s, want in ((paper_scenario, True), (scn, False)):
+        core = SitlCore(s, duration_s=0.02, compiled=False)
+        types = set()
+        for _ in range(5):
+            for data in core.begin_step():
+                types |= {m.get_type() for m in MavStream().feed(data)}
+            core.answered[:] = True
+            assert core.end_step()
+        assert ("HIL_STATE_QUATERNION" in types) is want and "HIL_SENSOR" in types
+
+
+@pytest.mark.slow
+def test_a_vehicle_without_truth_gets_none_and_flies(paper_scenario):
+    """GIVEN the paper swarm with attitude "filter" and estimator "kf" flown 3 s through the
+    firmware path (noise on) WHEN it ends THEN no vehicle received a HIL_STATE_QUATERNION (no
+    truth decoded, nothing ignored or refused), every step was answered, and it flies as well as
+    the default flight (attitude "truth"): climbing, tilting at most 0.1 rad more, every
+    vehicle's formation error at the end at most 0.5 m above that flight's."""
+    from flightstack.replay import collect, replay
+
+    scn = replace(paper_scenario,
+                  firmware=replace(paper_scenario.firmware, attitude="filter", estimator="kf"))
+    res = {}
+    for name, s in (("filter", scn), ("truth", paper_scenario)):
+        sitl, vehicles, info = replay(s, duration_s=3.0, noise=True)
+        assert info["ok"]
+        tel, _ = collect(s, sitl, vehicles, info, "sim-firmware", info["wall_s"])
+        res[name] = (sitl, vehicles, tel)
+    sitl, vehicles, tel = res["filter"]
+    assert not sitl.send_state
+    for v in vehicles:
+        assert v.firmware.truth is None
+        c = v.decoder.counters()
+        assert c["bad_frames"] == 0 and c["refused"] == {} and c["ignored"] == 0
+        assert v.firmware.counters.steps == sitl.world.n_steps + 1
+    assert sitl.stale_answers == 0 and sum(sitl.held_answers) == 0
+    # as well as the default flight (attitude from the truth); 3 s in, the swarm is still
+    # converging on the climbing leader (formation errors 1.5-4.7 m in both flights)
+    assert np.all(np.isfinite(tel["p_W"])) and np.all(tel["p_W"][-1][:, 2] > 2.0)   # climbing
+    tilt = np.abs(tel["Theta"][:, :, :2]).max()
+    assert tilt < np.abs(res["truth"][2]["Theta"][:, :, :2]).max() + 0.1
+    e_filter, e_truth = tel["e_form"][-1], res["truth"][2]["e_form"][-1]   # (N,) m
+    assert np.all(e_filter < e_truth + 0.5), (e_filter, e_truth)
