@@ -174,6 +174,23 @@ def test_fast_pack_writes_pymavlinks_bytes(msg_id):
     assert truncated > N_PER_TYPE // 10 and raised < N_PER_TYPE // 2   # both cases were met
 
 
+def test_fast_pack_of_a_signing_link_is_pymavlinks_signed_frame():
+    """GIVEN a link that signs its frames (not the HIL link's case) WHEN a message is packed by
+    FastPacker THEN it is pymavlink's signed frame (the fast path hands it over), the signing
+    timestamp advanced as pymavlink advances it."""
+    fields = random_fields(random.Random(3), mav.MAVLINK_MSG_ID_HIL_SENSOR)
+    frames = []
+    for pack in (FastPacker(mav.MAVLINK_MSG_ID_HIL_SENSOR).pack,
+                 lambda lk, *f: mav.MAVLink_hil_sensor_message(*f).pack(lk)):
+        link = mav.MAVLink(None, srcSystem=1, srcComponent=51)
+        link.signing.secret_key = bytes(range(32))
+        link.signing.sign_outgoing = True
+        link.signing.timestamp = 1000
+        frames.append(pack(link, *fields))
+        assert link.signing.timestamp == 1001
+    assert frames[0] == frames[1] and frames[0][2] == mav.MAVLINK_IFLAG_SIGNED
+
+
 @pytest.mark.parametrize("msg_id", HOT_IDS, ids=lambda i: mav.mavlink_map[i].msgname)
 def test_fast_decode_returns_pymavlinks_fields(msg_id):
     """GIVEN N_PER_TYPE frames pymavlink packed (truncated payloads among them) WHEN decoded
