@@ -243,8 +243,14 @@ SITL_RX_IDS = (mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_HIL_ACTUATOR_CON
 
 
 def _finite_within(xs, bound: float) -> bool:
-    """Every value finite and of magnitude at most ``bound``."""
-    return all(math.isfinite(x) and abs(x) <= bound for x in xs)
+    """Every value finite and of magnitude at most ``bound`` (finite): NaN and the infinities
+    fail the comparison itself, so one chained comparison per value (a loop, not a generator:
+    it runs ~10 times per step on the vehicle)."""
+    lo = -bound
+    for x in xs:
+        if not lo <= x <= bound:
+            return False
+    return True
 
 
 def _geodetic_ok(lat_e7: int, lon_e7: int) -> bool:

@@ -326,6 +326,25 @@ def test_hil_codec_fast_and_pymavlink_agree_both_ways():
     assert (sdec_f.refused, sdec_f.bad) == (sdec_p.refused, sdec_p.bad) and sdec_f.refused > 0
 
 
+def test_value_check_is_finite_and_within_the_bound():
+    """GIVEN triples of specials, extremes and random floats (Python and numpy) and every
+    bound the decoders use WHEN checked THEN the chained comparison of ``_finite_within``
+    answers as ``isfinite(x) and abs(x) <= bound`` for every value."""
+    from comms import hil
+
+    bounds = (hil.ACCEL_MAX_MS2, hil.GYRO_MAX_RADS, hil.MAG_MAX_GAUSS, hil.P_MAX_M,
+              hil.V_MAX_MS, hil.A_MAX_MS2, 1.0 + hil.QUAT_NORM_TOL, 1.0 + hil.CONTROL_TOL)
+    rng = random.Random(9)
+    pool = [*FLOAT_SPECIALS, *(b * f for b in bounds for f in (1.0, -1.0, 1.0 + 1e-16, 0.999))]
+    for _ in range(20000):
+        xs = [rng.choice(pool) if rng.random() < 0.7 else rng.uniform(-2e6, 2e6)
+              for _ in range(3)]
+        bound = rng.choice(bounds)
+        want = all(math.isfinite(x) and abs(x) <= bound for x in xs)
+        assert hil._finite_within(xs, bound) is want
+        assert hil._finite_within(np.array(xs), bound) is want
+
+
 # ------------------------------------------------------------------------------------------
 # HIL_STATE_QUATERNION only to vehicles that read it
 
