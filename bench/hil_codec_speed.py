@@ -5,8 +5,9 @@ root::
 
     python bench/hil_codec_speed.py [--reps 5] [--number 2000]
 
-Per hot message type, microseconds per message, both variants timed in turn (round robin,
-``--reps`` rounds of ``--number`` calls each, the median round reported) in one process:
+Per hot message type, microseconds of CPU time per message, both variants timed in turn
+(round robin, ``--reps`` rounds of ``--number`` calls each, the median round reported) in one
+process:
 
 - ``pack``: the codec alone, ``MAVLink_<name>_message(*fields).pack(link)`` against
   ``FastPacker.pack(link, *fields)``;
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import time
 import timeit
 from pathlib import Path
 from types import SimpleNamespace
@@ -69,8 +71,9 @@ def sample(k: int):
 
 
 def timed(fn, number: int) -> float:
-    """Microseconds per call of ``fn`` over ``number`` calls."""
-    return timeit.timeit(fn, number=number) / number * 1e6
+    """Microseconds of this process's CPU time per call of ``fn`` over ``number`` calls (CPU,
+    not wall: on a loaded machine the time waiting for a core is not the codec's)."""
+    return timeit.timeit(fn, number=number, timer=time.process_time) / number * 1e6
 
 
 def main(argv: list[str] | None = None) -> int:
