@@ -12,8 +12,8 @@ trees in turn (round robin, so that a change in the machine's load hits both ali
 untimed 0.2 s flight per tree (numba's disk cache warm for its sources). Prints each tree's
 median wall time of the whole command and of the flight alone (``wall_s`` in meta.json), the
 command's CPU time (user + system of the child: steadier than wall on a loaded machine), each
-run's command wall time, the ratios after / before, and whether the telemetry of the two is bit-identical
-(``np.array_equal`` over every series of ``telemetry.npz``).
+run's command wall time, the ratios after / before, and whether the telemetry of the two is
+bit-identical (``np.array_equal`` over every series of ``telemetry.npz``).
 """
 
 from __future__ import annotations
