@@ -19,8 +19,10 @@ process:
   ``ActuatorDecoder``.
 
 Then the CRC alone (pymavlink's ``x25crc`` object, :func:`comms.mavfast.crc_x25`, the
-binascii form) and one lockstep step of one vehicle (the SITL's ``HilEncoder.step`` and the
-vehicle's ``HilDecoder.feed``, with and without HIL_STATE_QUATERNION; its answer both ways).
+binascii form) and one lockstep step of one vehicle at the paper scenario's rates (GPS every
+50th step, leader and obstacle every 5th; the SITL's ``HilEncoder.step`` and the vehicle's
+``HilDecoder.feed``, with and without HIL_STATE_QUATERNION; its answer, encoded by the vehicle
+and decoded by the SITL).
 """
 
 from __future__ import annotations
@@ -53,8 +55,13 @@ from comms.mavlink import mav  # noqa: E402
 TANGENT = LocalTangent(47.397742, 8.545594, 488.0)
 
 
-def sample(k: int):
-    """Step ``k``'s world sample of a vehicle climbing at 2 m/s, 1 m east (every kind)."""
+#: The paper scenario's rates in steps of 2 ms: GPS at 10 Hz, leader and obstacle at 100 Hz.
+GPS_EVERY, WORLD_EVERY = 50, 5
+
+
+def sample(k: int, every_kind: bool = True):
+    """Step ``k``'s world sample of a vehicle climbing at 2 m/s, 1 m east: every kind of
+    message, or (``every_kind`` False) those the paper scenario sends at step k."""
     t = k * 2000
     imu = SimpleNamespace(f_B=np.array([0.11, -0.23, 9.93]), w_B=np.array([0.013, -0.021, 0.002]),
                           m_B=np.array([0.21, 0.01, -0.43]), pressure_hpa=1012.7,
@@ -64,9 +71,10 @@ def sample(k: int):
     return SimpleNamespace(t_usec=t, imu=imu, truth_Theta=np.array([0.013, -0.021, 0.31]),
                            truth_w_B=np.array([0.013, -0.021, 0.002]), truth_p_W=p,
                            truth_v_W=v, truth_a_W=np.array([0.1, 0.0, 0.05]),
-                           gps=SimpleNamespace(p_W=p, v_W=v),
+                           gps=SimpleNamespace(p_W=p, v_W=v)
+                           if every_kind or k % GPS_EVERY == 0 else None,
                            leader=(np.array([0.0, 0.0, 2.5]), np.array([0.0, 0.0, 2.0]),
-                                   np.zeros(3)),
+                                   np.zeros(3)) if every_kind or k % WORLD_EVERY == 0 else None,
                            obstacles=[(0, np.array([5.0, 5.0, 2.0]))])
 
 
@@ -138,21 +146,29 @@ def main(argv: list[str] | None = None) -> int:
         crc[0].append(timed(lambda: mav.x25crc(data).crc, args.number * 5))
         crc[1].append(timed(lambda: crc_x25(data, 0xFFFF), args.number * 5))
         crc[2].append(timed(lambda: crc_x25_hqx(data), args.number * 5))
-    # one lockstep step of one vehicle: k rising so that every message is accepted
+    # one lockstep step of one vehicle at the paper's rates (averaged over `args.number` steps,
+    # k rising so that every message is accepted), and its answer
+    samples = [sample(k, every_kind=False) for k in range(1, args.number + 1)]
     step_rows = {}
-    for label, send_state in (("with HIL_STATE_QUATERNION", True), ("without", False)):
+    for label, send_state in (("step + STATE_QUAT.", True), ("step, no STATE_Q.", False)):
         res = []
         for _ in range(args.reps):
             pair = []
             for fast in (False, True):
                 e = HilEncoder(0, TANGENT, send_state=send_state, fast=fast)
-                frames = [e.step(sample(k), 50, 10.0) for k in range(1, args.number + 1)]
+                it_s = iter(samples)
+                t_enc = timed(lambda e=e, it=it_s: e.step(next(it), 50, 10.0), args.number)
+                e = HilEncoder(0, TANGENT, send_state=send_state, fast=fast)
+                frames = [e.step(x, 50, 10.0) for x in samples]
                 d = HilDecoder(TANGENT, fast=fast)
                 it = iter(frames)
-                t_enc = timed(lambda e=e: e.step(s, 50, 10.0), args.number)
                 t_dec = timed(lambda d=d, it=it: d.feed(next(it)), args.number)
                 assert not d.refused and d.bad == 0
-                pair.append((t_enc, t_dec))
+                a = ActuatorEncoder(0, fast=fast)
+                sd = ActuatorDecoder(fast=fast)
+                t_ans = timed(lambda a=a, sd=sd: sd.feed(a.actuators(2000, controls, True)),
+                              args.number)
+                pair.append((t_enc, t_dec, t_ans))
             res.append(pair)
         step_rows[label] = res
     print(f"HIL codec, us per message, median of {args.reps} rounds x {args.number} calls; "
@@ -170,10 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'CRC (75 bytes)':22s} {'x25crc obj':13s} {c[0]:10.2f} {c[1]:8.2f} {c[0] / c[1]:6.2f}x"
           f"   (binascii form: {c[2]:.2f} us)")
     for label, res in step_rows.items():
-        for j, what in enumerate(("SITL encode", "vehicle dec.")):
+        for j, what in enumerate(("SITL encode", "vehicle dec.", "answer e+d")):
             a = statistics.median(p[0][j] for p in res)
             b = statistics.median(p[1][j] for p in res)
-            print(f"{'step ' + label[:12]:22s} {what:13s} {a:10.2f} {b:8.2f} {a / b:6.2f}x")
+            print(f"{label:22s} {what:13s} {a:10.2f} {b:8.2f} {a / b:6.2f}x")
     return 0
 
 
