@@ -523,6 +523,17 @@ class Firmware(ChunkedLog):
         sc[fc.S_SIGMA] = self.sigma
         sc[fc.S_LPF_WN] = self.lpf_wn
 
+    def _clock(self, imu: ImuMsg) -> tuple[bool, float, float]:
+        """The step's ``(first, dt, t)`` from the HIL_SENSOR stamp: ``dt`` from consecutive
+        stamps clamped to [`DT_MIN_S`, `DT_MAX_S`] (the nominal period at the first step)."""
+        first = self.t_prev_usec is None
+        if first:
+            dt = self.dt_nominal
+        else:
+            dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
+        self.t_prev_usec = imu.t_usec
+        return first, dt, imu.t_usec * 1e-6
+
     def _step_core(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]):
         """`step` through :func:`flightstack.fwcore.firmware_core_step`: in Python only the
         attitude source, the GPS update (filterpy), the bus intake, the mode's inputs, the bus
@@ -531,13 +542,7 @@ class Firmware(ChunkedLog):
         self._core_in()
         st = self.core
         fl, sc = st.flags, st.scal
-        first = self.t_prev_usec is None
-        if first:
-            dt = self.dt_nominal
-        else:
-            dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
-        self.t_prev_usec = imu.t_usec
-        t = imu.t_usec * 1e-6
+        first, dt, t = self._clock(imu)
         sc[fc.S_T], sc[fc.S_DT] = t, dt
         truth = self.truth
         if self.fw.attitude == "truth" and truth is not None:
@@ -650,13 +655,7 @@ class Firmware(ChunkedLog):
         """Estimation: the step's time and ``dt``, the attitude and Euler rates (truth or the
         attitude filter), position and velocity (truth or the KF, with the pending GPS fix)."""
         kern = self.kern
-        first = self.t_prev_usec is None
-        if first:
-            dt = self.dt_nominal
-        else:
-            dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
-        self.t_prev_usec = imu.t_usec
-        t = imu.t_usec * 1e-6
+        first, dt, t = self._clock(imu)
         if self.fw.attitude == "truth" and self.truth is not None:
             Theta = self.truth.Theta.copy()
         else:
