@@ -76,7 +76,14 @@ from flightstack.paramtable import ParamTable
 from flightstack.position_law import LeaderState
 from flightstack.setup import vehicle_setup
 from mixers.airframe import PlantParams, PlantState
-from mixers.output import OutputParams, OutputState, initial_output_state, output_step, reorder
+from mixers.output import (
+    ORDERINGS,
+    OutputParams,
+    OutputState,
+    initial_output_state,
+    output_step,
+    reorder,
+)
 from mixers.vehicle import MAG_FIELD_W, load_sensors
 
 #: dt clamp from sensor timestamps, s (PX4 clamps its controllers' dt to 0.2-20 ms).
@@ -485,8 +492,9 @@ class Firmware(ChunkedLog):
             obs=self.obs, leader=z(9), ref_p=z(3), slide=self.slide, u_ff=self.u_ff,
             filt_x=self.filt_x, filt_xd=self.filt_xd,
             out_state=np.array(self.out_state.out, dtype=float), controls=z(4),
-            out_norm=self.out_norm, pwm_us=self.pwm_us, Theta_d=z(3), u_W=z(3), tau_B=z(3),
-            sat=z(4))
+            out_norm=self.out_norm, pwm_us=self.pwm_us,
+            order=np.array(ORDERINGS[self.motor_frame], dtype=np.int64), Theta_d=z(3),
+            u_W=z(3), tau_B=z(3), sat=z(4))
         sc = st.scal
         sc[fc.S_ACCEL_VAR] = self.kf.accel_var
         sc[fc.S_TAU_MOTOR] = self.tau_motor
@@ -522,6 +530,7 @@ class Firmware(ChunkedLog):
         sc[fc.S_IN_ANY], sc[fc.S_IN_OBS], sc[fc.S_LAST_E] = self.in_any, self.in_obs, self.last_e
         sc[fc.S_SIGMA] = self.sigma
         sc[fc.S_LPF_WN] = self.lpf_wn
+        st.order[:] = ORDERINGS[self.motor_frame]   # mot.order may have changed
 
     def _clock(self, imu: ImuMsg) -> tuple[bool, float, float]:
         """The step's ``(first, dt, t)`` from the HIL_SENSOR stamp: ``dt`` from consecutive
@@ -533,6 +542,14 @@ class Firmware(ChunkedLog):
             dt = min(max((imu.t_usec - self.t_prev_usec) * 1e-6, DT_MIN_S), DT_MAX_S)
         self.t_prev_usec = imu.t_usec
         return first, dt, imu.t_usec * 1e-6
+
+    def _take_gps(self) -> None:
+        """The pending GPS fix into the KF (filterpy's update) and the autopilot's report."""
+        gps = self.gps_pending
+        self.kf.update_gps(gps.p_W, gps.v_W)
+        self.last_gps_s = gps.t_usec * 1e-6
+        self.last_gps = gps
+        self.gps_pending = None
 
     def _step_core(self, imu: ImuMsg, neighbours: dict[int, NeighbourState]):
         """`step` through :func:`flightstack.fwcore.firmware_core_step`: in Python only the
@@ -567,10 +584,7 @@ class Firmware(ChunkedLog):
                 if predict:
                     self._core_entries()[1](st, kf_x, kf_P, self.g)
                     predict = False
-                self.kf.update_gps(gps.p_W, gps.v_W)
-                self.last_gps_s = gps.t_usec * 1e-6
-                self.last_gps = gps
-                self.gps_pending = None
+                self._take_gps()
                 kf_x, kf_P = self.kf.arrays()  # noqa: N806
         fl[fc.F_FIRST], fl[fc.F_EST_GIVEN], fl[fc.F_PREDICT] = first, given, predict
         pos = self.is_position_step
@@ -580,7 +594,6 @@ class Firmware(ChunkedLog):
         fl[fc.F_GROUNDED] = not self.armed or self.mode == Mode.POSCTL
         fl[fc.F_ARMED] = self.armed
         fl[fc.F_POSCTL] = self.mode == Mode.POSCTL
-        fl[fc.F_ORDER] = fc.ORDER_PAPER if self.motor_frame == "paper" else fc.ORDER_PLUS
         self._core_entries()[0](st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p,
                                 self.tobs_p, self.pos_p, self.att_p, self.saf_p, self.out_p)
         # the core's scalars and observer states back on the attributes
@@ -595,11 +608,8 @@ class Firmware(ChunkedLog):
             msg = NeighbourState(self.i, self.bus_seq, t, tuple(st.p), tuple(st.v),
                                  tuple(st.r_all[self.i]), tuple(st.x_all[self.i]), flags)
         p_W, v_W = st.p.copy(), st.v.copy()  # noqa: N806
-        if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < LANDED_VZ:
-            self.landed = True
-        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, st.Theta.copy(), \
-            imu.w_B
-        self.last_valid, self.last_sat = bool(fl[fc.F_VALID]), bool(st.sat.any())
+        self._status(p_W, v_W, st.Theta.copy(), imu.w_B, bool(fl[fc.F_VALID]),
+                     bool(st.sat.any()))
         if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
             self._log_row(t, st.Theta_d, st.u_W, sc[fc.S_THRUST], st.tau_B, st.sat, st.d_hat,
                           st.tau_d_hat, p_W, v_W, st.Theta)
@@ -645,10 +655,9 @@ class Firmware(ChunkedLog):
                 self._leader_in_core = ld
         else:
             fl[fc.F_VMODE] = (fc.VMODE_TAKEOFF if self.mode == Mode.TAKEOFF else
-                           fc.VMODE_LAND if self.mode == Mode.LAND else fc.VMODE_HOLD)
+                              fc.VMODE_LAND if self.mode == Mode.LAND else fc.VMODE_HOLD)
             st.ref_p[:] = self.ref_p
             sc[fc.S_REF_T], sc[fc.S_TAKEOFF_ALT] = self.ref_t, self.takeoff_alt
-
 
     # --- stages (in the order `step` runs them) ----------------------------------------------
     def estimate(self, imu: ImuMsg) -> Estimate:
@@ -671,10 +680,7 @@ class Firmware(ChunkedLog):
             if not first:
                 self.kf.predict(f_W - self.g_W, dt)
             if self.gps_pending is not None:
-                self.kf.update_gps(self.gps_pending.p_W, self.gps_pending.v_W)
-                self.last_gps_s = self.gps_pending.t_usec * 1e-6
-                self.last_gps = self.gps_pending
-                self.gps_pending = None
+                self._take_gps()
             p_W, v_W = self.kf.p_W, self.kf.v_W
         return Estimate(t, dt, first, Theta, Theta_dot, imu.w_B, f_W, p_W, v_W)
 
@@ -847,11 +853,14 @@ class Firmware(ChunkedLog):
 
     def update_status(self, est: Estimate, out: AttitudeStepOutput, valid: bool) -> None:
         """What the autopilot reports (`VehicleCore.snapshot`) and whether LAND has landed."""
-        p_W, v_W = est.p_W, est.v_W
+        self._status(est.p_W, est.v_W, est.Theta, est.w_B, valid, bool(out.sat.any()))
+
+    def _status(self, p_W, v_W, Theta, w_B, valid: bool, sat: bool) -> None:  # noqa: N803
+        """`update_status` from the step's values (both paths)."""
         if self.mode == Mode.LAND and p_W[2] < LANDED_Z and abs(v_W[2]) < LANDED_VZ:
             self.landed = True
-        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, est.Theta, est.w_B
-        self.last_valid, self.last_sat = valid, bool(out.sat.any())
+        self.last_p, self.last_v, self.last_Theta, self.last_w = p_W, v_W, Theta, w_B
+        self.last_valid, self.last_sat = valid, sat
 
     def log_sample(self, est: Estimate, dist: Disturbance, out: AttitudeStepOutput) -> None:
         """Logging: every ``log_every`` steps one sample of `FIRMWARE_FIELDS` (flushed to the

@@ -55,16 +55,13 @@ F_EST_GIVEN = 6    # p, v given by the caller (ground truth): no Kalman propagat
 F_PREDICT = 7      # propagate the Kalman filter in this call
 F_ARMED = 8
 F_POSCTL = 9       # armed and idle on the ground
-F_ORDER = 10       # output channel order: ORDER_PAPER or ORDER_PLUS
-F_VALID = 11       # out: the rotor command was finite
-F_POS_VALID = 12   # out: the position law's output was finite (the bus message's flag)
-N_FLAGS = 13
+F_VALID = 10       # out: the rotor command was finite
+F_POS_VALID = 11   # out: the position law's output was finite (the bus message's flag)
+N_FLAGS = 12
 
 VMODE_HOLD = 0
 VMODE_TAKEOFF = 1
 VMODE_LAND = 2
-ORDER_PAPER = 0
-ORDER_PLUS = 1     # PX4 / ArduPilot "+": channel j <- paper rotor (2, 0, 3, 1)[j]
 
 # --- CoreState.scal (float64) ---------------------------------------------------------------
 S_T = 0            # step time, s
@@ -130,6 +127,7 @@ class CoreState(NamedTuple):
     controls: np.ndarray    # (4,) out: HIL_ACTUATOR_CONTROLS values
     out_norm: np.ndarray    # (4,) out: normalised outputs, channel order
     pwm_us: np.ndarray      # (4,) out: PWM, channel order
+    order: np.ndarray       # (4,) int64: channel j <- paper rotor order[j] (ORDERINGS)
     Theta_d: np.ndarray     # (3,) out: attitude command used  # noqa: N815
     u_W: np.ndarray         # (3,) out: force demanded  # noqa: N815
     tau_B: np.ndarray       # (3,) out: body torque commanded  # noqa: N815
@@ -438,8 +436,6 @@ def firmware_core_step(st, kf_x, kf_P, plant, cfg, apf_p, fobs_p,  # noqa: N803
                  out_p.pwm_min_us, out_p.pwm_max_us, out_p.spin_min, out_p.thrust_expo,
                  out_p.slew_rate, dt, o4, pw4)
     for j in range(4):
-        k = j
-        if fl[F_ORDER] == ORDER_PLUS:
-            k = (2, 0, 3, 1)[j]
-        st.out_norm[j] = o4[k]
-        st.pwm_us[j] = pw4[k]
+        # O6: channel j <- paper rotor order[j]
+        st.out_norm[j] = o4[st.order[j]]
+        st.pwm_us[j] = pw4[st.order[j]]

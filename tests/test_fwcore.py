@@ -259,3 +259,25 @@ def test_run_warm_up_loads_every_kernel_a_flight_calls():
                           text=True, timeout=600, cwd=REPO)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "MISSING []" in proc.stdout, proc.stdout[-2000:]
+
+
+def test_core_outputs_in_the_chosen_motor_order():
+    """MOT_ORDER set in flight (PARAM_SET's path) reorders the core's outputs as it reorders the
+    stages' (mixers.output.ORDERINGS): the logs agree, and differ from the paper order's."""
+    scn = load_scenario("paper")
+
+    def order(value):
+        def before(i, v, imu):
+            if imu.t_usec * 1e-6 >= 0.1 and v.firmware.params.value_of("mot.order") != value:
+                v.firmware.params.set("MOT_ORDER", value)
+        return before
+
+    a = _flight(scn, 0.4, True, before=order(1))
+    b = _flight(scn, 0.4, False, before=order(1))
+    _assert_close(a, b, 1e-9)
+    paper = _flight(scn, 0.4, False)
+    pwm_plus = b[0].firmware.firmware_log()["pwm_us"]
+    pwm_paper = paper[0].firmware.firmware_log()["pwm_us"]
+    late = pwm_plus.shape[0] // 2
+    assert np.allclose(pwm_plus[late:], pwm_paper[late:][:, [2, 0, 3, 1]], atol=1e-9)
+    assert not np.allclose(pwm_plus[late:], pwm_paper[late:], atol=1e-6)
