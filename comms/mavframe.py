@@ -31,12 +31,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from comms.mavfast import HOT_IDS, FastUnpacker, frame_crc_fast
+from comms.mavfast import CRC_LEN, HEADER_LEN, HOT_IDS, STX_V2, FastUnpacker, frame_crc_fast
 from comms.mavlink import mav
 
-STX_V2 = 0xFD
-HEADER_LEN = 10
-CRC_LEN = 2
 #: The largest frame MAVLink 2 allows without a signature (header, 255 payload bytes, CRC).
 MAX_FRAME = HEADER_LEN + 255 + CRC_LEN
 
@@ -113,7 +110,7 @@ class MavStream:
         u = self._unpackers.get(frame[7] | (frame[8] << 8) | (frame[9] << 16))
         try:
             if u is not None:
-                if frame[-2] | (frame[-1] << 8) != frame_crc_fast(frame, u.crc_extra):
+                if frame[-2] | (frame[-1] << 8) != self._crc(frame, u.crc_extra):
                     return None
                 return u.unpack(frame)
             return self.mav.decode(frame)
