@@ -23,6 +23,7 @@ import hashlib
 import importlib
 import os
 import types
+import weakref
 from pathlib import Path
 
 try:  # numba is a hard dependency, but keep the reference path usable without it
@@ -80,6 +81,11 @@ def plain_functions(names: list[str]) -> dict[str, object]:
     return _by_name(_defined_functions([importlib.import_module(n) for n in names]), names)
 
 
+#: Every dispatcher :func:`compile_modules` made, for :class:`compile_progress` (the firmware's
+#: set and the simulator's are distinct dispatchers).
+_MADE: weakref.WeakSet = weakref.WeakSet()
+
+
 def compile_modules(names: list[str]) -> dict[str, object]:
     """Return ``{function_name: compiled_function}`` for every function defined in ``names``.
 
@@ -101,6 +107,7 @@ def compile_modules(names: list[str]) -> dict[str, object]:
             g = types.FunctionType(f.__code__, new_globals[mn], k, f.__defaults__,
                                    f.__closure__)
             twin[f] = numba.njit(cache=True)(g)
+            _MADE.add(twin[f])
     finally:
         numba.config.CACHE_DIR = saved
     for g in new_globals.values():
@@ -114,25 +121,34 @@ class compile_progress:  # noqa: N801  (a context manager used like a function)
     """While active, report each compilation of ``functions`` (not the disk-cache loads, not
     numba's own helpers) on ``stream``.
 
-    ``functions`` is the ``{name: dispatcher}`` of :func:`compile_modules`.
+    ``functions`` is the ``{name: dispatcher}`` of :func:`compile_modules`, or None: every
+    dispatcher :func:`compile_modules` made or makes while the block runs (every kernel set a
+    command uses: the firmware's and the simulator's are compiled apart).
     ``with compile_progress(functions):`` prints, when the first function compiles, a header and
-    then ``compiling kernels: k/total NAME`` as each function starts compiling (k counts
+    then ``compiling kernels: k/total NAME (S s)`` as each function starts compiling (k counts
     distinct functions; one line each, or one line rewritten when ``stream`` is a terminal),
     and at the end how many compiled in how long (not when the block ends in an exception:
     :meth:`doing` names what was under way). Prints nothing when everything came from the
     cache. total is the number of kernel functions; a flight need not call all of them.
     """
 
-    def __init__(self, functions: dict, stream=None, label: str = "compiling kernels"):
+    def __init__(self, functions: dict | None = None, stream=None,
+                 label: str = "compiling kernels"):
         import sys
 
-        self._mine = {id(d) for d in functions.values()}
-        self.total = len(functions)
+        self._mine = None if functions is None else {id(d) for d in functions.values()}
+        self._n = None if functions is None else len(functions)
         self.stream = stream if stream is not None else sys.stderr
         self.label = label
         self.names: list[str] = []
         self._t0 = 0.0
         self._listener = None
+
+    @property
+    def total(self) -> int:
+        """How many kernel functions there are (distinct names): of ``functions``, else of
+        every set made so far."""
+        return self._n if self._n is not None else len({d.py_func.__name__ for d in _MADE})
 
     def _started(self, name: str) -> None:
         import time
@@ -144,7 +160,8 @@ class compile_progress:  # noqa: N801  (a context manager used like a function)
             print("numba is compiling the kernels (first run after an install or a change to "
                   "a kernel module; cached for the next runs) ...", file=self.stream, flush=True)
         self.names.append(name)
-        line = f"  {self.label}: {len(self.names)}/{self.total} {name}"
+        line = (f"  {self.label}: {len(self.names)}/{self.total} {name} "
+                f"({time.perf_counter() - self._t0:.0f} s)")
         if self._tty():
             print(f"\r{line:<72s}", end="", file=self.stream, flush=True)
         else:
@@ -166,7 +183,7 @@ class compile_progress:  # noqa: N801  (a context manager used like a function)
         class _Listener(event.Listener):
             def on_start(self, ev):
                 disp = ev.data.get("dispatcher")
-                if id(disp) in progress._mine:
+                if (disp in _MADE if progress._mine is None else id(disp) in progress._mine):
                     progress._started(disp.py_func.__name__)
 
             def on_end(self, ev):

@@ -239,8 +239,44 @@ def _progress(out: Path, duration: float, t_start: float) -> str | None:
     width = 30
     done = int(width * min(1.0, t_s / duration))
     wall_now = time.perf_counter() - t_start
-    return (f"\r[{'#' * done}{'.' * (width - done)}] t = {t_s:6.2f}/{duration:g} s  "
+    return (f"[{'#' * done}{'.' * (width - done)}] t = {t_s:6.2f}/{duration:g} s  "
             f"{rtf:5.2f}x real time  ETA {eta:5.0f} s  (wall {wall_now:.0f} s)")
+
+
+#: Off a terminal (a log file, a pipe, CI) the progress line is printed at most this often (s).
+PROGRESS_EVERY_S = 5.0
+
+
+class _ProgressOut:
+    """The progress line on ``stream``: rewritten in place on a terminal; elsewhere a line of
+    its own when it changed, at most every :data:`PROGRESS_EVERY_S` (and the last one)."""
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+        try:
+            self.tty = bool(stream.isatty())
+        except (AttributeError, ValueError):
+            self.tty = False
+        self.last = ""
+        self.t_last = -float("inf")
+
+    def show(self, line: str | None) -> None:
+        if not line or line == self.last:
+            return
+        if self.tty:
+            print(f"\r{line}", end="", file=self.stream, flush=True)
+        elif time.monotonic() - self.t_last >= PROGRESS_EVERY_S:
+            print(line, file=self.stream, flush=True)
+            self.t_last = time.monotonic()
+        else:
+            return
+        self.last = line
+
+    def end(self, line: str | None) -> None:
+        if self.tty:
+            print(f"\r{line or self.last}\n", end="", file=self.stream, flush=True)
+        elif line and line != self.last:
+            print(line, file=self.stream, flush=True)
 
 
 def _read_json(path: Path) -> dict:
@@ -498,11 +534,10 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             (out / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         except KeyboardInterrupt:
             pass
+        shown = _ProgressOut(sys.stderr)
         while not sigs.received and procs["sitl"].poll() is None:
             if progress:
-                line = _progress(out, duration, t_start)
-                if line:
-                    print(line, end="", file=sys.stderr, flush=True)
+                shown.show(_progress(out, duration, t_start))
             for name, p in procs.items():
                 if name != "sitl" and name not in failed_first and p.poll() not in (None, 0):
                     failed_first[name] = _log_tail(out / f"{name}.log")
@@ -522,8 +557,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             if name != "sitl" and name not in failed_first and code is not None and code < 0:
                 failed_first[name] = _log_tail(out / f"{name}.log")
         if progress:
-            line = _progress(out, duration, t_start)
-            print((line or "") + "\n", end="", file=sys.stderr)
+            shown.end(_progress(out, duration, t_start))
         full = [name for name, p in procs.items() if p.poll() == EXIT_NO_SPACE]
         if full:
             no_space = True

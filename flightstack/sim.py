@@ -40,7 +40,7 @@ def compiling(show: bool = True):
     Entered, it gives the :class:`flightstack.accel.compile_progress` (None without ``show``)."""
     if not show:
         return contextlib.nullcontext()
-    return accel.compile_progress(kernel(True).functions())
+    return accel.compile_progress()   # every kernel set: the simulator's and the firmware's
 
 
 def fly_scenario(scn, *, duration_s=None, dt_control_s=None, variant=None, compiled=True,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import sys
 
 import pytest
@@ -40,7 +41,8 @@ def test_compilations_are_reported_and_cache_loads_are_not(tmp_path, monkeypatch
         assert funcs["outer"](1.5) == 4.0
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("numba is compiling the kernels")
-    assert lines[1:3] == ["  compiling kernels: 1/3 outer", "  compiling kernels: 2/3 inner"]
+    assert re.fullmatch(r"  compiling kernels: 1/3 outer \(\d+ s\)", lines[1]), lines[1]
+    assert re.fullmatch(r"  compiling kernels: 2/3 inner \(\d+ s\)", lines[2]), lines[2]
     assert lines[3].startswith("  compiled 2 of 3 kernel functions in ")
     assert len(lines) == 4
 
@@ -50,3 +52,47 @@ def test_compilations_are_reported_and_cache_loads_are_not(tmp_path, monkeypatch
     with accel.compile_progress(again, stream=out):
         assert again["outer"](1.5) == 4.0
     assert out.getvalue() == ""
+
+
+def test_every_kernel_set_is_reported_when_no_set_is_named(tmp_path, monkeypatch):
+    """GIVEN two kernel sets compiled apart (as the firmware's and the simulator's are) WHEN
+    compile_progress() names no set and functions of both compile inside THEN both are
+    reported (a set made inside the block too) and the total counts the distinct names."""
+    name = f"cp_all_{tmp_path.name.replace('-', '_')}"
+    (tmp_path / f"{name}.py").write_text(SOURCE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / "cache_a"))
+    first = accel.compile_modules([name])
+    out = io.StringIO()
+    with accel.compile_progress(stream=out) as prog:
+        assert first["inner"](1.0) == 2.0
+        monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / "cache_b"))
+        sys.modules.pop(name)
+        second = accel.compile_modules([name])   # a second set, made inside the block
+        assert second["outer"](1.0) == 3.0
+    text = out.getvalue()
+    assert "compiling kernels: 1/" in text and " inner (" in text
+    assert " outer (" in text, text
+    assert prog.total >= 3
+    assert f"compiled 2 of {prog.total} kernel functions" in text
+
+
+def test_run_progress_off_a_terminal_is_one_line_per_interval(monkeypatch):
+    """GIVEN run's progress printer on a stream that is not a terminal (a log, CI) WHEN the
+    same line comes again and a new one comes within PROGRESS_EVERY_S THEN neither is printed
+    (no run of repeated lines, no carriage returns); WHEN the interval has passed THEN the new
+    line is, on a line of its own; the end prints the last line once."""
+    from flightstack import run as run_mod
+
+    clock = [100.0]
+    monkeypatch.setattr(run_mod.time, "monotonic", lambda: clock[0])
+    out = io.StringIO()
+    shown = run_mod._ProgressOut(out)
+    shown.show("t = 1")
+    shown.show("t = 1")
+    clock[0] += 1.0
+    shown.show("t = 2")
+    clock[0] += run_mod.PROGRESS_EVERY_S
+    shown.show("t = 3")
+    shown.end("t = 4")
+    assert out.getvalue() == "t = 1\nt = 3\nt = 4\n"
