@@ -431,6 +431,14 @@ def _exit_now(code: int) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     args = build_parser().parse_args(argv)
+    if argv is None and args.command in ("sitl", "vehicle"):
+        # this process is the SITL or a vehicle (its own command line says so; not a caller
+        # of main(argv) such as a test): before numba or filterpy is imported, the package
+        # __init__s that bring scipy in deferred (flightstack.leanimports; docs/performance.md,
+        # "Memory of the `run` processes")
+        from flightstack.leanimports import install
+
+        install(filterpy=args.command == "vehicle")
     if args.command in ("sitl", "vehicle", "router") and os.environ.get(PARENT_ENV):
         # started by `run`: leave without the interpreter's teardown. Until the child installs
         # its own stop handling (after importing numba, Zenoh, ...) a stop signal raises here:

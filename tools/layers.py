@@ -54,6 +54,7 @@ MODULES: dict[str, tuple[str, str | None]] = {
     "flightstack.accel": ("compile", None),
     "flightstack.kernels": ("compile", None),
     # 2 config
+    "flightstack.leanimports": ("config", None),
     "flightstack.errors": ("config", None),
     "flightstack.keyfile": ("config", None),
     "flightstack.chunklog": ("config", None),
