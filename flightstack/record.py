@@ -211,6 +211,31 @@ def load_record(npz: str | Path) -> dict[str, np.ndarray] | None:
         return None
 
 
+#: Top-level packages whose modules in a child process :func:`loaded_modules` reports (the
+#: children import matplotlib not at all, scipy and filterpy in part: flightstack.leanimports).
+WATCHED_PACKAGES = ("scipy", "matplotlib", "filterpy")
+
+#: At most this many module names of a watched package are listed (the count is exact).
+WATCHED_NAMES_MAX = 40
+
+
+def loaded_modules() -> dict:
+    """What this process has imported, for its ``.json``: the number of modules in
+    ``sys.modules``; per :data:`WATCHED_PACKAGES` the number of its modules and their sorted
+    names (the first :data:`WATCHED_NAMES_MAX`); the deferred packages whose ``__init__`` has
+    not run (:func:`flightstack.leanimports.deferred_packages`)."""
+    from flightstack.leanimports import deferred_packages
+
+    names = [n for n, m in list(sys.modules.items()) if m is not None]
+    out: dict = {"count": len(names)}
+    for pkg in WATCHED_PACKAGES:
+        mine = sorted(n for n in names if n.split(".")[0] == pkg)
+        out[pkg] = len(mine)
+        out[f"{pkg}_modules"] = mine[:WATCHED_NAMES_MAX]
+    out["deferred"] = deferred_packages()
+    return out
+
+
 def is_no_space(exc: BaseException) -> bool:
     """True for the OSErrors of a full or read-only file system."""
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EDQUOT)

@@ -44,6 +44,7 @@ from flightstack.record import (
     StopSignals,
     chunk_samples,
     is_no_space,
+    loaded_modules,
     record_to_npz,
     write_text_atomic,
 )
@@ -128,6 +129,7 @@ def _write_info(out: Path, info: dict, core, gcs, bus_stats: dict, timing: LoopT
                     loop=(timing or LoopTiming(fw.dt_nominal)).stats(),
                     bus={k: v for k, v in bus_stats.items() if not isinstance(v, dict)})
     info["wall_s"] = time.perf_counter() - info["t_start"]
+    info["modules"] = loaded_modules()
     shown = dict(info, reason=reason) if reason is not None and not info["reason"] else info
     shown = {k: v for k, v in shown.items() if k != "t_start"}
     try:

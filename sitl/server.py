@@ -26,6 +26,7 @@ from flightstack.record import (
     StopSignals,
     chunk_samples,
     is_no_space,
+    loaded_modules,
     record_to_npz,
     write_text_atomic,
 )
@@ -182,7 +183,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                     fly_wall_s=wall - info.get("fly_start_wall_s", wall),
                     stale_answers=core.stale_answers,
                     bad_packets=[d.bad for d in core.decoders], inbound=core.counters(),
-                    signals=sigs.received)
+                    signals=sigs.received, modules=loaded_modules())
         try:
             world.flush_log()
             rec.close()
