@@ -63,7 +63,8 @@ firmware_kernel(True)                 # its compiled kernels, as the process loa
 from filterpy.kalman import KalmanFilter
 mod = sys.modules[KalmanFilter.__module__]
 print(json.dumps({"done": done, "module": KalmanFilter.__module__, "file": mod.__file__,
-                  "filterpy_dir": importlib.util.find_spec("filterpy").submodule_search_locations[0],
+                  "filterpy_dir": importlib.util.find_spec(
+                      "filterpy").submodule_search_locations[0],
                   "scipy": sorted(n for n in sys.modules if n.split(".")[0] == "scipy"),
                   "filterpy": sorted(n for n in sys.modules if n.split(".")[0] == "filterpy"),
                   "matplotlib": [n for n in sys.modules if n.split(".")[0] == "matplotlib"],
@@ -116,7 +117,8 @@ def test_deferred_packages_still_give_everything_on_demand():
         "from filterpy.common import Q_discrete_white_noise\n"
         "from filterpy.kalman import UnscentedKalmanFilter\n"
         "x = scipy.linalg.solve(np.eye(2) * 2.0, np.ones(2))\n"
-        "print(json.dumps({'version': filterpy.__version__, 'ukf': UnscentedKalmanFilter.__module__,"
+        "print(json.dumps({'version': filterpy.__version__,"
+        " 'ukf': UnscentedKalmanFilter.__module__,"
         " 'q': Q_discrete_white_noise(2, 0.1, 1.0).shape, 'x': x.tolist(),"
         " 'left': deferred_packages()}))"))
     import filterpy
