@@ -21,7 +21,9 @@ W = ENU z up, B = FLU):
 This is firmware, not a kernel module: it keeps mutable state in objects and is not compiled by
 ``flightstack.accel``. It imports no I/O itself (numpy, filterpy, math and ``flightstack.euler``),
 but note that importing ``filterpy.kalman`` imports scipy, which pulls in ``socket`` and
-``threading`` and costs ~0.6 s.
+``threading`` and costs ~0.6 s; the vehicle process imports the same ``KalmanFilter`` (filterpy's
+``kalman_filter.py``) without scipy, its packages' ``__init__``\ s deferred
+(:mod:`flightstack.leanimports`).
 
 Symbol table (paper / literature -> code)
 =========================================
