@@ -22,7 +22,7 @@ This is firmware, not a kernel module: it keeps mutable state in objects and is 
 ``flightstack.accel``. It imports no I/O itself (numpy, filterpy, math and ``flightstack.euler``),
 but note that importing ``filterpy.kalman`` imports scipy, which pulls in ``socket`` and
 ``threading`` and costs ~0.6 s; the vehicle process imports the same ``KalmanFilter`` (filterpy's
-``kalman_filter.py``) without scipy, its packages' ``__init__``\ s deferred
+``kalman_filter.py``) without scipy, its packages' ``__init__`` files deferred
 (:mod:`flightstack.leanimports`).
 
 Symbol table (paper / literature -> code)

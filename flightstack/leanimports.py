@@ -1,11 +1,11 @@
-"""The child processes' imports without scipy's packages: package ``__init__``\\ s deferred.
+"""The child processes' imports without scipy's packages: package ``__init__`` files deferred.
 
 ``flightstack vehicle`` and ``flightstack sitl`` call :func:`install` first thing (from
 :func:`flightstack.cli.main`, when the process's own command line names them); nothing else
 does, so the test process, ``flightstack sim`` and every other command import filterpy and
 scipy as they are. What brought scipy into a child without it being used:
 
-- **filterpy's package ``__init__``\\ s** (the vehicle). ``filterpy/__init__.py`` imports every
+- **filterpy's package ``__init__`` files** (the vehicle). ``filterpy/__init__.py`` imports every
   subpackage; ``filterpy/kalman/__init__.py`` every filter (EKF, UKF, IMM, ...);
   ``filterpy/common`` its ``discretization`` and ``kinematic`` (scipy.linalg); ``filterpy/stats``
   its ``stats`` (scipy.stats, scipy.sparse): ~490 scipy modules. The estimator uses one class,
