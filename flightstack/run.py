@@ -95,6 +95,69 @@ def _child_env() -> dict[str, str]:
                 PYTHONPATH=root + (os.pathsep + path if path else ""))
 
 
+def warm_simulator(scenario_path: str, noise: bool | None) -> None:
+    """Compile (or load) the simulator's kernels: two steps of the SITL's world with every
+    vehicle armed (what :func:`_compile_aside` runs in a second process)."""
+    from flightstack.scenario import load_scenario
+    from sitl.core import SitlCore
+
+    scn = load_scenario(scenario_path)
+    sitl = SitlCore(scn, duration_s=0.01, noise=noise)
+    for _ in range(2):
+        sitl.begin_step()
+        sitl.armed[:] = True
+        sitl.omega_cmd[:] = 0.5 * (sitl.omega_min + sitl.omega_max)
+        sitl.end_step()
+
+
+def _warm_simulator_main() -> None:
+    """``python -P -c ...`` entry of :func:`_compile_aside`: argv = scenario, noise (1/0/-);
+    prints ``compiled N of M kernel functions in S s`` when numba compiled (nothing when all
+    came from the cache)."""
+    import io
+
+    from flightstack import accel
+    from flightstack.sim import compiling
+
+    path, noise = sys.argv[1], {"1": True, "0": False, "-": None}[sys.argv[2]]
+    out = io.StringIO()
+    with accel.compile_progress(stream=out) if accel.available() else compiling(False):
+        warm_simulator(path, noise)
+    summary = [ln for ln in out.getvalue().splitlines() if ln.strip().startswith("compiled ")]
+    if summary:
+        print(summary[-1].strip(), flush=True)
+
+
+def _compile_aside(scn, noise: bool | None, env: dict[str, str], log) -> subprocess.Popen:
+    """Start the simulator's kernels compiling in a second process (the first run's warm-up
+    uses both cores: this process compiles the firmware's meanwhile)."""
+    flag = "-" if noise is None else ("1" if noise else "0")
+    return subprocess.Popen(
+        [sys.executable, "-P", "-c",
+         "from flightstack.run import _warm_simulator_main; _warm_simulator_main()",
+         str(scn.path), flag],
+        stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
+        start_new_session=True)
+
+
+def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
+    """Wait for :func:`_compile_aside`'s process and say what it compiled; a failure is only
+    told (the replay that follows compiles whatever is missing)."""
+    code = proc.wait()
+    log.seek(0)
+    text = log.read().decode(errors="replace").strip()
+    log.close()
+    if not progress:
+        return
+    if code != 0:
+        tail = text.splitlines()[-1] if text else ""
+        print(f"  the simulator's kernels did not compile aside (exit {code}: {tail}); "
+              f"compiling them here", file=sys.stderr, flush=True)
+    elif text:
+        print(f"  simulator kernels, in a second process: {text}", file=sys.stderr,
+              flush=True)
+
+
 def _spawn(cmd: list[str], log, env: dict[str, str]) -> subprocess.Popen:
     # own process group: the terminal's Ctrl-C goes to this process only, which forwards one
     # SIGINT (a second one used to abort a child's writing of its record)
@@ -496,8 +559,26 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             from flightstack.sim import compiling
 
             # compiles every kernel the children call; deferred: a signal raises only while
-            # numba compiles, never in a compiled call (record.CommandSignals)
+            # numba compiles, never in a compiled call (record.CommandSignals). The
+            # simulator's kernels compile in a second process meanwhile (both cores), the
+            # firmware's here; the 10 ms replay then loads them all (and compiles any left)
             with compiling(progress) as comp, sigs.deferred():
+                import tempfile
+
+                from flightstack.kernels import firmware_kernel
+                from flightstack.firmware import VehicleCore
+
+                aside_log = tempfile.TemporaryFile()
+                aside = _compile_aside(scn, noise, _child_env(), aside_log)
+                try:
+                    VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=bool(
+                        scn.sitl.noise if noise is None else noise))
+                except BaseException:   # interrupted (or failed): the aside stops too
+                    aside.kill()
+                    aside.wait()
+                    aside_log.close()
+                    raise
+                _join_aside(aside, aside_log, progress)
                 replay(scn, duration_s=0.01, noise=noise)
             stage = "starting the processes"
             extra = []
