@@ -15,6 +15,11 @@ compile therefore caches under ``<base>/<digest>/``, the digest a SHA-256 over n
 and the bytes of every module compiled together; an edit to any of them starts a fresh cache.
 ``<base>`` is ``$FLIGHTSTACK_CACHE_DIR``, else ``$NUMBA_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/flightstack/numba`` (``~/.cache/flightstack/numba``).
+
+LLVM optimises at level :data:`OPT_LEVEL` (2; numba's default is 3) unless ``$NUMBA_OPT`` is set:
+measured (docs/performance.md), level 2 compiles the firmware's kernels 10-20 % sooner and flies
+bit-identical telemetry (`sim` and the firmware replay) at the same speed. The level is part of
+the digest.
 """
 
 from __future__ import annotations
@@ -26,8 +31,17 @@ import types
 import weakref
 from pathlib import Path
 
+#: LLVM's optimisation level for the kernels when ``$NUMBA_OPT`` is not set (module docstring).
+OPT_LEVEL = "2"
+
+if "NUMBA_OPT" not in os.environ:
+    os.environ["NUMBA_OPT"] = OPT_LEVEL   # read by numba at import, or at its next reload
+
 try:  # numba is a hard dependency, but keep the reference path usable without it
     import numba
+    from numba.core import config as _nb_config
+
+    _nb_config.reload_config()   # numba imported before this module: take NUMBA_OPT now
 except ImportError:  # pragma: no cover - exercised only on broken installs
     numba = None
 
@@ -47,8 +61,10 @@ def cache_base() -> Path:
 
 
 def source_digest(mods: list[types.ModuleType]) -> str:
-    """SHA-256 (hex, 16 digits) over numba's version and the source bytes of ``mods``."""
-    h = hashlib.sha256(f"numba {getattr(numba, '__version__', '-')}\n".encode())
+    """SHA-256 (hex, 16 digits) over numba's version and optimisation level and the source
+    bytes of ``mods``."""
+    opt = int(numba.config.OPT) if numba is not None else "-"
+    h = hashlib.sha256(f"numba {getattr(numba, '__version__', '-')} opt {opt}\n".encode())
     for m in sorted(mods, key=lambda m: m.__name__):
         h.update(m.__name__.encode() + b"\n")
         h.update(Path(m.__file__).read_bytes())
