@@ -16,10 +16,10 @@ and the bytes of every module compiled together; an edit to any of them starts a
 ``<base>`` is ``$FLIGHTSTACK_CACHE_DIR``, else ``$NUMBA_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/flightstack/numba`` (``~/.cache/flightstack/numba``).
 
-LLVM optimises at level :data:`OPT_LEVEL` (2; numba's default is 3) unless ``$NUMBA_OPT`` is set:
-measured (docs/performance.md), level 2 compiles the firmware's kernels 10-20 % sooner and flies
-bit-identical telemetry (`sim` and the firmware replay) at the same speed. The level is part of
-the digest.
+LLVM optimises at level :data:`OPT_LEVEL` (1; numba's default is 3) unless ``$NUMBA_OPT`` is set:
+measured (docs/performance.md), levels 1 and 2 compile the kernels ~20 % and ~10 % sooner than 3
+and fly bit-identical telemetry (`sim` and the firmware replay) at the same speed. The level is
+part of the digest.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import weakref
 from pathlib import Path
 
 #: LLVM's optimisation level for the kernels when ``$NUMBA_OPT`` is not set (module docstring).
-OPT_LEVEL = "2"
+OPT_LEVEL = "1"
 
 if "NUMBA_OPT" not in os.environ:
     os.environ["NUMBA_OPT"] = OPT_LEVEL   # read by numba at import, or at its next reload

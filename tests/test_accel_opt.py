@@ -1,4 +1,4 @@
-"""flightstack.accel: the kernels' LLVM optimisation level (2 unless $NUMBA_OPT says) and its
+"""flightstack.accel: the kernels' LLVM optimisation level (1 unless $NUMBA_OPT says) and its
 place in the cache digest."""
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def test_level_2_unless_numba_opt_is_set_and_the_level_keys_the_cache():
     sources differs between the two levels (no cache compiled at one level is read at the
     other)."""
     lvl, digest = _probe(None)
-    assert lvl == int(accel.OPT_LEVEL) == 2
+    assert lvl == int(accel.OPT_LEVEL) == 1
     assert _probe(None, numba_first=True) == (lvl, digest)
     lvl3, digest3 = _probe("3")
     assert lvl3 == 3
