@@ -26,15 +26,21 @@ def unused(x):
 '''
 
 
+def _module(tmp_path, monkeypatch, prefix: str, cache: str) -> str:
+    """Write SOURCE as a fresh importable module with its own numba cache; its name."""
+    name = f"{prefix}_{tmp_path.name.replace('-', '_')}"
+    (tmp_path / f"{name}.py").write_text(SOURCE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / cache))
+    return name
+
+
 def test_compilations_are_reported_and_cache_loads_are_not(tmp_path, monkeypatch):
     """GIVEN a module of 3 functions and an empty numba cache WHEN outer (calling inner) first
     runs inside compile_progress THEN a header, `compiling kernels: 1/3 outer`, `2/3 inner` and
     a summary of 2 of 3 are printed; WHEN fresh dispatchers load the same functions from the
     disk cache THEN nothing is printed."""
-    name = f"cp_mod_{tmp_path.name.replace('-', '_')}"
-    (tmp_path / f"{name}.py").write_text(SOURCE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / "cache"))
+    name = _module(tmp_path, monkeypatch, "cp_mod", "cache")
     funcs = accel.compile_modules([name])
     out = io.StringIO()
     with accel.compile_progress(funcs, stream=out):
@@ -58,10 +64,7 @@ def test_every_kernel_set_is_reported_when_no_set_is_named(tmp_path, monkeypatch
     """GIVEN two kernel sets compiled apart (as the firmware's and the simulator's are) WHEN
     compile_progress() names no set and functions of both compile inside THEN both are
     reported (a set made inside the block too) and the total counts the distinct names."""
-    name = f"cp_all_{tmp_path.name.replace('-', '_')}"
-    (tmp_path / f"{name}.py").write_text(SOURCE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / "cache_a"))
+    name = _module(tmp_path, monkeypatch, "cp_all", "cache_a")
     first = accel.compile_modules([name])
     out = io.StringIO()
     with accel.compile_progress(stream=out) as prog:
