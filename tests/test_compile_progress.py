@@ -99,3 +99,22 @@ def test_run_progress_off_a_terminal_is_one_line_per_interval(monkeypatch):
     shown.show("t = 3")
     shown.end("t = 4")
     assert out.getvalue() == "t = 1\nt = 3\nt = 4\n"
+
+
+def test_run_progress_on_a_terminal_is_rewritten_in_place():
+    """GIVEN run's progress printer on a terminal WHEN lines come (one repeated) and the flight
+    ends THEN each new line rewrites the last (carriage return, no newline, the repeat not
+    printed) and the end leaves the last line with a newline."""
+    from flightstack import run as run_mod
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    out = Tty()
+    shown = run_mod._ProgressOut(out)
+    shown.show("t = 1")
+    shown.show("t = 1")
+    shown.show("t = 2")
+    shown.end(None)
+    assert out.getvalue() == "\rt = 1\rt = 2\rt = 2\n"
