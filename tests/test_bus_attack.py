@@ -78,6 +78,10 @@ def _attack(out: Path, proc: subprocess.Popen, counts: dict) -> None:
                      json.dumps([f"tcp/127.0.0.1:{BUS_PORT + j}" for j in range(N)]))
     cfg.insert_json5("connect/timeout_ms", "-1")
     cfg.insert_json5("connect/exit_on_failure", "false")
+    # retry every 50-200 ms (Zenoh's default backs off 1 s, 2 s, 4 s: a flight that starts and
+    # ends between two tries leaves the attacker out of it, as one CI run saw)
+    cfg.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 200, '
+                     '"period_increase_factor": 1.5}')
     alive: set[str] = set()
     captured: dict[int, bytes] = {}
     lock = threading.Lock()
