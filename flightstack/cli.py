@@ -417,6 +417,21 @@ def _child(args: argparse.Namespace) -> int:
                         gcs_key=args.gcs_key)
 
 
+def stop_in_chain(exc: BaseException | None) -> bool:
+    """True when ``exc`` is a stop (KeyboardInterrupt, StopError) or was raised from one.
+
+    A stop signal raises KeyboardInterrupt wherever the child is; while a module imports it can
+    land in a class body's ``__set_name__`` (a dataclass field), which Python 3.11 re-raises as
+    ``RuntimeError: Error calling __set_name__`` with the KeyboardInterrupt as its cause."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, (KeyboardInterrupt, StopError)):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 def _exit_now(code: int) -> None:
     """End a child process without the interpreter's teardown (docs/reliability.md: Zenoh's and
     numba's threads at interpreter exit under a signal); its records are closed already."""
@@ -449,7 +464,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ConfigError as exc:
             print(f"error: {exc}", file=sys.stderr)
             code = 2
-        except (KeyboardInterrupt, StopError) as exc:
+        except BaseException as exc:   # noqa: BLE001 - a stop, however wrapped; else re-raised
+            if not stop_in_chain(exc):
+                raise
             name = starting.first_name or str(exc)
             who = f"vehicle {args.id}" if args.command == "vehicle" else args.command
             print(f"{who}: stopped by {name} while starting, before the flight (nothing "

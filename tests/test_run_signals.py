@@ -180,3 +180,33 @@ def test_report_recovers_a_run_whose_parent_was_killed(scenario_file, tmp_path):
         assert len(z["t"]) > 50 and z["t"][-1] >= 1.0
     assert list(out.glob("*.png"))
     assert not list(out.glob("*.rec"))
+
+
+def test_a_stop_wrapped_while_a_class_is_made_is_still_a_stop():
+    """GIVEN a KeyboardInterrupt raised inside a class attribute's ``__set_name__`` (where a stop
+    signal can land while a child imports a module of dataclasses) WHEN it surfaces (Python
+    3.11: as ``RuntimeError: Error calling __set_name__``, the interrupt its cause) THEN the
+    child's start-up handling (cli.stop_in_chain) takes it for a stop, one line and no
+    traceback; a RuntimeError of its own, or one raised from a ValueError, is no stop."""
+    from flightstack.cli import stop_in_chain
+
+    class Interrupting:
+        def __set_name__(self, owner, name):
+            raise KeyboardInterrupt
+
+    caught = None
+    try:
+        class Made:   # noqa: F841 - made to raise
+            field = Interrupting()
+    except BaseException as exc:  # noqa: BLE001 - the point of the test
+        caught = exc
+    assert caught is not None
+    assert stop_in_chain(caught)
+    assert not stop_in_chain(RuntimeError("of its own"))
+    try:
+        try:
+            raise ValueError("bad value")
+        except ValueError as inner:
+            raise RuntimeError("wrapped") from inner
+    except RuntimeError as exc:
+        assert not stop_in_chain(exc)
