@@ -117,11 +117,10 @@ def _warm_simulator_main() -> None:
     import io
 
     from flightstack import accel
-    from flightstack.sim import compiling
 
     path, noise = sys.argv[1], {"1": True, "0": False, "-": None}[sys.argv[2]]
     out = io.StringIO()
-    with accel.compile_progress(stream=out) if accel.available() else compiling(False):
+    with accel.compile_progress(stream=out):   # reports nothing without numba
         warm_simulator(path, noise)
     summary = [ln for ln in out.getvalue().splitlines() if ln.strip().startswith("compiled ")]
     if summary:
@@ -146,7 +145,6 @@ def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
     code = proc.wait()
     log.seek(0)
     text = log.read().decode(errors="replace").strip()
-    log.close()
     if not progress:
         return
     if code != 0:
@@ -568,17 +566,16 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                 from flightstack.kernels import firmware_kernel
                 from flightstack.firmware import VehicleCore
 
-                aside_log = tempfile.TemporaryFile()
-                aside = _compile_aside(scn, noise, _child_env(), aside_log)
-                try:
-                    VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=bool(
-                        scn.sitl.noise if noise is None else noise))
-                except BaseException:   # interrupted (or failed): the aside stops too
-                    aside.kill()
-                    aside.wait()
-                    aside_log.close()
-                    raise
-                _join_aside(aside, aside_log, progress)
+                with tempfile.TemporaryFile() as aside_log:
+                    aside = _compile_aside(scn, noise, _child_env(), aside_log)
+                    try:
+                        VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=bool(
+                            scn.sitl.noise if noise is None else noise))
+                    except BaseException:   # interrupted (or failed): the aside stops too
+                        aside.kill()
+                        aside.wait()
+                        raise
+                    _join_aside(aside, aside_log, progress)
                 replay(scn, duration_s=0.01, noise=noise)
             stage = "starting the processes"
             extra = []
