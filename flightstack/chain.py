@@ -270,11 +270,8 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
         v_t = traj.v_t[k]
         a_t = traj.a_t[k]
         obs = traj.obs[k]
-        zero3 = np.zeros(3)
-        gF, gT, gO = apf_gradients(state.p_W, p_t, obs, apf_p)
-        dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, obs, zero3, apf_p)
-        d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, obs)
         if cfg.law >= 0:
+            # (each vehicle's position step computes its own rows of the fields)
             # 4.-8. per vehicle, from the others' states and terms of the previous bus step
             new_pos = k % cfg.pos_div == 0
             for i in range(n):
@@ -318,6 +315,12 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                 x_prev = x_new.copy()
             pos = PositionOutput(u_all, u_all, e_all, e_all, sig_all, in_obs, u_all)
         else:
+            # the swarm's fields, Eq. (16)
+            zero3 = np.zeros(3)
+            gF, gT, gO = apf_gradients(state.p_W, p_t, obs, apf_p)
+            dgF, dgT, dgO = apf_gradient_rates(state.p_W, state.v_W, p_t, v_t, obs, zero3,
+                                               apf_p)
+            d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, obs)
             # 4. switches
             in_any, in_obs = field_membership(d_uav, d_lead, d_obs, apf_p.delta_uav,
                                               apf_p.delta_leader, apf_p.delta_obs,
@@ -412,7 +415,10 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                 q1[i] = traj.taud_half[b + 2]
             state = plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1, plant, hp)
             f_next = tau_p_integrand(state, plant)
-            int_tau_p = int_tau_p + 0.5 * hp * (f_prev + f_next)
+            for i in range(n):
+                for a in range(3):
+                    # int += h/2 (f_prev + f_next)   (in place: int_tau_p is this step's own)
+                    int_tau_p[i, a] = int_tau_p[i, a] + 0.5 * hp * (f_prev[i, a] + f_next[i, a])
             f_prev = f_next
     after = FlightCarry(k_stop, n_log, state, fobs, tobs, filt_x, filt_xd, in_any, in_obs,
                         slide, int_tau_p, omega_cmd, sat, Theta_d_all, tau_B_cmd, thrust_cmd,

@@ -116,3 +116,40 @@ def test_wrench_tuple_equals_wrench_array(omega):
     w = np.array(omega)
     assert np.array_equal(np.array(al.wrench_tuple_from_speeds(w, 1e-5, 2e-7, 0.2)),
                           al.wrench_from_speeds(w, 1e-5, 2e-7, 0.2))
+
+
+def _rk4_reference(state, omega_cmd, d0, dm, d1, q0, qm, q1, params, h):
+    """RK4 composed from plant_derivative and plant_state_axpy (the pre-optimisation form)."""
+    k1 = dyn.plant_derivative(state, omega_cmd, d0, q0, params)
+    k2 = dyn.plant_derivative(dyn.plant_state_axpy(state, k1, 0.5 * h), omega_cmd, dm, qm, params)
+    k3 = dyn.plant_derivative(dyn.plant_state_axpy(state, k2, 0.5 * h), omega_cmd, dm, qm, params)
+    k4 = dyn.plant_derivative(dyn.plant_state_axpy(state, k3, h), omega_cmd, d1, q1, params)
+    w = h / 6.0
+    return [x + w * (a + 2.0 * b + 2.0 * c + d)
+            for x, a, b, c, d in zip(state, k1, k2, k3, k4, strict=True)]
+
+
+def test_flat_rk4_step_bit_identical_to_composition():
+    """GIVEN random states of 5 vehicles (distinct masses and inertias), commands below idle,
+    above the limit and between, and distinct disturbances at t, t + h/2, t + h
+    WHEN plant_rk4_step (each vehicle on its flat state) runs in CPython and compiled
+    THEN it equals RK4 composed from plant_derivative and plant_state_axpy exactly."""
+    k = accel.compile_modules(["flightstack.mathutil", "flightstack.euler", "mixers.allocation",
+                               "mixers.airframe", "sitl.dynamics"])
+    rng = np.random.default_rng(11)
+    n = 5
+    params = dyn.PlantParams(rng.uniform(0.8, 1.6, n), rng.uniform(0.008, 0.03, (n, 3)), 9.81,
+                             1e-5, 2e-7, 0.2, 0.03, 100.0, 1000.0)
+    for _ in range(20):
+        state = dyn.PlantState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
+                               rng.normal(0, 0.5, (n, 3)), rng.normal(0, 2, (n, 3)),
+                               rng.uniform(300, 900, (n, 4)))
+        cmd = rng.uniform(0, 1200, (n, 4))
+        dist = [rng.normal(size=(n, 3)) for _ in range(3)] + [
+            rng.normal(0, 0.1, (n, 3)) for _ in range(3)]
+        h = float(rng.uniform(1e-4, 5e-3))
+        want = _rk4_reference(state, cmd, *dist, params, h)
+        for f in (dyn.plant_rk4_step, k["plant_rk4_step"]):
+            got = f(state, cmd, *dist, params, h)
+            for a, b in zip(got, want, strict=True):
+                assert np.array_equal(a, b)
