@@ -244,6 +244,8 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
     q0 = np.empty((n, 3))
     qm = np.empty((n, 3))
     q1 = np.empty((n, 3))
+    p_known = np.empty((n, 3))
+    v_known = np.empty((n, 3))
     k_stop = min(k_end, cfg.n_steps + 1)
     for k in range(carry.k, k_stop):
         t = k * dt
@@ -280,8 +282,10 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                                         cfg.thrust_max, cfg.kf, cfg.ktau, cfg.arm_l,
                                         cfg.omega_min, cfg.omega_max)
                 if new_pos:
-                    p_known = p_prev.copy()
-                    v_known = v_prev.copy()
+                    # what vehicle i knows: the bus's states, its own fresh (the position
+                    # step only reads them: one buffer refilled per vehicle)
+                    p_known[:] = p_prev
+                    v_known[:] = v_prev
                     p_known[i] = state.p_W[i]
                     v_known[i] = state.v_W[i]
                     po = vehicle_position_step(p_known, v_known, p_known, v_known,
@@ -307,7 +311,6 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                 filt_x[i] = at.filt_x
                 filt_xd[i] = at.filt_xd
                 u_all[i] = at.u_W
-            d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, obs)
             if new_pos:
                 p_prev = state.p_W.copy()
                 v_prev = state.v_W.copy()
@@ -356,6 +359,9 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                 filt_xd[i] = fxd
         # log (state at t_k and the commands computed from it)
         if k % cfg.log_every == 0 and n_log < tel.t.shape[0]:
+            if cfg.law >= 0:
+                # the distances only the log reads on the distributed law's path
+                d_uav, d_lead, d_obs = apf_distances(state.p_W, p_t, obs)
             j = n_log
             tel.t[j] = t
             tel.p_W[j] = state.p_W
