@@ -31,7 +31,7 @@ import numpy as np
 
 from flightstack.euler import coriolis_matrix, inertia_matrix
 from flightstack.mathutil import sig
-from flightstack.position_law import remark4_sat
+from flightstack.position_law import remark4_sat_scalar
 
 
 class AttitudeParams(NamedTuple):
@@ -64,15 +64,21 @@ def limit_tilt(Ua, tilt_max, ua3_min):
     Keeps ``Ua[2] >= ua3_min`` (Eq. (46) flips the thrust when the vertical demand is <= 0)
     and scales the horizontal part so that the tilt ``atan(|Ua_xy| / Ua3) <= tilt_max``.
     """
-    out = Ua.copy()
-    if out[2] < ua3_min:
-        out[2] = ua3_min
-    hx = np.sqrt(out[0] * out[0] + out[1] * out[1])
-    hmax = out[2] * np.tan(tilt_max)
-    if hx > hmax and hx > 0.0:
-        out[0] *= hmax / hx
-        out[1] *= hmax / hx
+    out = np.empty(3)
+    out[0], out[1], out[2] = limit_tilt_scalar(Ua[0], Ua[1], Ua[2], tilt_max, ua3_min)
     return out
+
+
+def limit_tilt_scalar(u0, u1, u2, tilt_max, ua3_min):
+    """:func:`limit_tilt` on scalars: a 3-tuple (hot-loop form; limit_tilt is made of it)."""
+    if u2 < ua3_min:
+        u2 = ua3_min
+    hx = np.sqrt(u0 * u0 + u1 * u1)
+    hmax = u2 * np.tan(tilt_max)
+    if hx > hmax and hx > 0.0:
+        u0 *= hmax / hx
+        u1 *= hmax / hx
+    return u0, u1, u2
 
 
 def desired_attitude(Ua, psi_d):
@@ -82,17 +88,23 @@ def desired_attitude(Ua, psi_d):
     ``theta_d = atan((Ua1 C(psi_d) + Ua2 S(psi_d)) / Ua3)``. ``Ua3`` must be > 0.
     Returns ``Theta_d (3,)``.
     """
-    nrm = np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
+    Theta_d = np.zeros(3)
+    Theta_d[0], Theta_d[1], Theta_d[2] = desired_attitude_scalar(Ua[0], Ua[1], Ua[2], psi_d)
+    return Theta_d
+
+
+def desired_attitude_scalar(u0, u1, u2, psi_d):
+    """Eq. (46) on scalars: ``(phi_d, theta_d, psi_d)`` (hot-loop form of
+    :func:`desired_attitude`, which is made of it)."""
+    nrm = np.sqrt(u0 ** 2 + u1 ** 2 + u2 ** 2)
     sp = np.sin(psi_d)
     cp = np.cos(psi_d)
-    Theta_d = np.zeros(3)
     # phi_d = arcsin((U1 S psi_d - U2 C psi_d) / ||U||)
-    arg = (Ua[0] * sp - Ua[1] * cp) / nrm
-    Theta_d[0] = np.arcsin(min(1.0, max(-1.0, arg)))
+    arg = (u0 * sp - u1 * cp) / nrm
+    phi_d = np.arcsin(min(1.0, max(-1.0, arg)))
     # theta_d = arctan((U1 C psi_d + U2 S psi_d) / U3)
-    Theta_d[1] = np.arctan((Ua[0] * cp + Ua[1] * sp) / Ua[2])
-    Theta_d[2] = psi_d
-    return Theta_d
+    theta_d = np.arctan((u0 * cp + u1 * sp) / u2)
+    return phi_d, theta_d, psi_d
 
 
 class FilterState(NamedTuple):
@@ -108,9 +120,20 @@ def command_filter_step(x, xd, r, wn, dt):
     Critically damped; with ``e = x - r``: ``e(t) = (e0 + (e0_dot + wn e0) t) exp(-wn t)``.
     Returns ``(x, x_dot, x_ddot)`` at the end of the step, each ``(3,)``.
     """
-    e0 = x - r
-    B = xd + wn * e0
     ex = np.exp(-wn * dt)
+    x1 = np.empty(3)
+    xd1 = np.empty(3)
+    xdd1 = np.empty(3)
+    for c in range(3):
+        x1[c], xd1[c], xdd1[c] = command_filter_axis(x[c], xd[c], r[c], wn, dt, ex)
+    return x1, xd1, xdd1
+
+
+def command_filter_axis(x, xd, r, wn, dt, ex):
+    """One axis of :func:`command_filter_step` on scalars, ``ex = exp(-wn dt)``:
+    ``(x, x_dot, x_ddot)`` at the end of the step."""
+    e0 = x - r
+    B = xd + wn * e0  # noqa: N806
     # e(t) = (e0 + B t) exp(-wn t)
     e1 = (e0 + B * dt) * ex
     # e_dot(t) = (e0_dot - wn B t) exp(-wn t)
@@ -128,18 +151,24 @@ def attitude_law(Theta, Theta_dot, Theta_d, dTheta_d, ddTheta_d, I_diag, tau_d_h
             + J Theta_ddot_d + C Theta_dot - tau_hat_d`` (50), with ``|e|^(lambda-1) e_dot``
     saturated as Remark 4 prescribes. Returns ``(tau_Theta (3,), s (3,))``.
     """
-    e = Theta - Theta_d
-    e[2] = wrap_pi(e[2])
-    de = Theta_dot - dTheta_d
-    # s = beta2 e + b sig^lambda(e) + e_dot                                     (48)
-    s = params.beta2 * e + params.b * sig(e, params.lam) + de
-    # |e|^(lambda-1) e_dot, saturated (Remark 4's twin)
-    uf = remark4_sat(e.reshape(1, 3), de.reshape(1, 3), params.lam, params.u_s)[0]
+    # component by component on scalars (the array expressions' operations in their order)
+    s = np.empty(3)
+    inner = np.empty(3)
+    for c in range(3):
+        # e = Theta - Theta_d (yaw wrapped), e_dot = Theta_dot - Theta_dot_d          (47)
+        e = Theta[c] - Theta_d[c]
+        if c == 2:
+            e = wrap_pi(e)
+        de = Theta_dot[c] - dTheta_d[c]
+        # s = beta2 e + b sig^lambda(e) + e_dot                                     (48)
+        s[c] = params.beta2 * e + params.b * sig(e, params.lam) + de
+        # |e|^(lambda-1) e_dot, saturated (Remark 4's twin)
+        uf = remark4_sat_scalar(e, de, params.lam, params.u_s)
+        # (beta2 I + b lambda diag(|e|^(lambda-1))) e_dot + eta4 s + eta5 sig^alpha2(s)
+        inner[c] = (params.beta2 * de + params.b * params.lam * uf + params.eta4 * s[c]
+                    + params.eta5 * sig(s[c], params.alpha2))
     J = inertia_matrix(Theta, I_diag)
     C = coriolis_matrix(Theta, Theta_dot, I_diag)
-    # (beta2 I + b lambda diag(|e|^(lambda-1))) e_dot + eta4 s + eta5 sig^alpha2(s)
-    inner = params.beta2 * de + params.b * params.lam * uf + params.eta4 * s \
-        + params.eta5 * sig(s, params.alpha2)
     # tau = -J inner + J Theta_ddot_d + C Theta_dot - tau_hat_d                 (50)
     tau_Theta = -J @ inner + J @ ddTheta_d + C @ Theta_dot - tau_d_hat
     return tau_Theta, s

@@ -39,21 +39,21 @@ from flightstack.apf import (
 )
 from flightstack.attitude_law import (
     attitude_law,
-    command_filter_step,
-    desired_attitude,
-    limit_tilt,
+    command_filter_axis,
+    desired_attitude_scalar,
+    limit_tilt_scalar,
     wrap_pi,
 )
 from flightstack.euler import body_torque_from_euler
 from flightstack.mathutil import sig
 from flightstack.position_law import (
     FieldGradients,
-    clip_rows,
+    clip_norm3,
     field_membership_row,
     q_term,
-    q_term_bounded,
     q_term_rate,
-    remark4_sat,
+    q_weight,
+    remark4_sat_scalar,
 )
 from flightstack.safety import (
     blocking_direction,
@@ -93,56 +93,89 @@ def local_formation_terms(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, param
     ``-m_i ([H^-1 r]_i + l_i) + m_i g z - d_hat_i`` is row i of ``position_law``'s u.
     """
     p_t, v_t, a_t = lead.p, lead.v, lead.a
-    grad_F, grad_T, grad_O = fg.grad_F, fg.grad_T, fg.grad_O
-    dgrad_F, dgrad_T, dgrad_O = fg.dgrad_F, fg.dgrad_T, fg.dgrad_O
+    gF, gT, gO = fg.grad_F, fg.grad_T, fg.grad_O  # noqa: N806
+    dgF, dgT, dgO = fg.dgrad_F, fg.dgrad_T, fg.dgrad_O  # noqa: N806
     n = p_W.shape[0]
-    e_X = np.zeros((1, 3))
-    de_X = np.zeros((1, 3))
+    # Component by component in scalars (no small-array temporaries: they dominate the
+    # compiled cost), each the operations of the row form (position_law's functions on the
+    # (1, 3) row) in their order: bit-identical to it (tests/test_kernel_forms.py).
+    r = np.empty(3)
+    l_i = np.empty(3)
+    e_w = np.empty(3)
+    e_X = np.zeros(3)  # noqa: N806
+    de_X = np.zeros(3)  # noqa: N806
     for j in range(n):
         if H[i, j] != 0.0:
-            # e_X,i = sum_j H_ij (X_j - X_t - h_j) ;  e_dot_X,i = sum_j H_ij (X_dot_j - X_dot_t)
-            e_X[0] = e_X[0] + H[i, j] * (p_W[j] - p_t - h[j])
-            de_X[0] = de_X[0] + H[i, j] * (v_W[j] - v_t)
-    e_w = p_W[i] - p_t - h[i]
+            for c in range(3):
+                # e_X,i = sum_j H_ij (X_j - X_t - h_j) ;  e_dot_X,i = sum_j H_ij (X_dot_j - X_dot_t)
+                e_X[c] = e_X[c] + H[i, j] * (p_W[j, c] - p_t[c] - h[j, c])
+                de_X[c] = de_X[c] + H[i, j] * (v_W[j, c] - v_t[c])
+    for c in range(3):
+        e_w[c] = p_W[i, c] - p_t[c] - h[i, c]
     if params.slot_surface:
         # Extension F: the surface on the own slot error, e_w,i = X_i - X_t - h_i and
         # e_dot_w,i = X_dot_i - X_dot_t, in place of e_X,i and e_dot_X,i
-        e_X[0] = e_w
-        de_X[0] = v_W[i] - v_t
-    e_Xb, e_scale = clip_rows(e_X, params.e_max)
-    g_U = np.zeros((1, 3))
-    dg_U = np.zeros((1, 3))
-    g_O = np.zeros((1, 3))
-    dg_O = np.zeros((1, 3))
-    g_U[0] = grad_F + grad_T + grad_O
-    dg_U[0] = dgrad_F + dgrad_T + dgrad_O
-    g_O[0] = grad_O
-    dg_O[0] = dgrad_O
-    in_obs = np.array([in_obs_i])
+        for c in range(3):
+            e_X[c] = e_w[c]
+            de_X[c] = v_W[i, c] - v_t[c]
+    eb0, eb1, eb2, e_scale = clip_norm3(e_X[0], e_X[1], e_X[2], params.e_max)
+    # grad U = grad_F + grad_T + grad_O and its rate
+    gU = (gF[0] + gT[0] + gO[0], gF[1] + gT[1] + gO[1], gF[2] + gT[2] + gO[2])  # noqa: N806
+    dgU = (dgF[0] + dgT[0] + dgO[0], dgF[1] + dgT[1] + dgO[1],  # noqa: N806
+           dgF[2] + dgT[2] + dgO[2])
     # sigma_i = 0 if nabla_Xi U != 0, 1 otherwise  (Eq. (42))
     sigma = 1.0 - in_any_i
+    Q = (0.0, 0.0, 0.0)  # noqa: N806
+    dQ = (0.0, 0.0, 0.0)  # noqa: N806
     if params.q_norm_ratio:
-        Q, dQ = q_term_bounded(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)
+        if in_obs_i > 0.5:
+            w, dw = q_weight(gO, gU, dgO, dgU)
+            s0 = np.sign(gO[0])
+            s1 = np.sign(gO[1])
+            s2 = np.sign(gO[2])
+            # q_i = w (X_dot_t + chi sign(g_o))
+            Q = (w * (v_t[0] + params.chi * s0), w * (v_t[1] + params.chi * s1),  # noqa: N806
+                 w * (v_t[2] + params.chi * s2))
+            # q_dot_i = w_dot (X_dot_t + chi sign(g_o)) + w X_ddot_t
+            dQ = (dw * (v_t[0] + params.chi * s0) + w * a_t[0],  # noqa: N806
+                  dw * (v_t[1] + params.chi * s1) + w * a_t[1],
+                  dw * (v_t[2] + params.chi * s2) + w * a_t[2])
     else:
-        Q = q_term(g_O, g_U, v_t, params.chi, in_obs)
-        dQ = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)
-    zgrad, zscale = clip_rows(params.zeta * g_U, params.apf_max)
-    zdgrad = np.zeros((1, 3))
-    zdgrad[0] = params.zeta * zscale[0] * dg_U[0]
-    zdgrad, _ = clip_rows(zdgrad, params.apf_rate_max)
-    de_Xb = np.zeros((1, 3))
-    de_Xb[0] = e_scale[0] * de_X[0]
-    sat_f = remark4_sat(e_Xb, de_Xb, params.k, params.u_s)
-    # s_form = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X          (Eq. (41), formation part)
-    s_form = sigma * (params.beta1 * e_Xb[0] + params.a * sig(e_Xb[0], params.k)) + de_X[0]
-    # r_i = sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + eta1 s + eta2 sig^alpha1(s)   (Eq. (69))
-    r = (sigma * (params.beta1 * de_Xb[0] + params.a * params.k * sat_f[0])
-         + params.eta1 * s_form + params.eta2 * sig(s_form, params.alpha1))
-    s_loc = zgrad[0] + Q[0]
-    # l_i = zeta d(grad U)/dt + q_dot - X_ddot_t + eta1 (zeta grad U + q) + eta2 sig^alpha1(.)
-    l_i = (zdgrad[0] + dQ[0] - a_t + params.eta1 * s_loc
-           + params.eta2 * sig(s_loc, params.alpha1))
-    return LocalTerms(r, l_i, e_w, e_X[0], sigma)
+        # the paper's componentwise ratio (Eq. (42)), on the (1, 3) row
+        g_U = np.zeros((1, 3))
+        dg_U = np.zeros((1, 3))
+        g_O = np.zeros((1, 3))
+        dg_O = np.zeros((1, 3))
+        for c in range(3):
+            g_U[0, c] = gU[c]
+            dg_U[0, c] = dgU[c]
+            g_O[0, c] = gO[c]
+            dg_O[0, c] = dgO[c]
+        in_obs = np.array([in_obs_i])
+        Qa = q_term(g_O, g_U, v_t, params.chi, in_obs)  # noqa: N806
+        dQa = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)  # noqa: N806
+        Q = (Qa[0, 0], Qa[0, 1], Qa[0, 2])  # noqa: N806
+        dQ = (dQa[0, 0], dQa[0, 1], dQa[0, 2])  # noqa: N806
+    z0, z1, z2, zscale = clip_norm3(params.zeta * gU[0], params.zeta * gU[1],
+                                    params.zeta * gU[2], params.apf_max)
+    zs = params.zeta * zscale
+    zd0, zd1, zd2, _ = clip_norm3(zs * dgU[0], zs * dgU[1], zs * dgU[2], params.apf_rate_max)
+    eb = (eb0, eb1, eb2)
+    zg = (z0, z1, z2)
+    zd = (zd0, zd1, zd2)
+    for c in range(3):
+        deb = e_scale * de_X[c]
+        sat_f = remark4_sat_scalar(eb[c], deb, params.k, params.u_s)
+        # s_form = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X        (Eq. (41), formation part)
+        s_form = sigma * (params.beta1 * eb[c] + params.a * sig(eb[c], params.k)) + de_X[c]
+        # r_i = sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + eta1 s + eta2 sig^alpha1(s)  (Eq. (69))
+        r[c] = (sigma * (params.beta1 * deb + params.a * params.k * sat_f)
+                + params.eta1 * s_form + params.eta2 * sig(s_form, params.alpha1))
+        s_loc = zg[c] + Q[c]
+        # l_i = zeta d(grad U)/dt + q_dot - X_ddot_t + eta1 (zeta grad U + q) + eta2 sig^alpha1(.)
+        l_i[c] = (zd[c] + dQ[c] - a_t[c] + params.eta1 * s_loc
+                  + params.eta2 * sig(s_loc, params.alpha1))
+    return LocalTerms(r, l_i, e_w, e_X, sigma)
 
 
 def exchange_row(i, r_i, r_all, Hinv):
@@ -332,12 +365,22 @@ def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, fi
     Eq. (46), command filter, Eq. (50), ``tau_B = W^-T tau_Theta`` and the Eq. (6) mixer."""
     # u_i = (u_i + d_hat_i) - d_hat_i      (Eq. (69)'s last term, at the loop rate)
     u_W = u_ff_W - d_hat
-    # Eq. (46) with the tilt limit, command filter; thrust T = ||u|| (Eq. (7))
-    Ua = limit_tilt(u_W / cfg.mass, att_p.tilt_max, att_p.ua3_min)
-    Th_raw = desired_attitude(Ua, cfg.psi_d)
-    Th_raw[2] = filt_x[2] + wrap_pi(Th_raw[2] - filt_x[2])
-    fx, fxd, fxdd = command_filter_step(filt_x, filt_xd, Th_raw, att_p.wn, dt)
-    T_i = cfg.mass * np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)
+    # Eq. (46) with the tilt limit, command filter; thrust T = ||u|| (Eq. (7)); on scalars,
+    # the operations of limit_tilt, desired_attitude and command_filter_step
+    m = cfg.mass
+    U0, U1, U2 = limit_tilt_scalar(u_W[0] / m, u_W[1] / m, u_W[2] / m,  # noqa: N806
+                                   att_p.tilt_max, att_p.ua3_min)
+    r0, r1, r2 = desired_attitude_scalar(U0, U1, U2, cfg.psi_d)
+    # unwrap the yaw command next to the filter state
+    r2 = filt_x[2] + wrap_pi(r2 - filt_x[2])
+    ex = np.exp(-att_p.wn * dt)
+    fx = np.empty(3)
+    fxd = np.empty(3)
+    fxdd = np.empty(3)
+    fx[0], fxd[0], fxdd[0] = command_filter_axis(filt_x[0], filt_xd[0], r0, att_p.wn, dt, ex)
+    fx[1], fxd[1], fxdd[1] = command_filter_axis(filt_x[1], filt_xd[1], r1, att_p.wn, dt, ex)
+    fx[2], fxd[2], fxdd[2] = command_filter_axis(filt_x[2], filt_xd[2], r2, att_p.wn, dt, ex)
+    T_i = cfg.mass * np.sqrt(U0 ** 2 + U1 ** 2 + U2 ** 2)
     T_i = min(max(T_i, cfg.thrust_min), cfg.thrust_max)
     # Eq. (50), then tau_B = W^-T tau_Theta
     tau_Th, _ = attitude_law(Theta, Theta_dot, filt_x, filt_xd, fxdd, cfg.inertia, tau_d_hat,

@@ -206,9 +206,20 @@ def body_torque_from_euler(Theta, tau_Theta):  # noqa: N803
 
     Singular at cos(theta) = 0 (Remark 1); see :func:`solve3` for what is returned there.
     """
-    W = euler_rate_matrix(Theta)  # noqa: N806
-    # W^T tau_B = tau_Theta
-    return solve3(W.T.copy(), tau_Theta)
+    c_phi = np.cos(Theta[0])
+    s_phi = np.sin(Theta[0])
+    c_th = np.cos(Theta[1])
+    s_th = np.sin(Theta[1])
+    # W^T tau_B = tau_Theta, W^T = [[1, 0, 0], [0, C phi, -S phi],
+    #                               [-S theta, S phi C theta, C phi C theta]]
+    # (the entries of euler_rate_matrix, solved by solve3's operations on scalars)
+    b0, b1, b2 = solve3_scalar(1.0, 0.0, 0.0, 0.0, c_phi, -s_phi, -s_th, s_phi * c_th,
+                               c_phi * c_th, tau_Theta[0], tau_Theta[1], tau_Theta[2])
+    out = np.empty(3)
+    out[0] = b0
+    out[1] = b1
+    out[2] = b2
+    return out
 
 
 def euler_matvec3(A, x):  # noqa: N803

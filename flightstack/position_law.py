@@ -165,8 +165,10 @@ def q_weight(grad_O_i, grad_U_i, dgrad_O_i, dgrad_U_i):
     absent. ``w_dot = (a_dot b - a b_dot) / (a + b)^2``, clipped to +-Q_WEIGHT_RATE_MAX.
     Returns ``(w, w_dot)``.
     """
-    rest = grad_U_i - grad_O_i
-    drest = dgrad_U_i - dgrad_O_i
+    # (component by component: the arguments may be (3,) arrays or 3-tuples)
+    rest = (grad_U_i[0] - grad_O_i[0], grad_U_i[1] - grad_O_i[1], grad_U_i[2] - grad_O_i[2])
+    drest = (dgrad_U_i[0] - dgrad_O_i[0], dgrad_U_i[1] - dgrad_O_i[1],
+             dgrad_U_i[2] - dgrad_O_i[2])
     a = np.sqrt(grad_O_i[0] ** 2 + grad_O_i[1] ** 2 + grad_O_i[2] ** 2)
     b = np.sqrt(rest[0] ** 2 + rest[1] ** 2 + rest[2] ** 2)
     if a + b <= 1e-12:
@@ -230,11 +232,21 @@ def clip_rows(x, xmax):
     out = np.empty((n, 3))
     scale = np.ones(n)
     for i in range(n):
-        nrm = np.sqrt(x[i, 0] ** 2 + x[i, 1] ** 2 + x[i, 2] ** 2)
-        if nrm > xmax:
-            scale[i] = xmax / nrm
-        out[i] = x[i] * scale[i]
+        out[i, 0], out[i, 1], out[i, 2], scale[i] = clip_norm3(x[i, 0], x[i, 1], x[i, 2], xmax)
     return out, scale
+
+
+def clip_norm3(x0, x1, x2, xmax):
+    """One row of :func:`clip_rows` on scalars: ``(y0, y1, y2, scale)``.
+
+    Hot-loop form (no array): the vehicle's own row of the distributed law
+    (:func:`flightstack.distributed.local_formation_terms`); :func:`clip_rows` is made of it.
+    """
+    nrm = np.sqrt(x0 ** 2 + x1 ** 2 + x2 ** 2)
+    scale = 1.0
+    if nrm > xmax:
+        scale = xmax / nrm
+    return x0 * scale, x1 * scale, x2 * scale, scale
 
 
 def remark4_sat(e_X, de_X, k, u_s):
@@ -247,15 +259,20 @@ def remark4_sat(e_X, de_X, k, u_s):
     out = np.zeros((n, 3))
     for i in range(n):
         for c in range(3):
-            ae = abs(e_X[i, c])
-            ad = abs(de_X[i, c])
-            # |e|^(k-1) |e_dot| <= u_s  <=>  |e_dot| <= u_s |e|^(1-k)  (no division by |e| = 0)
-            if ad <= u_s * ae ** (1.0 - k):
-                if ad > 0.0:
-                    out[i, c] = ae ** (k - 1.0) * de_X[i, c]
-            else:
-                out[i, c] = u_s * np.sign(de_X[i, c])
+            out[i, c] = remark4_sat_scalar(e_X[i, c], de_X[i, c], k, u_s)
     return out
+
+
+def remark4_sat_scalar(e, de, k, u_s):
+    """One component of :func:`remark4_sat` (Eq. (68)): ``sat(|e|^(k-1) e_dot, u_s)``."""
+    ae = abs(e)
+    ad = abs(de)
+    # |e|^(k-1) |e_dot| <= u_s  <=>  |e_dot| <= u_s |e|^(1-k)  (no division by |e| = 0)
+    if ad <= u_s * ae ** (1.0 - k):
+        if ad > 0.0:
+            return ae ** (k - 1.0) * de
+        return 0.0
+    return u_s * np.sign(de)
 
 
 def sliding_variable(e_X, de_X, zeta_grad_U, HQ, sigma, params):

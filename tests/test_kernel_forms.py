@@ -12,8 +12,17 @@ from hypothesis import strategies as st
 
 from flightstack import accel
 from flightstack import euler as eu
+from flightstack.attitude_law import wrap_pi
+from flightstack.euler import coriolis_matrix, inertia_matrix
+from flightstack.mathutil import sig
+from flightstack.position_law import clip_rows, q_term, q_term_bounded, q_term_rate, remark4_sat
 from mixers import allocation as al
 from sitl import dynamics as dyn
+
+#: position_law's row functions the pre-optimisation local_formation_terms called (and
+#: attitude_law's: inertia_matrix, coriolis_matrix, wrap_pi)
+_ROW_FORM_NAMES = ("sig", "clip_rows", "q_term", "q_term_bounded", "q_term_rate", "remark4_sat",
+                   "inertia_matrix", "coriolis_matrix", "wrap_pi")
 
 angles = st.lists(st.floats(-1.4, 1.4), min_size=3, max_size=3)
 rates = st.lists(st.floats(-5.0, 5.0), min_size=3, max_size=3)
@@ -152,4 +161,180 @@ def test_flat_rk4_step_bit_identical_to_composition():
         for f in (dyn.plant_rk4_step, k["plant_rk4_step"]):
             got = f(state, cmd, *dist, params, h)
             for a, b in zip(got, want, strict=True):
+                assert np.array_equal(a, b)
+
+
+def _local_terms_rows(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, params):  # noqa: N803
+    """local_formation_terms as it was written on (1, 3) rows of position_law's functions
+    (the pre-optimisation form): (r, l_i, e_w, e_X, sigma)."""
+    p_t, v_t, a_t = lead
+    n = p_W.shape[0]
+    e_X = np.zeros((1, 3))  # noqa: N806
+    de_X = np.zeros((1, 3))  # noqa: N806
+    for j in range(n):
+        if H[i, j] != 0.0:
+            e_X[0] = e_X[0] + H[i, j] * (p_W[j] - p_t - h[j])
+            de_X[0] = de_X[0] + H[i, j] * (v_W[j] - v_t)
+    e_w = p_W[i] - p_t - h[i]
+    if params.slot_surface:
+        e_X[0] = e_w
+        de_X[0] = v_W[i] - v_t
+    e_Xb, e_scale = clip_rows(e_X, params.e_max)  # noqa: N806
+    g_U = (fg.grad_F + fg.grad_T + fg.grad_O)[None, :]  # noqa: N806
+    dg_U = (fg.dgrad_F + fg.dgrad_T + fg.dgrad_O)[None, :]  # noqa: N806
+    g_O, dg_O = fg.grad_O[None, :], fg.dgrad_O[None, :]  # noqa: N806
+    in_obs = np.array([in_obs_i])
+    sigma = 1.0 - in_any_i
+    if params.q_norm_ratio:
+        Q, dQ = q_term_bounded(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)  # noqa: N806
+    else:
+        Q = q_term(g_O, g_U, v_t, params.chi, in_obs)  # noqa: N806
+        dQ = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)  # noqa: N806
+    zgrad, zscale = clip_rows(params.zeta * g_U, params.apf_max)
+    zdgrad, _ = clip_rows((params.zeta * zscale[0] * dg_U[0])[None, :], params.apf_rate_max)
+    de_Xb = (e_scale[0] * de_X[0])[None, :]  # noqa: N806
+    sat_f = remark4_sat(e_Xb, de_Xb, params.k, params.u_s)
+    s_form = sigma * (params.beta1 * e_Xb[0] + params.a * sig(e_Xb[0], params.k)) + de_X[0]
+    r = (sigma * (params.beta1 * de_Xb[0] + params.a * params.k * sat_f[0])
+         + params.eta1 * s_form + params.eta2 * sig(s_form, params.alpha1))
+    s_loc = zgrad[0] + Q[0]
+    l_i = (zdgrad[0] + dQ[0] - a_t + params.eta1 * s_loc
+           + params.eta2 * sig(s_loc, params.alpha1))
+    return r, l_i, e_w, e_X[0], sigma
+
+
+def _compiled_reference(ref, k, *args):
+    """The test's reference form ``ref`` compiled with numba, on the compiled kernel functions
+    ``k`` (the way flightstack.accel compiles the modules)."""
+    import types
+
+    import numba
+
+    key = (ref.__name__, id(k))
+    if key not in _ROWS_COMPILED:
+        g = dict(ref.__globals__)
+        g.update({name: k[name] for name in _ROW_FORM_NAMES})
+        _ROWS_COMPILED[key] = numba.njit(types.FunctionType(ref.__code__, g, ref.__name__))
+    return _ROWS_COMPILED[key](*args)
+
+
+def _local_terms_rows_compiled(k, *args):
+    """:func:`_local_terms_rows` compiled."""
+    return _compiled_reference(_local_terms_rows, k, *args)
+
+
+_ROWS_COMPILED: dict = {}
+
+
+def test_local_formation_terms_bit_identical_to_row_form():
+    """GIVEN random swarm instants of 4 vehicles (errors and field gradients from small to past
+    the clip bounds, the obstacle switch on and off, both Eq. (42) weights, both surfaces)
+    WHEN local_formation_terms (scalar components) runs in CPython and compiled
+    THEN compiled, r, l_i, e_w, e_X and sigma equal the (1, 3)-row form exactly; in CPython to
+    a few ulp (numpy's vectorised power on an array and C's pow on a scalar may differ in the
+    last bit: compiled, both are the same pow)."""
+    from flightstack.distributed import local_formation_terms
+    from flightstack.position_law import FieldGradients, LeaderState, PositionParams
+
+    k = accel.compile_modules(["flightstack.mathutil", "flightstack.euler", "flightstack.apf",
+                               "flightstack.position_law", "flightstack.safety",
+                               "flightstack.attitude_law", "mixers.allocation",
+                               "flightstack.distributed"])
+    rng = np.random.default_rng(17)
+    n = 4
+    H = np.array([[2.0, 0, 0, -1], [-1, 1, 0, 0], [0, -1, 1, 0], [0, 0, -1, 1]])  # noqa: N806
+    h = rng.normal(0, 3, (n, 3))
+    checked = 0
+    for trial in range(120):
+        scale = [0.01, 1.0, 30.0][trial % 3]
+        params = PositionParams(1.2, 0.8, 0.6, 0.5, 1.1, 0.7, 0.6, 2.0, 0.5,
+                                [np.inf, 2.0][trial % 2], [np.inf, 1.5][(trial // 2) % 2],
+                                [np.inf, 3.0][(trial // 4) % 2], 0.2, True,
+                                q_norm_ratio=bool((trial // 8) % 2),
+                                slot_surface=bool((trial // 16) % 2))
+        p = rng.normal(0, scale, (n, 3))
+        v = rng.normal(0, scale, (n, 3))
+        lead = LeaderState(rng.normal(0, scale, 3), rng.normal(0, 1, 3), rng.normal(0, 1, 3))
+        fg = FieldGradients(*(rng.normal(0, scale, 3) * (rng.random(3) > 0.3) for _ in range(6)))
+        i = trial % n
+        in_any, in_obs = float(trial % 2), float((trial // 3) % 2)
+        want = _local_terms_rows(i, p, v, lead, h, H, fg, in_any, in_obs, params)
+        want_nb = _local_terms_rows_compiled(k, i, p, v, lead, h, H, fg, in_any, in_obs, params)
+        got = k["local_formation_terms"](i, p, v, lead, h, H, fg, in_any, in_obs, params)
+        for a, b in zip(got, want_nb, strict=True):
+            assert np.array_equal(a, b)
+        got = local_formation_terms(i, p, v, lead, h, H, fg, in_any, in_obs, params)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+        checked += 1
+    assert checked == 120
+
+
+def _attitude_law_arrays(Theta, Theta_dot, Theta_d, dTheta_d, ddTheta_d, I_diag,  # noqa: N803
+                         tau_d_hat, params):
+    """attitude_law as it was written on (3,) arrays (the pre-optimisation form)."""
+    e = Theta - Theta_d
+    e[2] = wrap_pi(e[2])
+    de = Theta_dot - dTheta_d
+    s = params.beta2 * e + params.b * sig(e, params.lam) + de
+    uf = remark4_sat(e.reshape(1, 3), de.reshape(1, 3), params.lam, params.u_s)[0]
+    J = inertia_matrix(Theta, I_diag)  # noqa: N806
+    C = coriolis_matrix(Theta, Theta_dot, I_diag)  # noqa: N806
+    inner = params.beta2 * de + params.b * params.lam * uf + params.eta4 * s \
+        + params.eta5 * sig(s, params.alpha2)
+    return -J @ inner + J @ ddTheta_d + C @ Theta_dot - tau_d_hat, s
+
+
+def test_attitude_step_forms_equal_array_forms():
+    """GIVEN random attitudes, commands and rates (errors from tiny to past the Remark 4
+    saturation, yaw errors across +-pi)
+    WHEN attitude_law (scalar components), body_torque_from_euler (solve3_scalar on W^T),
+    limit_tilt, desired_attitude and command_filter_step run compiled and in CPython
+    THEN compiled they equal the array forms exactly (attitude_law: the (3,) array form);
+    in CPython attitude_law to a few ulp (numpy's vectorised power against C's pow)."""
+    from flightstack import attitude_law as al_mod
+    from flightstack.attitude_law import AttitudeParams
+
+    k = accel.compile_modules(["flightstack.mathutil", "flightstack.euler",
+                               "flightstack.position_law", "flightstack.attitude_law"])
+    rng = np.random.default_rng(23)
+    for trial in range(200):
+        sc = [1e-4, 0.1, 1.0, 3.0][trial % 4]
+        Th = rng.uniform(-1.2, 1.2, 3)  # noqa: N806
+        Th_d = Th + rng.normal(0, sc, 3)  # noqa: N806
+        Th_d[2] = rng.uniform(-4, 4)
+        args = (Th, rng.normal(0, 2, 3), Th_d, rng.normal(0, sc, 3), rng.normal(0, 5, 3),
+                rng.uniform(0.005, 0.05, 3), rng.normal(0, 0.1, 3),
+                AttitudeParams(beta2=rng.uniform(0.3, 3.0), b=rng.uniform(0.3, 3.0),
+                               lam=0.6 + 0.3 * rng.random(), eta4=rng.uniform(0.3, 3.0),
+                               eta5=rng.uniform(0.3, 3.0), alpha2=0.5 + 0.4 * rng.random(),
+                               u_s=rng.uniform(0.5, 5.0), wn=12.0, tilt_max=0.6, ua3_min=1.0))
+        want = _compiled_reference(_attitude_law_arrays, k, *args)
+        got = k["attitude_law"](*args)
+        for a, b in zip(got, want, strict=True):
+            assert np.array_equal(a, b)
+        for a, b in zip(al_mod.attitude_law(*args), _attitude_law_arrays(*args), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+        tau = rng.normal(0, 1, 3)
+        for f in (eu.body_torque_from_euler, k["body_torque_from_euler"]):
+            assert np.array_equal(f(Th, tau), eu.solve3(eu.euler_rate_matrix(Th).T.copy(), tau))
+        Ua = rng.normal(0, 5, 3)  # noqa: N806
+        for f, g in ((al_mod.limit_tilt, al_mod.limit_tilt_scalar),
+                     (k["limit_tilt"], k["limit_tilt_scalar"])):
+            assert np.array_equal(f(Ua, 0.6, 1.0), np.array(g(*Ua, 0.6, 1.0)))
+        Ua[2] = abs(Ua[2]) + 0.1
+        ref = np.array([np.arcsin(min(1.0, max(-1.0, (Ua[0] * np.sin(0.3) - Ua[1] * np.cos(0.3))
+                                               / np.sqrt(Ua[0] ** 2 + Ua[1] ** 2 + Ua[2] ** 2)))),
+                        np.arctan((Ua[0] * np.cos(0.3) + Ua[1] * np.sin(0.3)) / Ua[2]), 0.3])
+        assert np.array_equal(al_mod.desired_attitude(Ua, 0.3), ref)
+        x, xd, r = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        wn, dt = 12.0, 0.002
+        e0 = x - r
+        B = xd + wn * e0  # noqa: N806
+        ex = np.exp(-wn * dt)
+        e1 = (e0 + B * dt) * ex
+        ed1 = (xd - wn * B * dt) * ex
+        want_f = (r + e1, ed1, -wn * wn * e1 - 2.0 * wn * ed1)
+        for f in (al_mod.command_filter_step, k["command_filter_step"]):
+            for a, b in zip(f(x, xd, r, wn, dt), want_f, strict=True):
                 assert np.array_equal(a, b)
