@@ -234,3 +234,27 @@ def plant_rk4_step(state, omega_cmd, d0, dm, d1, taud0, taudm, taud1, params, h)
             xs[j] = x[j] + w * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
         unpack_vehicle_state(xs, out, i)
     return out
+
+
+def plant_substeps(state, omega_cmd, d_half, taud_half, base, substeps, params, h, work):
+    """``substeps`` RK4 steps of ``h`` seconds from ``state`` with ``omega_cmd`` held: one
+    control period of the SITL in one compiled call (a new state).
+
+    ``d_half``/``taud_half`` (2 K S + 1, 3) are the disturbances at half plant steps (the same
+    for every vehicle), ``base`` the row of the period's start; ``work`` (6, N, 3) is refilled
+    with the rows each RK4 step reads (:func:`plant_rk4_step`'s ``d0 .. taud1``).
+    """
+    n = state.p_W.shape[0]
+    d0, dm, d1, q0, qm, q1 = work[0], work[1], work[2], work[3], work[4], work[5]
+    for sstep in range(substeps):
+        b = base + 2 * sstep
+        for i in range(n):
+            for a in range(3):
+                d0[i, a] = d_half[b, a]
+                dm[i, a] = d_half[b + 1, a]
+                d1[i, a] = d_half[b + 2, a]
+                q0[i, a] = taud_half[b, a]
+                qm[i, a] = taud_half[b + 1, a]
+                q1[i, a] = taud_half[b + 2, a]
+        state = plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1, params, h)
+    return state

@@ -75,7 +75,7 @@ class World(ChunkedLog):
         self.n_logged = 0      # samples in self.log (since the last flush to the record sink)
         self.n_recorded = 0    # samples recorded in all
         self.sink = None
-        self._buf = [np.empty((self.n, 3)) for _ in range(6)]
+        self._work = np.empty((6, self.n, 3))   # the disturbance rows of the RK4 steps
 
     def _shape(self, name: str) -> tuple[int, ...]:
         n, m = self.n_log, self.n
@@ -172,20 +172,10 @@ class World(ChunkedLog):
         if not np.all(np.isfinite(omega_cmd)):
             return False
         s = self.cfg.substeps
-        hp = self.dt / s
-        base = 2 * self.k * s
-        d0, dm, d1, q0, qm, q1 = self._buf
-        state = self.state
-        for sstep in range(s):
-            b = base + 2 * sstep
-            d0[:] = self.traj.d_half[b]
-            dm[:] = self.traj.d_half[b + 1]
-            d1[:] = self.traj.d_half[b + 2]
-            q0[:] = self.traj.taud_half[b]
-            qm[:] = self.traj.taud_half[b + 1]
-            q1[:] = self.traj.taud_half[b + 2]
-            state = self.kern.plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1,
-                                             self.plant, hp)
+        # the period's RK4 steps in one compiled call
+        state = self.kern.plant_substeps(self.state, omega_cmd, self.traj.d_half,
+                                         self.traj.taud_half, 2 * self.k * s, s, self.plant,
+                                         self.dt / s, self._work)
         if not np.all(np.isfinite(state.p_W)):
             return False
         if self.ground:

@@ -338,3 +338,31 @@ def test_attitude_step_forms_equal_array_forms():
         for f in (al_mod.command_filter_step, k["command_filter_step"]):
             for a, b in zip(f(x, xd, r, wn, dt), want_f, strict=True):
                 assert np.array_equal(a, b)
+
+
+def test_plant_substeps_equal_rk4_steps():
+    """GIVEN a period of 4 RK4 steps with disturbances changing at every half step
+    WHEN plant_substeps flies it in one call (CPython and compiled)
+    THEN the state equals 4 calls of plant_rk4_step on the same rows exactly."""
+    k = accel.compile_modules(["flightstack.mathutil", "flightstack.euler", "mixers.allocation",
+                               "mixers.airframe", "sitl.dynamics"])
+    rng = np.random.default_rng(29)
+    n, s, h = 3, 4, 5e-4
+    params = dyn.PlantParams(rng.uniform(0.8, 1.6, n), rng.uniform(0.008, 0.03, (n, 3)), 9.81,
+                             1e-5, 2e-7, 0.2, 0.03, 100.0, 1000.0)
+    state = dyn.PlantState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
+                           rng.normal(0, 0.5, (n, 3)), rng.normal(0, 2, (n, 3)),
+                           rng.uniform(300, 900, (n, 4)))
+    cmd = rng.uniform(0, 1200, (n, 4))
+    d_half = rng.normal(size=(2 * 3 * s + 1, 3))
+    taud_half = rng.normal(0, 0.1, (2 * 3 * s + 1, 3))
+    base = 2 * 1 * s   # the second period
+    want = state
+    for j in range(s):
+        b = base + 2 * j
+        rows = [np.tile(a[b + o], (n, 1)) for a in (d_half, taud_half) for o in (0, 1, 2)]
+        want = dyn.plant_rk4_step(want, cmd, *rows, params, h)
+    for f in (dyn.plant_substeps, k["plant_substeps"]):
+        got = f(state, cmd, d_half, taud_half, base, s, params, h, np.empty((6, n, 3)))
+        for a, b in zip(got, want, strict=True):
+            assert np.array_equal(a, b)
