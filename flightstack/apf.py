@@ -150,6 +150,25 @@ def apf_pair_gradient(e_W, r_off, d, delta, kappa):
     return out
 
 
+def apf_pair_gradient_tuple(e0, e1, e2, r_off, d, delta, kappa):
+    """:func:`apf_pair_gradient` on the components of ``e_W``: a 3-tuple, no array.
+
+    Hot-loop twin of the array form (Eqs. (12), (14)), kept because a vehicle's position step
+    evaluates it for every other vehicle, and a (3,) array per pair (allocated even when the
+    pair is out of range) made the 64-vehicle ``sim`` O(N^2) in allocations (docs/performance.md);
+    the same operations in the same order, equal to the array form (tests/test_kernel_forms.py).
+    """
+    r = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    s = r - r_off
+    if s >= delta or r < EPS_COINCIDENT_APF:
+        # K = 0 outside the sensing radius                              (12)
+        return 0.0, 0.0, 0.0
+    sc = max(s, d + EPS_R_APF)
+    # grad_{X_i} U_in = kappa (X_i - X_n) g(s) s / ||X_i - X_n||        (14), chain rule for s
+    psi = kappa * apf_g(sc, d, delta) * sc / r
+    return e0 * psi, e1 * psi, e2 * psi
+
+
 def apf_pair_gradient_rate(e_W, e_dot_W, r_off, d, delta, kappa):
     """d/dt of :func:`apf_pair_gradient` along e_W(t) with rate e_dot_W (Hessian times e_dot_W).
 
@@ -179,6 +198,33 @@ def apf_pair_gradient_rate(e_W, e_dot_W, r_off, d, delta, kappa):
     for k in range(3):
         out[k] = kappa * (e_dot_W[k] * psi + e_W[k] * dpsi * r_dot)
     return out
+
+
+def apf_pair_gradient_rate_tuple(e0, e1, e2, ed0, ed1, ed2, r_off, d, delta, kappa):
+    """:func:`apf_pair_gradient_rate` on the components of ``e_W`` and ``e_dot_W``: a 3-tuple.
+
+    Hot-loop twin of the array form, kept for the reason :func:`apf_pair_gradient_tuple` is
+    (one evaluation per pair of a vehicle's position step, no array allocated); the same
+    operations in the same order, equal to the array form (tests/test_kernel_forms.py).
+    """
+    r = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    s = r - r_off
+    if s >= delta or r < EPS_COINCIDENT_APF:
+        return 0.0, 0.0, 0.0
+    sc = max(s, d + EPS_R_APF)
+    # m(s) = s g(s)
+    m = sc * apf_g(sc, d, delta)
+    # m'(s) = g(s) + s g'(s), zero where the distance is clamped
+    dm = 0.0
+    if s > d + EPS_R_APF:
+        dm = apf_g(s, d, delta) + s * apf_g_prime(s, d, delta)
+    psi = m / r
+    dpsi = dm / r - m / (r * r)
+    # r_dot = (e . e_dot) / ||e||
+    r_dot = (e0 * ed0 + e1 * ed1 + e2 * ed2) / r
+    # d/dt [kappa e psi(r)] = kappa [e_dot psi + e psi'(r) r_dot]
+    return (kappa * (ed0 * psi + e0 * dpsi * r_dot), kappa * (ed1 * psi + e1 * dpsi * r_dot),
+            kappa * (ed2 * psi + e2 * dpsi * r_dot))
 
 
 def apf_distances(p_W, p_t, obs):
@@ -271,34 +317,34 @@ def apf_gradients(p_W, p_t, obs, params):
     grad_f = np.zeros((n, 3))
     grad_t = np.zeros((n, 3))
     grad_o = np.zeros((n, 3))
-    e = np.zeros(3)
     for i in range(n):
         for j in range(i + 1, n):
-            for k in range(3):
-                e[k] = p_W[i, k] - p_W[j, k]
             # K_F (X_i - X_j) g_ij(||X_i - X_j||)                       (14), (16)
-            gij = apf_pair_gradient(e, 0.0, params.d_uav, params.delta_uav, params.kappa_uav)
-            for k in range(3):
-                grad_f[i, k] += gij[k]
-                # grad_{X_j} U_ij = -grad_{X_i} U_ij                    (13)
-                grad_f[j, k] -= gij[k]
-        for k in range(3):
-            e[k] = p_W[i, k] - p_t[k]
+            g0, g1, g2 = apf_pair_gradient_tuple(
+                p_W[i, 0] - p_W[j, 0], p_W[i, 1] - p_W[j, 1], p_W[i, 2] - p_W[j, 2], 0.0,
+                params.d_uav, params.delta_uav, params.kappa_uav)
+            grad_f[i, 0] += g0
+            grad_f[i, 1] += g1
+            grad_f[i, 2] += g2
+            # grad_{X_j} U_ij = -grad_{X_i} U_ij                    (13)
+            grad_f[j, 0] -= g0
+            grad_f[j, 1] -= g1
+            grad_f[j, 2] -= g2
         # K_T (X_i - X_t) g_it(||X_i - X_t||)                           (16)
-        git = apf_pair_gradient(
-            e, 0.0, params.d_leader, params.delta_leader, params.kappa_leader
-        )
-        for k in range(3):
-            grad_t[i, k] = git[k]
+        g0, g1, g2 = apf_pair_gradient_tuple(
+            p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], 0.0, params.d_leader,
+            params.delta_leader, params.kappa_leader)
+        grad_t[i, 0] = g0
+        grad_t[i, 1] = g1
+        grad_t[i, 2] = g2
         for m in range(obs.shape[0]):
-            for k in range(3):
-                e[k] = p_W[i, k] - obs[m, k]
             # sum_o K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||, s = ||X_i - X_o|| - r_o  (16)
-            gio = apf_pair_gradient(
-                e, obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs
-            )
-            for k in range(3):
-                grad_o[i, k] += gio[k]
+            g0, g1, g2 = apf_pair_gradient_tuple(
+                p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2],
+                obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs)
+            grad_o[i, 0] += g0
+            grad_o[i, 1] += g1
+            grad_o[i, 2] += g2
     return grad_f, grad_t, grad_o
 
 
@@ -342,40 +388,37 @@ def apf_gradient_rates(p_W, v_W, p_t, v_t, obs, v_o, params):
     dgrad_f = np.zeros((n, 3))
     dgrad_t = np.zeros((n, 3))
     dgrad_o = np.zeros((n, 3))
-    e = np.zeros(3)
-    e_dot = np.zeros(3)
     for i in range(n):
         for j in range(i + 1, n):
-            for k in range(3):
-                e[k] = p_W[i, k] - p_W[j, k]
-                e_dot[k] = v_W[i, k] - v_W[j, k]
             # d/dt [K_F (X_i - X_j) g_ij]
-            rij = apf_pair_gradient_rate(
-                e, e_dot, 0.0, params.d_uav, params.delta_uav, params.kappa_uav
-            )
-            for k in range(3):
-                dgrad_f[i, k] += rij[k]
-                # d/dt grad_{X_j} U_ij = -d/dt grad_{X_i} U_ij          (13)
-                dgrad_f[j, k] -= rij[k]
-        for k in range(3):
-            e[k] = p_W[i, k] - p_t[k]
-            e_dot[k] = v_W[i, k] - v_t[k]
+            r0, r1, r2 = apf_pair_gradient_rate_tuple(
+                p_W[i, 0] - p_W[j, 0], p_W[i, 1] - p_W[j, 1], p_W[i, 2] - p_W[j, 2],
+                v_W[i, 0] - v_W[j, 0], v_W[i, 1] - v_W[j, 1], v_W[i, 2] - v_W[j, 2], 0.0,
+                params.d_uav, params.delta_uav, params.kappa_uav)
+            dgrad_f[i, 0] += r0
+            dgrad_f[i, 1] += r1
+            dgrad_f[i, 2] += r2
+            # d/dt grad_{X_j} U_ij = -d/dt grad_{X_i} U_ij          (13)
+            dgrad_f[j, 0] -= r0
+            dgrad_f[j, 1] -= r1
+            dgrad_f[j, 2] -= r2
         # d/dt [K_T (X_i - X_t) g_it]
-        rit = apf_pair_gradient_rate(
-            e, e_dot, 0.0, params.d_leader, params.delta_leader, params.kappa_leader
-        )
-        for k in range(3):
-            dgrad_t[i, k] = rit[k]
+        r0, r1, r2 = apf_pair_gradient_rate_tuple(
+            p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], v_W[i, 0] - v_t[0],
+            v_W[i, 1] - v_t[1], v_W[i, 2] - v_t[2], 0.0, params.d_leader,
+            params.delta_leader, params.kappa_leader)
+        dgrad_t[i, 0] = r0
+        dgrad_t[i, 1] = r1
+        dgrad_t[i, 2] = r2
         for m in range(obs.shape[0]):
-            for k in range(3):
-                e[k] = p_W[i, k] - obs[m, k]
-                e_dot[k] = v_W[i, k] - v_o[k]
             # d/dt sum_o [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
-            rio = apf_pair_gradient_rate(
-                e, e_dot, obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs
-            )
-            for k in range(3):
-                dgrad_o[i, k] += rio[k]
+            r0, r1, r2 = apf_pair_gradient_rate_tuple(
+                p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2],
+                v_W[i, 0] - v_o[0], v_W[i, 1] - v_o[1], v_W[i, 2] - v_o[2], obs[m, 3],
+                params.d_obs, params.delta_obs, params.kappa_obs)
+            dgrad_o[i, 0] += r0
+            dgrad_o[i, 1] += r1
+            dgrad_o[i, 2] += r2
     return dgrad_f, dgrad_t, dgrad_o
 
 
@@ -390,36 +433,37 @@ def apf_gradients_row(i, p_W, p_t, obs, params):  # noqa: N803 - frame suffix
     """Row ``i`` of :func:`apf_gradients` (Eq. (16)): ``(grad_F[i], grad_T[i], grad_O[i])``."""
     n = p_W.shape[0]
     g_f = np.zeros(3)
+    g_t = np.zeros(3)
     g_o = np.zeros(3)
-    e = np.zeros(3)
     for j in range(n):
         if j == i:
             continue
-        if j < i:
-            for k in range(3):
-                e[k] = p_W[j, k] - p_W[i, k]
-        else:
-            for k in range(3):
-                e[k] = p_W[i, k] - p_W[j, k]
+        a, b = (j, i) if j < i else (i, j)
         # K_F (X_a - X_b) g_ab, pair (a, b) = (min, max) of (i, j)            (14), (16)
-        gab = apf_pair_gradient(e, 0.0, params.d_uav, params.delta_uav, params.kappa_uav)
-        for k in range(3):
-            # grad_{X_b} U_ab = -grad_{X_a} U_ab                                 (13)
-            if j < i:
-                g_f[k] -= gab[k]
-            else:
-                g_f[k] += gab[k]
-    for k in range(3):
-        e[k] = p_W[i, k] - p_t[k]
+        g0, g1, g2 = apf_pair_gradient_tuple(
+            p_W[a, 0] - p_W[b, 0], p_W[a, 1] - p_W[b, 1], p_W[a, 2] - p_W[b, 2], 0.0,
+            params.d_uav, params.delta_uav, params.kappa_uav)
+        # grad_{X_b} U_ab = -grad_{X_a} U_ab                                     (13)
+        if j < i:
+            g_f[0] -= g0
+            g_f[1] -= g1
+            g_f[2] -= g2
+        else:
+            g_f[0] += g0
+            g_f[1] += g1
+            g_f[2] += g2
     # K_T (X_i - X_t) g_it(||X_i - X_t||)                                       (16)
-    g_t = apf_pair_gradient(e, 0.0, params.d_leader, params.delta_leader, params.kappa_leader)
+    g_t[0], g_t[1], g_t[2] = apf_pair_gradient_tuple(
+        p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], 0.0, params.d_leader,
+        params.delta_leader, params.kappa_leader)
     for m in range(obs.shape[0]):
-        for k in range(3):
-            e[k] = p_W[i, k] - obs[m, k]
         # sum_o K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||                       (16)
-        gio = apf_pair_gradient(e, obs[m, 3], params.d_obs, params.delta_obs, params.kappa_obs)
-        for k in range(3):
-            g_o[k] += gio[k]
+        g0, g1, g2 = apf_pair_gradient_tuple(
+            p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2], obs[m, 3],
+            params.d_obs, params.delta_obs, params.kappa_obs)
+        g_o[0] += g0
+        g_o[1] += g1
+        g_o[2] += g2
     return g_f, g_t, g_o
 
 
@@ -427,40 +471,40 @@ def apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, v_o, params):  # noqa: N8
     """Row ``i`` of :func:`apf_gradient_rates`: ``(dgrad_F[i], dgrad_T[i], dgrad_O[i])``."""
     n = p_W.shape[0]
     d_f = np.zeros(3)
+    d_t = np.zeros(3)
     d_o = np.zeros(3)
-    e = np.zeros(3)
-    e_dot = np.zeros(3)
     for j in range(n):
         if j == i:
             continue
         a, b = (j, i) if j < i else (i, j)
-        for k in range(3):
-            e[k] = p_W[a, k] - p_W[b, k]
-            e_dot[k] = v_W[a, k] - v_W[b, k]
         # d/dt [K_F (X_a - X_b) g_ab]
-        rab = apf_pair_gradient_rate(e, e_dot, 0.0, params.d_uav, params.delta_uav,
-                                     params.kappa_uav)
-        for k in range(3):
-            # d/dt grad_{X_b} U_ab = -d/dt grad_{X_a} U_ab                       (13)
-            if j < i:
-                d_f[k] -= rab[k]
-            else:
-                d_f[k] += rab[k]
-    for k in range(3):
-        e[k] = p_W[i, k] - p_t[k]
-        e_dot[k] = v_W[i, k] - v_t[k]
+        r0, r1, r2 = apf_pair_gradient_rate_tuple(
+            p_W[a, 0] - p_W[b, 0], p_W[a, 1] - p_W[b, 1], p_W[a, 2] - p_W[b, 2],
+            v_W[a, 0] - v_W[b, 0], v_W[a, 1] - v_W[b, 1], v_W[a, 2] - v_W[b, 2], 0.0,
+            params.d_uav, params.delta_uav, params.kappa_uav)
+        # d/dt grad_{X_b} U_ab = -d/dt grad_{X_a} U_ab                           (13)
+        if j < i:
+            d_f[0] -= r0
+            d_f[1] -= r1
+            d_f[2] -= r2
+        else:
+            d_f[0] += r0
+            d_f[1] += r1
+            d_f[2] += r2
     # d/dt [K_T (X_i - X_t) g_it]
-    d_t = apf_pair_gradient_rate(e, e_dot, 0.0, params.d_leader, params.delta_leader,
-                                 params.kappa_leader)
+    d_t[0], d_t[1], d_t[2] = apf_pair_gradient_rate_tuple(
+        p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], v_W[i, 0] - v_t[0],
+        v_W[i, 1] - v_t[1], v_W[i, 2] - v_t[2], 0.0, params.d_leader, params.delta_leader,
+        params.kappa_leader)
     for m in range(obs.shape[0]):
-        for k in range(3):
-            e[k] = p_W[i, k] - obs[m, k]
-            e_dot[k] = v_W[i, k] - v_o[k]
         # d/dt sum_o [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
-        rio = apf_pair_gradient_rate(e, e_dot, obs[m, 3], params.d_obs, params.delta_obs,
-                                     params.kappa_obs)
-        for k in range(3):
-            d_o[k] += rio[k]
+        r0, r1, r2 = apf_pair_gradient_rate_tuple(
+            p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2],
+            v_W[i, 0] - v_o[0], v_W[i, 1] - v_o[1], v_W[i, 2] - v_o[2], obs[m, 3],
+            params.d_obs, params.delta_obs, params.kappa_obs)
+        d_o[0] += r0
+        d_o[1] += r1
+        d_o[2] += r2
     return d_f, d_t, d_o
 
 

@@ -116,3 +116,117 @@ def test_wrench_tuple_equals_wrench_array(omega):
     w = np.array(omega)
     assert np.array_equal(np.array(al.wrench_tuple_from_speeds(w, 1e-5, 2e-7, 0.2)),
                           al.wrench_from_speeds(w, 1e-5, 2e-7, 0.2))
+
+
+# --- the per-pair twins of the APF and the safety filter (O(N^2) per swarm step) -------------
+
+def _bits(x):
+    """The bytes of ``x`` as float64: equal bytes = the same values, signed zeros and NaNs."""
+    return np.asarray(x, dtype=np.float64).tobytes()
+
+
+def _kern(compiled):
+    from flightstack.kernels import kernel
+    return kernel(compiled)
+
+
+def _offsets(rng, n, scale):
+    """``n`` random 3-vectors of random length up to ``scale``, with edge rows: zero,
+    sub-coincident, along one axis, signed zeros, NaN and inf components."""
+    e = rng.normal(size=(n, 3)) * rng.uniform(0.0, scale, size=(n, 1))
+    edge = np.array([[0.0, 0.0, 0.0], [-0.0, 0.0, -0.0], [1e-13, 0.0, 0.0], [0.0, 0.0, 1.0],
+                     [-1.0, -0.0, 0.0], [np.nan, 0.0, 0.0], [np.inf, 0.0, 1.0],
+                     [1e-10, -1e-10, 0.0], [1.0005, 0.0, 0.0], [2.5, 0.0, 0.0]])
+    return np.vstack([e, edge])
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_apf_pair_twins_equal_the_array_forms(compiled):
+    """GIVEN random offsets and rates (out of range, inside the clamp at d + EPS_R_APF,
+    coincident, on the sensing radius, NaN and inf) and surface offsets r_off
+    WHEN Eqs. (12), (14) and their rate are evaluated as tuples and as arrays
+    THEN the tuples equal the arrays bit for bit (CPython and compiled)."""
+    k = _kern(compiled)
+    rng = np.random.default_rng(11)
+    e = _offsets(rng, 300, 4.0)
+    e_dot = _offsets(rng, 300, 3.0)[::-1]
+    inside = clamped = 0
+    for r_off in (0.0, 0.7):
+        for a, b in zip(e, e_dot, strict=True):
+            g = k.apf_pair_gradient(a, r_off, 1.0, 2.5, 6.5)
+            assert _bits(k.apf_pair_gradient_tuple(a[0], a[1], a[2], r_off, 1.0, 2.5,
+                                                   6.5)) == _bits(g), (a, r_off)
+            dg = k.apf_pair_gradient_rate(a, b, r_off, 1.0, 2.5, 6.5)
+            assert _bits(k.apf_pair_gradient_rate_tuple(a[0], a[1], a[2], b[0], b[1], b[2],
+                                                        r_off, 1.0, 2.5, 6.5)) == _bits(dg)
+            s = np.sqrt(a @ a) - r_off
+            inside += bool(np.any(g != 0.0))
+            clamped += bool(s <= 1.0 + 1e-3 and np.any(g != 0.0))
+    assert inside >= 100 and clamped >= 20
+
+
+def _apf_rows_reference(apf, p_W, v_W, p_t, v_t, obs, v_o, par):
+    """Eq. (16)'s three parts and their rates composed from the array pair forms of ``apf``
+    (a kernel: compiled and plain differ in libm's last bit) in the order of the swarm
+    functions as they were before the tuple twins."""
+    n = p_W.shape[0]
+    g = [np.zeros((n, 3)) for _ in range(3)]
+    dg = [np.zeros((n, 3)) for _ in range(3)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            gij = apf.apf_pair_gradient(p_W[i] - p_W[j], 0.0, par.d_uav, par.delta_uav,
+                                        par.kappa_uav)
+            rij = apf.apf_pair_gradient_rate(p_W[i] - p_W[j], v_W[i] - v_W[j], 0.0, par.d_uav,
+                                             par.delta_uav, par.kappa_uav)
+            for c in range(3):
+                g[0][i, c] += gij[c]
+                g[0][j, c] -= gij[c]
+                dg[0][i, c] += rij[c]
+                dg[0][j, c] -= rij[c]
+        g[1][i] = apf.apf_pair_gradient(p_W[i] - p_t, 0.0, par.d_leader, par.delta_leader,
+                                        par.kappa_leader)
+        dg[1][i] = apf.apf_pair_gradient_rate(p_W[i] - p_t, v_W[i] - v_t, 0.0, par.d_leader,
+                                              par.delta_leader, par.kappa_leader)
+        for m in range(obs.shape[0]):
+            gio = apf.apf_pair_gradient(p_W[i] - obs[m, :3], obs[m, 3], par.d_obs,
+                                        par.delta_obs, par.kappa_obs)
+            rio = apf.apf_pair_gradient_rate(p_W[i] - obs[m, :3], v_W[i] - v_o, obs[m, 3],
+                                             par.d_obs, par.delta_obs, par.kappa_obs)
+            for c in range(3):
+                g[2][i, c] += gio[c]
+                dg[2][i, c] += rio[c]
+    return g, dg
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_apf_swarm_and_row_functions_equal_the_array_pair_composition(compiled):
+    """GIVEN swarms of 1-9 vehicles packed inside each other's fields (a coincident pair in
+    some), 0-3 obstacles WHEN apf_gradients, apf_gradient_rates and their rows run
+    THEN they equal the sums of the array pair forms bit for bit (CPython and compiled)."""
+    from flightstack.apf import apf_params_paper
+    k = _kern(compiled)
+    par = apf_params_paper()
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        n = 1 + trial % 9
+        p = rng.uniform(-3.0, 3.0, size=(n, 3))
+        if n > 2 and trial % 3 == 0:
+            p[2] = p[1]
+        v = rng.normal(size=(n, 3))
+        p_t, v_t = rng.uniform(-3.0, 3.0, size=3), rng.normal(size=3)
+        obs = np.zeros((trial % 4, 7))
+        obs[:, :3] = rng.uniform(-3.0, 3.0, size=(obs.shape[0], 3))
+        obs[:, 3] = rng.uniform(0.2, 1.0, size=obs.shape[0])
+        v_o = rng.normal(size=3) * (trial % 2)
+        g_ref, dg_ref = _apf_rows_reference(k, p, v, p_t, v_t, obs, v_o, par)
+        g = k.apf_gradients(p, p_t, obs, par)
+        dg = k.apf_gradient_rates(p, v, p_t, v_t, obs, v_o, par)
+        for c in range(3):
+            assert _bits(g[c]) == _bits(g_ref[c]), (trial, c)
+            assert _bits(dg[c]) == _bits(dg_ref[c]), (trial, c)
+        for i in range(n):
+            gi = k.apf_gradients_row(i, p, p_t, obs, par)
+            dgi = k.apf_gradient_rates_row(i, p, v, p_t, v_t, obs, v_o, par)
+            for c in range(3):
+                assert _bits(gi[c]) == _bits(g_ref[c][i]), (trial, i, c)
+                assert _bits(dgi[c]) == _bits(dg_ref[c][i]), (trial, i, c)
