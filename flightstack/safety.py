@@ -131,6 +131,35 @@ def barrier_row(e_W, v_rel_W, r_body, d_safe, a_b, t_react, gamma, closing_bias)
     return n, beta, h
 
 
+def barrier_row_tuple(e0, e1, e2, vr0, vr1, vr2, r_body, d_safe, a_b, t_react, gamma,
+                      closing_bias):
+    """:func:`barrier_row` on the components of ``e_W`` and ``v_rel_W``:
+    ``(n0, n1, n2, beta, h)``, no array.
+
+    Hot-loop twin of the array form, kept because :func:`safe_acceleration` builds one row per
+    other vehicle in every position step, and the (3,) ``n`` per pair made the 64-vehicle
+    ``sim`` O(N^2) in allocations (docs/performance.md); the same operations in the same order,
+    equal to the array form (tests/test_kernel_forms.py).
+    """
+    r = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+    if r < 1e-9:
+        return 0.0, 0.0, 0.0, -np.inf, np.inf
+    n0 = e0 / r
+    n1 = e1 / r
+    n2 = e2 / r
+    gap = r - r_body - d_safe
+    r_dot = n0 * vr0 + n1 * vr1 + n2 * vr2
+    v2 = vr0 * vr0 + vr1 * vr1 + vr2 * vr2
+    perp2 = max(v2 - r_dot * r_dot, 0.0)
+    r_dot = r_dot - closing_bias
+    c_max, dc = brake_speed(gap, a_b, t_react)
+    # h = r_dot + c_max(gap)
+    h = r_dot + c_max
+    # n . a_rel >= -gamma h - c_max'(gap) r_dot - (|v_rel|^2 - r_dot^2) / r
+    beta = -gamma * h - dc * r_dot - perp2 / r
+    return n0, n1, n2, beta, h
+
+
 def qp_halfspaces(a_nom, A, b, n_rows, iters):
     """``argmin ||a - a_nom||^2`` subject to ``A[k] . a >= b[k]``, k < n_rows (Hildreth).
 
@@ -184,8 +213,6 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
     rows = n + obs.shape[0]
     A = np.zeros((rows, 3))
     b = np.zeros(rows)
-    e = np.zeros(3)
-    vr = np.zeros(3)
     h_min = np.inf
     k = 0
     for j in range(n):
@@ -193,38 +220,41 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
                           and np.isfinite(p_W[j, 2]) and np.isfinite(v_W[j, 0])
                           and np.isfinite(v_W[j, 1]) and np.isfinite(v_W[j, 2])):
             continue
-        for c in range(3):
-            e[c] = p_W[i, c] - p_W[j, c]
-            vr[c] = v_W[i, c] - v_W[j, c]
-        nv, beta, h = barrier_row(e, vr, 0.0, d_uav + sp.margin, 2.0 * sp.a_brake,
-                                  sp.t_react, sp.gamma, 0.0)
+        n0, n1, n2, beta, h = barrier_row_tuple(
+            p_W[i, 0] - p_W[j, 0], p_W[i, 1] - p_W[j, 1], p_W[i, 2] - p_W[j, 2],
+            v_W[i, 0] - v_W[j, 0], v_W[i, 1] - v_W[j, 1], v_W[i, 2] - v_W[j, 2], 0.0,
+            d_uav + sp.margin, 2.0 * sp.a_brake, sp.t_react, sp.gamma, 0.0)
         # each of the pair takes half: n . a_i >= beta / 2 (and n_ji . a_j >= beta / 2)
-        A[k] = nv
+        A[k, 0] = n0
+        A[k, 1] = n1
+        A[k, 2] = n2
         b[k] = 0.5 * beta
         h_min = min(h_min, h)
         k += 1
-    for c in range(3):
-        e[c] = p_W[i, c] - p_t[c]
-        vr[c] = v_W[i, c] - v_t[c]
-    nv, beta, h = barrier_row(e, vr, 0.0, d_leader + sp.margin, sp.a_brake, sp.t_react,
-                              sp.gamma, 0.0)
+    n0, n1, n2, beta, h = barrier_row_tuple(
+        p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], v_W[i, 0] - v_t[0],
+        v_W[i, 1] - v_t[1], v_W[i, 2] - v_t[2], 0.0, d_leader + sp.margin, sp.a_brake,
+        sp.t_react, sp.gamma, 0.0)
     # n . (a_i - a_t) >= beta
-    A[k] = nv
-    b[k] = beta + nv[0] * a_t[0] + nv[1] * a_t[1] + nv[2] * a_t[2]
+    A[k, 0] = n0
+    A[k, 1] = n1
+    A[k, 2] = n2
+    b[k] = beta + n0 * a_t[0] + n1 * a_t[1] + n2 * a_t[2]
     h_min = min(h_min, h)
     k += 1
     known = obs.shape[1] >= 7
     for m in range(obs.shape[0]):
-        v_o = _obstacle_velocity(obs, m, sp.chi_obs / np.sqrt(3.0))
-        for c in range(3):
-            e[c] = p_W[i, c] - obs[m, c]
-            vr[c] = v_W[i, c] - v_o[c]
+        vo0, vo1, vo2 = _obstacle_velocity_tuple(obs, m, sp.chi_obs / np.sqrt(3.0))
         # an estimated velocity is trusted to sp.v_obs_margin; an unknown one is taken as
         # closing at its bound
         bias = sp.v_obs_margin if known else sp.chi_obs
-        nv, beta, h = barrier_row(e, vr, obs[m, 3], d_obs + sp.margin, sp.a_brake,
-                                  sp.t_react, sp.gamma, bias)
-        A[k] = nv
+        n0, n1, n2, beta, h = barrier_row_tuple(
+            p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2],
+            v_W[i, 0] - vo0, v_W[i, 1] - vo1, v_W[i, 2] - vo2, obs[m, 3], d_obs + sp.margin,
+            sp.a_brake, sp.t_react, sp.gamma, bias)
+        A[k, 0] = n0
+        A[k, 1] = n1
+        A[k, 2] = n2
         b[k] = beta
         h_min = min(h_min, h)
         k += 1
@@ -457,6 +487,36 @@ def _push_out(s, p_i, v_rel, c, big_r, bias, lean, horizon):
     return s + k * nh
 
 
+def _push_out_tuple(s0, s1, s2, p_i, vr0, vr1, vr2, c0, c1, c2, big_r, bias, lean, horizon):
+    """:func:`_push_out` on the components of ``s``, ``v_rel`` and ``c``: a 3-tuple.
+
+    Hot-loop twin of the array form, kept because :func:`_projected_tuple` calls it for every
+    row of :func:`transit_bodies` (M obstacles + N vehicles) in each of its two sweeps, for
+    the shift and again for its rate, in every position step, and the slot is outside nearly
+    all of those shells (a neighbour not in transit has a zero one): the look-ahead test that
+    decides it runs here on scalars, with the array form's operations in its order, and only
+    a slot inside the shell goes through the array form (which repeats the test and pushes it
+    out). Equal to the array form (tests/test_kernel_forms.py).
+    """
+    d0 = s0 - c0
+    d1 = s1 - c1
+    d2 = s2 - c2
+    v_n = np.sqrt(vr0 ** 2 + vr1 ** 2 + vr2 ** 2)
+    # the look-ahead: d* = d + t* v_rel, t* = clip(-(d . v_rel) / |v_rel|^2, 0, horizon)
+    t_la = 0.0
+    if v_n > 1e-6:
+        t_la = min(max(-(d0 * vr0 + d1 * vr1 + d2 * vr2) / (v_n * v_n), 0.0), horizon)
+    la0 = d0 + t_la * vr0
+    la1 = d1 + t_la * vr1
+    la2 = d2 + t_la * vr2
+    la_n = np.sqrt(la0 ** 2 + la1 ** 2 + la2 ** 2)
+    if la_n >= big_r:
+        return s0, s1, s2
+    out = _push_out(np.array([s0, s1, s2]), p_i, np.array([vr0, vr1, vr2]),
+                    np.array([c0, c1, c2]), big_r, bias, lean, horizon)
+    return out[0], out[1], out[2]
+
+
 #: Extension P: the lean of the vehicle's side towards the outside of the formation, m
 LEAN_M = 0.5
 
@@ -471,6 +531,19 @@ def _obstacle_velocity(obs, m, v_max):
     return v
 
 
+def _obstacle_velocity_tuple(obs, m, v_max):
+    """:func:`_obstacle_velocity` as a 3-tuple, no array.
+
+    Hot-loop twin of the array form, kept because :func:`_projected_tuple` reads one body's
+    velocity per row of :func:`transit_bodies` (every other vehicle) in each of its sweeps
+    (docs/performance.md); equal to the array form (tests/test_kernel_forms.py).
+    """
+    if obs.shape[1] >= 7:
+        return (min(max(obs[m, 4], -v_max), v_max), min(max(obs[m, 5], -v_max), v_max),
+                min(max(obs[m, 6], -v_max), v_max))
+    return 0.0, 0.0, 0.0
+
+
 def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon, v_max, n_clip):
     """The slot ``s`` (velocity ``v_s``) pushed out of every shell, the bodies advanced by
     ``dt`` along their velocities (those of the first ``n_clip`` rows, the obstacles, clipped to
@@ -482,6 +555,30 @@ def _projected(s, v_s, p_i, obs, dt, clear, bias, lean, horizon, v_max, n_clip):
             out = _push_out(out, p_i, v_s - v_o, obs[m, :3] + dt * v_o, obs[m, 3] + clear,
                             bias, lean, horizon)
     return out
+
+
+def _projected_tuple(s0, s1, s2, v_s0, v_s1, v_s2, p_i, obs, dt, clear, bias, lean, horizon,
+                     v_max, n_clip):
+    """:func:`_projected` on the components of ``s`` and ``v_s``: a 3-tuple.
+
+    Hot-loop twin of the array form, kept because it visits every row of
+    :func:`transit_bodies` (every other vehicle) in two sweeps, twice per
+    :func:`projected_slot`, and the array form allocated nine (3,) arrays per row even where
+    the slot stays (docs/performance.md): here a row allocates nothing unless its shell holds
+    the slot (:func:`_push_out_tuple`). The same operations in the same order, equal to the
+    array form (tests/test_kernel_forms.py).
+    """
+    o0 = s0
+    o1 = s1
+    o2 = s2
+    for _sweep in range(2):
+        for m in range(obs.shape[0]):
+            vo0, vo1, vo2 = _obstacle_velocity_tuple(obs, m, v_max if m < n_clip else np.inf)
+            o0, o1, o2 = _push_out_tuple(o0, o1, o2, p_i, v_s0 - vo0, v_s1 - vo1, v_s2 - vo2,
+                                         obs[m, 0] + dt * vo0, obs[m, 1] + dt * vo1,
+                                         obs[m, 2] + dt * vo2, obs[m, 3] + clear, bias, lean,
+                                         horizon)
+    return o0, o1, o2
 
 
 #: Extension P for neighbours: a neighbour moving faster than this relative to the leader
@@ -518,9 +615,11 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
         bodies[m_o + j, 3] = -clear
         if j == i:
             continue
-        dv = v_W[j] - v_t
+        dv0 = v_W[j, 0] - v_t[0]
+        dv1 = v_W[j, 1] - v_t[1]
+        dv2 = v_W[j, 2] - v_t[2]
         # w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)
-        w_j = min(1.0, max(0.0, np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) - TRANSIT_MPS))
+        w_j = min(1.0, max(0.0, np.sqrt(dv0 ** 2 + dv1 ** 2 + dv2 ** 2) - TRANSIT_MPS))
         for c in range(3):
             bodies[m_o + j, c] = p_W[j, c]
             bodies[m_o + j, 4 + c] = v_W[j, c]
@@ -562,16 +661,23 @@ def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp, n_clip=-1):
     v_max = sp.chi_obs / np.sqrt(3.0)
     if n_clip < 0:
         n_clip = obs.shape[0]
-    shift = _projected(p_slot, v_slot, p_i, obs, 0.0, clear, sp.p_bias, h_i, sp.p_horizon,
-                       v_max, n_clip) - p_slot
+    o0, o1, o2 = _projected_tuple(p_slot[0], p_slot[1], p_slot[2], v_slot[0], v_slot[1],
+                                  v_slot[2], p_i, obs, 0.0, clear, sp.p_bias, h_i,
+                                  sp.p_horizon, v_max, n_clip)
+    shift[0] = o0 - p_slot[0]
+    shift[1] = o1 - p_slot[1]
+    shift[2] = o2 - p_slot[2]
     if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
         return shift, rate
     eps = 0.01
     s2 = p_slot + eps * v_slot
     # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, slot, vehicle and bodies moved
-    rate = ((_projected(s2, v_slot, p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
-                        sp.p_horizon, v_max, n_clip) - s2)
-            - shift) / eps
+    o0, o1, o2 = _projected_tuple(s2[0], s2[1], s2[2], v_slot[0], v_slot[1], v_slot[2],
+                                  p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
+                                  sp.p_horizon, v_max, n_clip)
+    rate[0] = ((o0 - s2[0]) - shift[0]) / eps
+    rate[1] = ((o1 - s2[1]) - shift[1]) / eps
+    rate[2] = ((o2 - s2[2]) - shift[2]) / eps
     r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
     if r_n > sp.p_rate_max:
         rate = rate * (sp.p_rate_max / r_n)

@@ -230,3 +230,161 @@ def test_apf_swarm_and_row_functions_equal_the_array_pair_composition(compiled):
             for c in range(3):
                 assert _bits(gi[c]) == _bits(g_ref[c][i]), (trial, i, c)
                 assert _bits(dgi[c]) == _bits(dg_ref[c][i]), (trial, i, c)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_barrier_row_twin_equals_the_array_form(compiled):
+    """GIVEN random offsets and relative velocities (coincident, intruded: negative gap,
+    NaN and inf), bodies with a radius, closing biases WHEN a barrier row is built as a tuple
+    and as arrays THEN n, beta and h are the same bits (CPython and compiled)."""
+    k = _kern(compiled)
+    rng = np.random.default_rng(13)
+    e = _offsets(rng, 200, 5.0)
+    vr = _offsets(rng, 200, 4.0)[::-1]
+    for r_body, bias in ((0.0, 0.0), (0.8, 0.7)):
+        for a, v in zip(e, vr, strict=True):
+            n, beta, h = k.barrier_row(a, v, r_body, 1.3, 3.0, 0.3, 2.0, bias)
+            t = k.barrier_row_tuple(a[0], a[1], a[2], v[0], v[1], v[2], r_body, 1.3, 3.0, 0.3,
+                                    2.0, bias)
+            assert _bits(t) == _bits([*n, beta, h]), (a, v, r_body)
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_obstacle_velocity_twin_equals_the_array_form(compiled):
+    """GIVEN obstacle rows without velocities, and with velocities inside, beyond and at the
+    clip, NaN, inf, signed zeros WHEN read as a tuple and as an array, clipped to a finite bound
+    and to inf THEN the same bits (CPython and compiled)."""
+    k = _kern(compiled)
+    rng = np.random.default_rng(17)
+    obs7 = np.zeros((12, 7))
+    obs7[:, 4:] = rng.normal(size=(12, 3)) * 0.6
+    obs7[0, 4:] = [np.nan, np.inf, -np.inf]
+    obs7[1, 4:] = [-0.0, 0.0, 0.4]
+    obs4 = rng.normal(size=(3, 4))
+    for obs in (obs7, obs4):
+        for m in range(obs.shape[0]):
+            for v_max in (0.4, np.inf):
+                assert (_bits(k._obstacle_velocity_tuple(obs, m, v_max))
+                        == _bits(k._obstacle_velocity(obs, m, v_max)))
+
+
+def _shell_cases(rng, n):
+    """Slots, vehicles, motions and shells for _push_out: inside and outside the shell,
+    ahead of and behind the look-ahead, with the branch-deciding edges (no relative motion,
+    the slot or the vehicle on the line of motion through the centre, both on it, coincident
+    slot and centre, no lean, NaN)."""
+    cases = []
+    for t in range(n):
+        c = rng.uniform(-3.0, 3.0, 3)
+        big_r = rng.uniform(0.0, 4.0) if t % 7 else 0.0
+        s = c + rng.normal(size=3) * rng.uniform(0.0, 1.5) * max(big_r, 1.0)
+        p_i = c + rng.normal(size=3) * rng.uniform(0.0, 2.0) * max(big_r, 1.0)
+        v = rng.normal(size=3) * rng.choice([0.0, 1e-7, 0.3, 3.0])
+        lean = rng.normal(size=3) * (t % 5 != 0)
+        kind = t % 11
+        if kind == 1:      # slot on the line of motion through the centre
+            s = c + v * rng.uniform(-2.0, 2.0)
+        elif kind == 2:    # the slot and the vehicle on it
+            s = c + v * 0.5
+            p_i = c - v * 0.7
+        elif kind == 3:    # slot at the centre
+            s = c.copy()
+        elif kind == 4:    # and the vehicle too, no lean, along z (fixed perpendicular's edge)
+            v = np.array([0.0, 0.0, 2.0])
+            s = c + np.array([0.0, 0.0, 0.3])
+            p_i = c - np.array([0.0, 0.0, 1.0])
+            lean = np.zeros(3)
+        elif kind == 5:
+            s[1] = np.nan
+        cases.append((s, p_i, v, c, big_r, lean))
+    return cases
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_push_out_twin_equals_the_array_form(compiled):
+    """GIVEN random slots, vehicles, relative motions and shells (_shell_cases) and horizons
+    WHEN the slot is pushed out as a tuple and as an array THEN the same bits, and the cases
+    took both the early exit and the push (CPython and compiled)."""
+    k = _kern(compiled)
+    rng = np.random.default_rng(19)
+    pushed = kept = 0
+    for s, p_i, v, c, big_r, lean in _shell_cases(rng, 400):
+        for horizon in (0.0, 1.5):
+            ref = k._push_out(s, p_i, v, c, big_r, 0.5, lean, horizon)
+            t = k._push_out_tuple(s[0], s[1], s[2], p_i, v[0], v[1], v[2], c[0], c[1], c[2],
+                                  big_r, 0.5, lean, horizon)
+            assert _bits(t) == _bits(ref), (s, p_i, v, c, big_r, lean, horizon)
+            same = _bits(ref) == _bits(s)
+            kept += same
+            pushed += not same
+    assert pushed >= 100 and kept >= 100
+
+
+def _projected_slot_reference(safety, p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp,
+                              n_clip=-1):
+    """projected_slot composed from the array form _projected of ``safety`` (a kernel), as it
+    was before the twin."""
+    shift = np.zeros(3)
+    rate = np.zeros(3)
+    if clear <= 0.0 or obs.shape[0] == 0:
+        return shift, rate
+    v_max = sp.chi_obs / np.sqrt(3.0)
+    if n_clip < 0:
+        n_clip = obs.shape[0]
+    shift = safety._projected(p_slot, v_slot, p_i, obs, 0.0, clear, sp.p_bias, h_i,
+                              sp.p_horizon, v_max, n_clip) - p_slot
+    if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
+        return shift, rate
+    eps = 0.01
+    s2 = p_slot + eps * v_slot
+    rate = ((safety._projected(s2, v_slot, p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
+                               sp.p_horizon, v_max, n_clip) - s2) - shift) / eps
+    r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
+    if r_n > sp.p_rate_max:
+        rate = rate * (sp.p_rate_max / r_n)
+    return shift, rate
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_projected_twin_and_projected_slot_equal_the_array_forms(compiled):
+    """GIVEN random swarms of 1-8 vehicles (some crossing the formation: shells of every
+    size), 0-2 obstacles with velocities beyond chi, slots inside and outside the shells
+    WHEN Extension P's bodies are built and the slot projected THEN _projected_tuple equals
+    _projected (dt 0 and 0.01, every n_clip) and projected_slot equals its composition from
+    _projected, bit for bit (CPython and compiled)."""
+    from flightstack.safety import SafetyParams
+    k = _kern(compiled)
+    sp = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.7, 10.0, 1.0, 0.5, 2.0, 200, 0.1, 0.0, 0.5,
+                      0.8, 1.5, 0.0)
+    rng = np.random.default_rng(23)
+    moved = still = 0
+    for trial in range(120):
+        n = 1 + trial % 8
+        p = rng.uniform(-4.0, 4.0, size=(n, 3))
+        v_t = rng.normal(size=3)
+        v = v_t + rng.normal(size=(n, 3)) * rng.choice([0.0, 1.5, 3.0], size=(n, 1))
+        obs = np.zeros((trial % 3, 7))
+        obs[:, :3] = rng.uniform(-4.0, 4.0, size=(obs.shape[0], 3))
+        obs[:, 3] = rng.uniform(0.2, 1.5, size=obs.shape[0])
+        obs[:, 4:] = rng.normal(size=(obs.shape[0], 3))
+        clear = [2.8, 0.0, 1.2][trial % 3] if trial % 10 else -1.0
+        i = trial % n
+        bodies, m_o = k.transit_bodies(i, p, v, v_t, obs, 1.0, clear)
+        slot = p[i] + rng.normal(size=3)
+        h_i = rng.normal(size=3) * (trial % 4 != 0)
+        for dt in (0.0, 0.01):
+            for n_clip in (m_o, 0, bodies.shape[0]):
+                ref = k._projected(slot, v_t, p[i], bodies, dt, clear, sp.p_bias, h_i,
+                                   sp.p_horizon, 0.5, n_clip)
+                t = k._projected_tuple(slot[0], slot[1], slot[2], v_t[0], v_t[1], v_t[2],
+                                       p[i], bodies, dt, clear, sp.p_bias, h_i, sp.p_horizon,
+                                       0.5, n_clip)
+                assert _bits(t) == _bits(ref), (trial, dt, n_clip)
+        for n_clip in (m_o, -1):
+            got = k.projected_slot(p[i], v[i], slot, v_t, h_i, bodies, clear, sp, n_clip)
+            ref = _projected_slot_reference(k, p[i], v[i], slot, v_t, h_i, bodies, clear,
+                                            sp, n_clip)
+            assert _bits(got[0]) == _bits(ref[0]) and _bits(got[1]) == _bits(ref[1]), trial
+            moved += bool(np.any(got[0] != 0.0))
+            still += not np.any(got[0] != 0.0)
+    assert moved >= 25 and still >= 40
