@@ -232,6 +232,8 @@ def test_apf_swarm_and_row_functions_equal_the_array_pair_composition(compiled):
                 assert _bits(dgi[c]) == _bits(dg_ref[c][i]), (trial, i, c)
 
 
+# (CPython warns of the NaN and inf rows' invalid operations; those rows are meant)
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
 @pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
 def test_barrier_row_twin_equals_the_array_form(compiled):
     """GIVEN random offsets and relative velocities (coincident, intruded: negative gap,
