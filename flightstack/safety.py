@@ -498,6 +498,21 @@ def _push_out_tuple(s0, s1, s2, p_i, vr0, vr1, vr2, c0, c1, c2, big_r, bias, lea
     a slot inside the shell goes through the array form (which repeats the test and pushes it
     out). Equal to the array form (tests/test_kernel_forms.py).
     """
+    if _outside_shell(s0, s1, s2, vr0, vr1, vr2, c0, c1, c2, big_r, horizon):
+        return s0, s1, s2
+    out = _push_out(np.array([s0, s1, s2]), p_i, np.array([vr0, vr1, vr2]),
+                    np.array([c0, c1, c2]), big_r, bias, lean, horizon)
+    return out[0], out[1], out[2]
+
+
+def _outside_shell(s0, s1, s2, vr0, vr1, vr2, c0, c1, c2, big_r, horizon):
+    """:func:`_push_out`'s early exit on scalars: True when neither the slot ``s`` nor where
+    it will be at its closest approach to the centre ``c`` within ``horizon`` s (moving at
+    ``v_rel``) is inside the shell of radius ``big_r`` (the array form's operations in order).
+
+    Scalars only (no array argument, so no reference counting per body): what
+    :func:`_projected_tuple` asks of every body first.
+    """
     d0 = s0 - c0
     d1 = s1 - c1
     d2 = s2 - c2
@@ -510,11 +525,7 @@ def _push_out_tuple(s0, s1, s2, p_i, vr0, vr1, vr2, c0, c1, c2, big_r, bias, lea
     la1 = d1 + t_la * vr1
     la2 = d2 + t_la * vr2
     la_n = np.sqrt(la0 ** 2 + la1 ** 2 + la2 ** 2)
-    if la_n >= big_r:
-        return s0, s1, s2
-    out = _push_out(np.array([s0, s1, s2]), p_i, np.array([vr0, vr1, vr2]),
-                    np.array([c0, c1, c2]), big_r, bias, lean, horizon)
-    return out[0], out[1], out[2]
+    return la_n >= big_r
 
 
 #: Extension P: the lean of the vehicle's side towards the outside of the formation, m
@@ -574,10 +585,13 @@ def _projected_tuple(s0, s1, s2, v_s0, v_s1, v_s2, p_i, obs, dt, clear, bias, le
     for _sweep in range(2):
         for m in range(obs.shape[0]):
             vo0, vo1, vo2 = _obstacle_velocity_tuple(obs, m, v_max if m < n_clip else np.inf)
-            o0, o1, o2 = _push_out_tuple(o0, o1, o2, p_i, v_s0 - vo0, v_s1 - vo1, v_s2 - vo2,
-                                         obs[m, 0] + dt * vo0, obs[m, 1] + dt * vo1,
-                                         obs[m, 2] + dt * vo2, obs[m, 3] + clear, bias, lean,
-                                         horizon)
+            vr0, vr1, vr2 = v_s0 - vo0, v_s1 - vo1, v_s2 - vo2
+            c0, c1, c2 = obs[m, 0] + dt * vo0, obs[m, 1] + dt * vo1, obs[m, 2] + dt * vo2
+            big_r = obs[m, 3] + clear
+            if _outside_shell(o0, o1, o2, vr0, vr1, vr2, c0, c1, c2, big_r, horizon):
+                continue   # _push_out leaves the slot where it is
+            o0, o1, o2 = _push_out_tuple(o0, o1, o2, p_i, vr0, vr1, vr2, c0, c1, c2, big_r,
+                                         bias, lean, horizon)
     return o0, o1, o2
 
 
