@@ -65,24 +65,20 @@ def specific_force_W(state, d_W, params):  # noqa: N802 N803 - frame suffix
     return f_W
 
 
-#: The flat per-vehicle state of the RK4 hot loop: ``[p_W, v_W, Theta, Theta_dot, omega]``
-#: (16,), the rows of :class:`PlantState` one after the other.
+#: The flat per-vehicle state of the RK4 hot loop, a 16-tuple:
+#: ``(p_W, v_W, Theta, Theta_dot, omega)``, the rows of :class:`PlantState` one after the other.
 FLAT_STATE = 16
 
 
-def pack_vehicle_state(state, i, x):
-    """Row ``i`` of :class:`PlantState` ``state`` into the flat (16,) ``x`` (:data:`FLAT_STATE`)."""
-    for a in range(3):
-        x[a] = state.p_W[i, a]
-        x[3 + a] = state.v_W[i, a]
-        x[6 + a] = state.Theta[i, a]
-        x[9 + a] = state.Theta_dot[i, a]
-    for j in range(4):
-        x[12 + j] = state.omega[i, j]
+def vehicle_state(state, i):
+    """Row ``i`` of :class:`PlantState` ``state`` as the flat 16-tuple (:data:`FLAT_STATE`)."""
+    p, v, th, td, w = state.p_W, state.v_W, state.Theta, state.Theta_dot, state.omega
+    return (p[i, 0], p[i, 1], p[i, 2], v[i, 0], v[i, 1], v[i, 2], th[i, 0], th[i, 1], th[i, 2],
+            td[i, 0], td[i, 1], td[i, 2], w[i, 0], w[i, 1], w[i, 2], w[i, 3])
 
 
-def unpack_vehicle_state(x, state, i):
-    """The flat (16,) ``x`` into row ``i`` of :class:`PlantState` ``state`` (in place)."""
+def store_vehicle_state(x, state, i):
+    """The flat 16-tuple ``x`` into row ``i`` of :class:`PlantState` ``state`` (in place)."""
     for a in range(3):
         state.p_W[i, a] = x[a]
         state.v_W[i, a] = x[3 + a]
@@ -92,44 +88,51 @@ def unpack_vehicle_state(x, state, i):
         state.omega[i, j] = x[12 + j]
 
 
-def vehicle_derivative(x, omega_cmd, d_W, tau_d, params, i, out):  # noqa: N803
-    """Vehicle ``i``'s time derivative under Eqs. (2)-(7) and the rotor lag, on the flat state.
+def vehicle_constants(params, i):
+    """Vehicle ``i``'s plant constants as scalars: ``(m, I11, I22, I33, g, kf, ktau, l,
+    tau_motor, omega_min, omega_max)`` (what :func:`vehicle_derivative` reads)."""
+    return (params.mass[i], params.inertia[i, 0], params.inertia[i, 1], params.inertia[i, 2],
+            params.g, params.kf, params.ktau, params.arm_l, params.tau_motor, params.omega_min,
+            params.omega_max)
 
-    ``x`` (16,) the vehicle's state (:data:`FLAT_STATE`); ``omega_cmd`` (4,) rad/s, clipped to
-    ``omega_max`` (below ``omega_min``: stop); ``d_W`` (3,) N world frame; ``tau_d`` (3,) N m in
-    Euler-angle coordinates (Eq. (3)); the mass and inertia are row ``i`` of ``params``. Writes
-    the derivative, in the same layout, into ``out`` (16,).
 
-    Written with scalars (no small-array temporaries: they dominate the compiled cost); the
-    operations and their order are those of :func:`applied_wrench`,
-    :func:`flightstack.euler.euler_torque_from_body`, :func:`flightstack.euler.inertia_matrix`,
-    :func:`flightstack.euler.coriolis_matrix` and :func:`flightstack.euler.solve3`, so the
-    result is bit-identical to composing them.
+def row3(a, i):
+    """Row ``i`` of an (N, 3) array as a 3-tuple."""
+    return a[i, 0], a[i, 1], a[i, 2]
+
+
+def vehicle_derivative(x, cmd, d_W, tau_d, vc):  # noqa: N803
+    """One vehicle's time derivative under Eqs. (2)-(7) and the rotor lag, on tuples.
+
+    ``x`` the flat 16-tuple state (:data:`FLAT_STATE`); ``cmd`` the 4 rotor speed commands,
+    rad/s, clipped to ``omega_max`` (below ``omega_min``: stop); ``d_W`` (3) N world frame;
+    ``tau_d`` (3) N m in Euler-angle coordinates (Eq. (3)); ``vc`` :func:`vehicle_constants`.
+    Returns the derivative as a 16-tuple in the same layout.
+
+    Written with scalars and tuples (no array: small-array temporaries, and array arguments'
+    reference counts, dominate the compiled cost); the operations and their order are those of
+    :func:`applied_wrench`, :func:`flightstack.euler.euler_torque_from_body`,
+    :func:`flightstack.euler.inertia_matrix`, :func:`flightstack.euler.coriolis_matrix` and
+    :func:`flightstack.euler.solve3`, so the result is bit-identical to composing them.
     """
-    m = params.mass[i]
+    m, i11, i22, i33, g, kf, ktau, arm_l, tau_motor, omega_min, omega_max = vc
     c_phi = np.cos(x[6])
     s_phi = np.sin(x[6])
     c_th = np.cos(x[7])
     s_th = np.sin(x[7])
     # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
     T, tau1, tau2, tau3 = wrench_tuple_from_speeds(  # noqa: N806 - paper symbol
-        (x[12], x[13], x[14], x[15]), params.kf, params.ktau, params.arm_l)
+        (x[12], x[13], x[14], x[15]), kf, ktau, arm_l)
     r02, r12, r22 = thrust_direction_W((x[6], x[7], x[8]))
-    for a in range(3):
-        # X_dot = v
-        out[a] = x[3 + a]
     # m v_dot = u + d - m g z_I   (Eq. (2)), u = R_WB [0, 0, T]   (Eq. (7))
-    out[3] = (r02 * T + d_W[0]) / m
-    out[4] = (r12 * T + d_W[1]) / m
-    out[5] = (r22 * T + d_W[2]) / m
-    out[5] -= params.g
+    a0 = (r02 * T + d_W[0]) / m
+    a1 = (r12 * T + d_W[1]) / m
+    a2 = (r22 * T + d_W[2]) / m
+    a2 -= g
     # tau_Theta = W^T tau_B   (Eq. (3)'s torque)
     tT0, tT1, tT2 = euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th,  # noqa: N806
                                                 (tau1, tau2, tau3))
     # J(Theta) = W^T I W   (Eq. (4)); C(Theta, Theta_dot) Theta_dot   (Eq. (5))
-    i11 = params.inertia[i, 0]
-    i22 = params.inertia[i, 1]
-    i33 = params.inertia[i, 2]
     # J11 = I11, J12 = J21 = 0, J13 = J31 = -I11 S theta
     j02 = -i11 * s_th
     # J22 = I22 C^2 phi + I33 S^2 phi
@@ -145,18 +148,49 @@ def vehicle_derivative(x, omega_cmd, d_W, tau_d, params, i, out):  # noqa: N803
                                      tT0 + tau_d[0] - c_term[0],
                                      tT1 + tau_d[1] - c_term[1],
                                      tT2 + tau_d[2] - c_term[2])
-    out[6] = x[9]
-    out[7] = x[10]
-    out[8] = x[11]
-    out[9] = acc0
-    out[10] = acc1
-    out[11] = acc2
-    for j in range(4):
-        cmd = min(omega_cmd[j], params.omega_max)
-        if cmd < params.omega_min:
-            cmd = 0.0   # below idle: the ESC stops the motor
-        # omega_dot = (target - omega) / tau_motor
-        out[12 + j] = (cmd - x[12 + j]) / params.tau_motor
+    # omega_dot = (target - omega) / tau_motor
+    w0 = (rotor_target(cmd[0], omega_min, omega_max) - x[12]) / tau_motor
+    w1 = (rotor_target(cmd[1], omega_min, omega_max) - x[13]) / tau_motor
+    w2 = (rotor_target(cmd[2], omega_min, omega_max) - x[14]) / tau_motor
+    w3 = (rotor_target(cmd[3], omega_min, omega_max) - x[15]) / tau_motor
+    # X_dot = v, v_dot, Theta_dot, Theta_ddot, omega_dot
+    return (x[3], x[4], x[5], a0, a1, a2, x[9], x[10], x[11], acc0, acc1, acc2, w0, w1, w2, w3)
+
+
+def rotor_target(cmd, omega_min, omega_max):
+    """The speed a rotor lags towards: ``min(cmd, omega_max)``, 0 below ``omega_min``."""
+    cmd = min(cmd, omega_max)
+    if cmd < omega_min:
+        cmd = 0.0   # below idle: the ESC stops the motor
+    return cmd
+
+
+def stage_state(x, k, h):
+    """``x + h k`` on flat 16-tuples (an RK4 stage state, element by element)."""
+    return (x[0] + h * k[0], x[1] + h * k[1], x[2] + h * k[2], x[3] + h * k[3],
+            x[4] + h * k[4], x[5] + h * k[5], x[6] + h * k[6], x[7] + h * k[7],
+            x[8] + h * k[8], x[9] + h * k[9], x[10] + h * k[10], x[11] + h * k[11],
+            x[12] + h * k[12], x[13] + h * k[13], x[14] + h * k[14], x[15] + h * k[15])
+
+
+def rk4_combine(x, k1, k2, k3, k4, w):
+    """``x + w (k1 + 2 k2 + 2 k3 + k4)`` on flat 16-tuples, element by element."""
+    return (x[0] + w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0]),
+            x[1] + w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1]),
+            x[2] + w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]),
+            x[3] + w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]),
+            x[4] + w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4]),
+            x[5] + w * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5]),
+            x[6] + w * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6]),
+            x[7] + w * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7]),
+            x[8] + w * (k1[8] + 2.0 * k2[8] + 2.0 * k3[8] + k4[8]),
+            x[9] + w * (k1[9] + 2.0 * k2[9] + 2.0 * k3[9] + k4[9]),
+            x[10] + w * (k1[10] + 2.0 * k2[10] + 2.0 * k3[10] + k4[10]),
+            x[11] + w * (k1[11] + 2.0 * k2[11] + 2.0 * k3[11] + k4[11]),
+            x[12] + w * (k1[12] + 2.0 * k2[12] + 2.0 * k3[12] + k4[12]),
+            x[13] + w * (k1[13] + 2.0 * k2[13] + 2.0 * k3[13] + k4[13]),
+            x[14] + w * (k1[14] + 2.0 * k2[14] + 2.0 * k3[14] + k4[14]),
+            x[15] + w * (k1[15] + 2.0 * k2[15] + 2.0 * k3[15] + k4[15]))
 
 
 def plant_derivative(state, omega_cmd, d_W, tau_d, params):  # noqa: N803
@@ -169,12 +203,11 @@ def plant_derivative(state, omega_cmd, d_W, tau_d, params):  # noqa: N803
     n = state.p_W.shape[0]
     out = PlantState(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)),
                      np.empty((n, 4)))
-    x = np.empty(FLAT_STATE)
-    dx = np.empty(FLAT_STATE)
     for i in range(n):
-        pack_vehicle_state(state, i, x)
-        vehicle_derivative(x, omega_cmd[i], d_W[i], tau_d[i], params, i, dx)
-        unpack_vehicle_state(dx, out, i)
+        cmd = (omega_cmd[i, 0], omega_cmd[i, 1], omega_cmd[i, 2], omega_cmd[i, 3])
+        dx = vehicle_derivative(vehicle_state(state, i), cmd, row3(d_W, i), row3(tau_d, i),
+                                vehicle_constants(params, i))
+        store_vehicle_state(dx, out, i)
     return out
 
 
@@ -193,46 +226,32 @@ def plant_rk4_step(state, omega_cmd, d0, dm, d1, taud0, taudm, taud1, params, h)
     Disturbances are given at ``t`` (``d0``, ``taud0``), ``t + h/2`` (``dm``, ``taudm``) and
     ``t + h`` (``d1``, ``taud1``); ``omega_cmd`` is held over the step.
 
-    Each vehicle is integrated on its flat (16,) state in a work buffer allocated once per call:
-    the same operations, element by element and in the same order, as the stage states
-    ``x + (h/2) k1`` ... of :func:`plant_state_axpy` and the weighted sum below (so the result
-    is bit-identical to composing them), without the ~90 small arrays per step those
-    temporaries cost (docs/performance.md).
+    Each vehicle is integrated on its flat 16-tuple state: the same operations, element by
+    element and in the same order, as the stage states ``x + (h/2) k1`` ... of
+    :func:`plant_state_axpy` and the weighted sum (so the result is bit-identical to composing
+    them), without the ~90 small arrays per step those temporaries cost (docs/performance.md).
     """
     n = state.p_W.shape[0]
     out = PlantState(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)),
                      np.empty((n, 4)))
-    # x, the stage state, k1 .. k4: rows of one work buffer
-    work = np.empty((6, FLAT_STATE))
-    x = work[0]
-    xs = work[1]
-    k1 = work[2]
-    k2 = work[3]
-    k3 = work[4]
-    k4 = work[5]
     hh = 0.5 * h
     w = h / 6.0
     for i in range(n):
-        cmd = omega_cmd[i]
-        pack_vehicle_state(state, i, x)
+        vc = vehicle_constants(params, i)
+        cmd = (omega_cmd[i, 0], omega_cmd[i, 1], omega_cmd[i, 2], omega_cmd[i, 3])
+        dm_i = row3(dm, i)
+        qm_i = row3(taudm, i)
+        x = vehicle_state(state, i)
         # k1 = f(t, x)
-        vehicle_derivative(x, cmd, d0[i], taud0[i], params, i, k1)
-        for j in range(FLAT_STATE):
-            xs[j] = x[j] + hh * k1[j]
+        k1 = vehicle_derivative(x, cmd, row3(d0, i), row3(taud0, i), vc)
         # k2 = f(t + h/2, x + h/2 k1)
-        vehicle_derivative(xs, cmd, dm[i], taudm[i], params, i, k2)
-        for j in range(FLAT_STATE):
-            xs[j] = x[j] + hh * k2[j]
+        k2 = vehicle_derivative(stage_state(x, k1, hh), cmd, dm_i, qm_i, vc)
         # k3 = f(t + h/2, x + h/2 k2)
-        vehicle_derivative(xs, cmd, dm[i], taudm[i], params, i, k3)
-        for j in range(FLAT_STATE):
-            xs[j] = x[j] + h * k3[j]
+        k3 = vehicle_derivative(stage_state(x, k2, hh), cmd, dm_i, qm_i, vc)
         # k4 = f(t + h, x + h k3)
-        vehicle_derivative(xs, cmd, d1[i], taud1[i], params, i, k4)
-        for j in range(FLAT_STATE):
-            # x(t + h) = x + h/6 (k1 + 2 k2 + 2 k3 + k4)
-            xs[j] = x[j] + w * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-        unpack_vehicle_state(xs, out, i)
+        k4 = vehicle_derivative(stage_state(x, k3, h), cmd, row3(d1, i), row3(taud1, i), vc)
+        # x(t + h) = x + h/6 (k1 + 2 k2 + 2 k3 + k4)
+        store_vehicle_state(rk4_combine(x, k1, k2, k3, k4, w), out, i)
     return out
 
 
