@@ -607,15 +607,19 @@ TRANSIT_CLEAR_M = 0.8
 def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
     """Extension P's bodies for vehicle ``i``: the obstacles ``obs`` (M, 4 or 7) as rows
     ``[centre, radius, velocity]`` (at rest without velocity columns), then one row per
-    vehicle ``j`` (``p_W``/``v_W`` (N, 3), the states vehicle i knows): a neighbour crossing the
-    formation on its way to its slot, whose path a slot in its way is moved off.
+    neighbour ``j`` in transit (``p_W``/``v_W`` (N, 3), the states vehicle i knows): a
+    neighbour crossing the formation on its way to its slot, whose path a slot in its way is
+    moved off.
 
     The shell of neighbour j has radius ``w_j (d_uav + TRANSIT_CLEAR_M)``,
     ``w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)``: 0 for a vehicle holding its slot (it
     moves with the leader) and for vehicle i itself, so formation neighbours never push each
     other's slots; growing continuously with the speed at which j crosses the formation. The
-    row's radius is that shell minus ``clear`` (:func:`projected_slot` adds it back). Returns
-    ``(bodies (M + N, 7), M)``: M is the ``n_clip`` of :func:`projected_slot` (the obstacles'
+    row's radius is that shell minus ``clear`` (:func:`projected_slot` adds it back). A zero
+    shell holds no slot (:func:`projected_slot` passes such a row by: the slot stays), so
+    neighbours with ``w_j = 0`` and finite states, and vehicle i, get no row: at N vehicles
+    holding their slots the sweeps are O(M), not O(N). Returns ``(bodies (M + K, 7), M)``, K
+    the neighbours with a row: M is the ``n_clip`` of :func:`projected_slot` (the obstacles'
     velocities are clipped to chi, the neighbours' are their own).
     """
     m_o = obs.shape[0]
@@ -624,9 +628,8 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
     for m in range(m_o):
         for c in range(obs.shape[1]):
             bodies[m, c] = obs[m, c]
+    k = m_o
     for j in range(n):
-        # (a zero shell: R = 0 holds no slot)
-        bodies[m_o + j, 3] = -clear
         if j == i:
             continue
         dv0 = v_W[j, 0] - v_t[0]
@@ -634,12 +637,22 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
         dv2 = v_W[j, 2] - v_t[2]
         # w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)
         w_j = min(1.0, max(0.0, np.sqrt(dv0 ** 2 + dv1 ** 2 + dv2 ** 2) - TRANSIT_MPS))
+        if w_j == 0.0 and _finite_row(p_W, v_W, j):
+            # a zero shell (R = 0) holds no slot: :func:`projected_slot` would pass it by
+            continue
         for c in range(3):
-            bodies[m_o + j, c] = p_W[j, c]
-            bodies[m_o + j, 4 + c] = v_W[j, c]
+            bodies[k, c] = p_W[j, c]
+            bodies[k, 4 + c] = v_W[j, c]
         # r_j = w_j (d_uav + TRANSIT_CLEAR_M) - clear
-        bodies[m_o + j, 3] = w_j * (d_uav + TRANSIT_CLEAR_M) - clear
-    return bodies, m_o
+        bodies[k, 3] = w_j * (d_uav + TRANSIT_CLEAR_M) - clear
+        k += 1
+    return bodies[:k], m_o
+
+
+def _finite_row(p_W, v_W, j):  # noqa: N803
+    """Whether vehicle j's known position and velocity are finite."""
+    return (np.isfinite(p_W[j, 0]) and np.isfinite(p_W[j, 1]) and np.isfinite(p_W[j, 2])
+            and np.isfinite(v_W[j, 0]) and np.isfinite(v_W[j, 1]) and np.isfinite(v_W[j, 2]))
 
 
 def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp, n_clip=-1):

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from flightstack.safety import (
     TRANSIT_CLEAR_M,
+    TRANSIT_MPS,
     SafetyParams,
     barrier_row,
     blocking_direction,
@@ -439,9 +440,9 @@ def test_projected_slot_goes_round_its_own_side_when_clearly_off_the_line():
 def test_transit_bodies_shell_grows_with_the_crossing_speed():
     """GIVEN vehicle 0 and two neighbours, one holding its slot (moving with the leader), one
     crossing at speed u relative to the leader WHEN the bodies are built THEN the obstacle rows
-    come first, unchanged; the own row and the slot holder's have a zero shell (radius + clear
-    = 0); the crossing one's shell is clip(u - TRANSIT_MPS, 0, 1) (d_uav + TRANSIT_CLEAR_M),
-    continuous in u, with its own position and velocity."""
+    come first, unchanged; the own vehicle and the slot holder (a zero shell) have no row; the
+    crossing one has a row once it is in transit, its shell clip(u - TRANSIT_MPS, 0, 1)
+    (d_uav + TRANSIT_CLEAR_M), continuous in u, with its own position and velocity."""
     v_t = np.array([1.0, 0.0, 0.5])
     p_W = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 4.0, 0.0]])
     obs = np.array([[9.0, 9.0, 9.0, 1.5, 0.1, 0.0, 0.0]])
@@ -450,15 +451,67 @@ def test_transit_bodies_shell_grows_with_the_crossing_speed():
     for u in np.arange(0.0, 3.0, 0.01):
         v_W = np.array([v_t, v_t, v_t + np.array([0.0, -u, 0.0])])
         bodies, m_o = transit_bodies(0, p_W, v_W, v_t, obs, 1.0, CLEAR)
-        assert m_o == 1 and bodies.shape == (4, 7)
         np.testing.assert_array_equal(bodies[0], obs[0])
-        assert bodies[1, 3] + CLEAR == 0.0 and bodies[2, 3] + CLEAR == 0.0
-        shell = bodies[3, 3] + CLEAR
+        in_transit = np.linalg.norm(v_W[2] - v_t) > 1.0
+        assert m_o == 1 and bodies.shape == ((2, 7) if in_transit else (1, 7))
+        shell = bodies[1, 3] + CLEAR if in_transit else 0.0
         np.testing.assert_allclose(shell, np.clip(u - 1.0, 0.0, 1.0) * full, atol=1e-12)
         assert abs(shell - last) <= 0.01 * full + 1e-12
         last = shell
-        np.testing.assert_array_equal(bodies[3, :3], p_W[2])
-        np.testing.assert_array_equal(bodies[3, 4:], v_W[2])
+        if in_transit:
+            np.testing.assert_array_equal(bodies[1, :3], p_W[2])
+            np.testing.assert_array_equal(bodies[1, 4:], v_W[2])
+
+
+def _transit_bodies_every_vehicle(i, p_W, v_W, v_t, obs, d_uav, clear):  # noqa: N803
+    """transit_bodies as it was: a row for every vehicle, zero shells included."""
+    m_o, n = obs.shape[0], p_W.shape[0]
+    bodies = np.zeros((m_o + n, 7))
+    bodies[:m_o, :obs.shape[1]] = obs
+    for j in range(n):
+        bodies[m_o + j, 3] = -clear
+        if j == i:
+            continue
+        dv = v_W[j] - v_t
+        w_j = min(1.0, max(0.0, np.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2) - TRANSIT_MPS))
+        bodies[m_o + j, :3] = p_W[j]
+        bodies[m_o + j, 4:] = v_W[j]
+        bodies[m_o + j, 3] = w_j * (d_uav + TRANSIT_CLEAR_M) - clear
+    return bodies, m_o
+
+
+def test_zero_shells_left_out_move_no_slot():
+    """GIVEN random swarms (up to 12 vehicles, some holding their slots, some crossing, some
+    with unknown (NaN) states) and obstacles WHEN the slot is projected off the bodies
+    transit_bodies gives (no rows for zero shells) and off a row for every vehicle THEN the
+    shift and its rate are the same, bit for bit."""
+    rng = np.random.default_rng(31)
+    sp = SPP._replace(p_horizon=1.5)
+    compared = 0
+    for trial in range(300):
+        n = 1 + trial % 12
+        v_t = rng.normal(size=3)
+        p_W = rng.uniform(-5.0, 5.0, (n, 3))
+        v_W = v_t + rng.normal(size=(n, 3)) * rng.choice([0.0, 0.3, 2.0, 4.0], (n, 1))
+        if trial % 7 == 0 and n > 1:
+            p_W[n - 1] = np.nan
+        obs = np.zeros((trial % 3, 7))
+        obs[:, :3] = rng.uniform(-5.0, 5.0, (obs.shape[0], 3))
+        obs[:, 3] = rng.uniform(0.2, 1.5, obs.shape[0])
+        obs[:, 4:] = rng.normal(size=(obs.shape[0], 3))
+        i = trial % n
+        slot = p_W[i] + rng.normal(size=3) if np.all(np.isfinite(p_W[i])) else rng.normal(size=3)
+        h_i = rng.normal(size=3)
+        got = projected_slot(p_W[i], v_W[i], slot, v_t, h_i,
+                             *transit_bodies(i, p_W, v_W, v_t, obs, 1.0, CLEAR)[:1], CLEAR, sp,
+                             obs.shape[0])
+        ref = projected_slot(p_W[i], v_W[i], slot, v_t, h_i,
+                             *_transit_bodies_every_vehicle(i, p_W, v_W, v_t, obs, 1.0,
+                                                            CLEAR)[:1], CLEAR, sp, obs.shape[0])
+        for a, b in zip(got, ref, strict=True):
+            assert a.tobytes() == b.tobytes(), trial
+        compared += 1
+    assert compared == 300
 
 
 def test_slot_steps_aside_of_a_neighbour_crossing_the_formation():
