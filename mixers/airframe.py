@@ -54,10 +54,12 @@ def applied_wrench(state, params):
     thrust = np.zeros(n)
     tau_B = np.zeros((n, 3))  # noqa: N806
     for i in range(n):
+        w = state.omega
+        th = state.Theta
         # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
         T, tau1, tau2, tau3 = wrench_tuple_from_speeds(  # noqa: N806 - paper symbol
-            state.omega[i], params.kf, params.ktau, params.arm_l)
-        r02, r12, r22 = thrust_direction_W(state.Theta[i])
+            (w[i, 0], w[i, 1], w[i, 2], w[i, 3]), params.kf, params.ktau, params.arm_l)
+        r02, r12, r22 = thrust_direction_W((th[i, 0], th[i, 1], th[i, 2]))
         thrust[i] = T
         # u = R_WB [0, 0, T]   (Eq. (7))
         u_W[i, 0] = r02 * T
@@ -96,9 +98,12 @@ def tau_p_integrand(state, params):
     n = state.p_W.shape[0]
     out = np.empty((n, 3))
     for i in range(n):
+        # (the rows as tuples: no array view per vehicle)
+        w = state.omega
+        td = state.Theta_dot
         # [T, tau_B] = A(kf, ktau, l) [w1^2 .. w4^2]   (Eq. (6))
-        _thrust, tau1, tau2, tau3 = wrench_tuple_from_speeds(state.omega[i], params.kf,
-                                                             params.ktau, params.arm_l)
+        _thrust, tau1, tau2, tau3 = wrench_tuple_from_speeds(
+            (w[i, 0], w[i, 1], w[i, 2], w[i, 3]), params.kf, params.ktau, params.arm_l)
         c_phi = np.cos(state.Theta[i, 0])
         s_phi = np.sin(state.Theta[i, 0])
         c_th = np.cos(state.Theta[i, 1])
@@ -106,7 +111,9 @@ def tau_p_integrand(state, params):
         # tau_Theta = W^T tau_B
         t0, t1, t2 = euler_torque_from_body_trig(c_phi, s_phi, c_th, s_th, (tau1, tau2, tau3))
         # p = (C - J_dot) Theta_dot   (Eqs. (5), (32))
-        _c, p = coriolis_terms(c_phi, s_phi, c_th, s_th, state.Theta_dot[i], params.inertia[i])
+        _c, p = coriolis_terms(c_phi, s_phi, c_th, s_th, (td[i, 0], td[i, 1], td[i, 2]),
+                               (params.inertia[i, 0], params.inertia[i, 1],
+                                params.inertia[i, 2]))
         # integrand = tau_Theta - p
         out[i, 0] = t0 - p[0]
         out[i, 1] = t1 - p[1]
