@@ -50,8 +50,8 @@ from flightstack.position_law import (
     FieldGradients,
     clip_norm3,
     field_membership_row,
-    q_term,
-    q_term_rate,
+    q_component,
+    q_rate_component,
     q_weight,
     remark4_sat_scalar,
 )
@@ -140,22 +140,15 @@ def local_formation_terms(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, param
             dQ = (dw * (v_t[0] + params.chi * s0) + w * a_t[0],  # noqa: N806
                   dw * (v_t[1] + params.chi * s1) + w * a_t[1],
                   dw * (v_t[2] + params.chi * s2) + w * a_t[2])
-    else:
-        # the paper's componentwise ratio (Eq. (42)), on the (1, 3) row
-        g_U = np.zeros((1, 3))
-        dg_U = np.zeros((1, 3))
-        g_O = np.zeros((1, 3))
-        dg_O = np.zeros((1, 3))
-        for c in range(3):
-            g_U[0, c] = gU[c]
-            dg_U[0, c] = dgU[c]
-            g_O[0, c] = gO[c]
-            dg_O[0, c] = dgO[c]
-        in_obs = np.array([in_obs_i])
-        Qa = q_term(g_O, g_U, v_t, params.chi, in_obs)  # noqa: N806
-        dQa = q_term_rate(g_O, g_U, dg_O, dg_U, v_t, a_t, params.chi, in_obs)  # noqa: N806
-        Q = (Qa[0, 0], Qa[0, 1], Qa[0, 2])  # noqa: N806
-        dQ = (dQa[0, 0], dQa[0, 1], dQa[0, 2])  # noqa: N806
+    elif in_obs_i > 0.5:
+        # the paper's componentwise ratio (Eq. (42): q_term, q_term_rate's components)
+        Q = (q_component(gO[0], gU[0], v_t[0], params.chi),  # noqa: N806
+             q_component(gO[1], gU[1], v_t[1], params.chi),
+             q_component(gO[2], gU[2], v_t[2], params.chi))
+        dQ = (q_rate_component(gO[0], gU[0], dgO[0], dgU[0], v_t[0], a_t[0],  # noqa: N806
+                               params.chi),
+              q_rate_component(gO[1], gU[1], dgO[1], dgU[1], v_t[1], a_t[1], params.chi),
+              q_rate_component(gO[2], gU[2], dgO[2], dgU[2], v_t[2], a_t[2], params.chi))
     z0, z1, z2, zscale = clip_norm3(params.zeta * gU[0], params.zeta * gU[1],
                                     params.zeta * gU[2], params.apf_max)
     zs = params.zeta * zscale

@@ -22,6 +22,13 @@ def safe_div(num, den, eps=EPS_DIV):
     return num / den_safe
 
 
+def safe_div_scalar(num, den, eps=EPS_DIV):
+    """:func:`safe_div` on two floats (the same floor, the same division)."""
+    if abs(den) < eps:
+        den = -eps if den < 0.0 else eps
+    return num / den
+
+
 def clip_norm(v, vmax):
     """Scale the 3-vector ``v`` down to norm ``vmax`` if it is longer."""
     n = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])

@@ -38,7 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from flightstack.mathutil import safe_div, sig
+from flightstack.mathutil import safe_div_scalar, sig
 
 
 class PositionParams(NamedTuple):
@@ -147,9 +147,24 @@ def q_term(grad_O, grad_U, v_t, chi, in_obs):
     Q = np.zeros((n, 3))
     for i in range(n):
         if in_obs[i] > 0.5:
-            # q_i = (K_o grad_io ./ grad_i) .* (X_dot_t + chi sign(grad_io))
-            Q[i] = safe_div(grad_O[i], grad_U[i]) * (v_t + chi * np.sign(grad_O[i]))
+            for c in range(3):
+                Q[i, c] = q_component(grad_O[i, c], grad_U[i, c], v_t[c], chi)
     return Q
+
+
+def q_component(g_o, g_u, v_t, chi):
+    """One component of Eq. (42)'s ``q_i`` (:func:`q_term`) for a vehicle in the obstacle field."""
+    # q_i = (K_o grad_io ./ grad_i) .* (X_dot_t + chi sign(grad_io))
+    return safe_div_scalar(g_o, g_u) * (v_t + chi * np.sign(g_o))
+
+
+def q_rate_component(g_o, g_u, dg_o, dg_u, v_t, a_t, chi):
+    """One component of :func:`q_term_rate` for a vehicle in the obstacle field."""
+    ratio = safe_div_scalar(g_o, g_u)
+    # d/dt (g_o / g) = (g_o' g - g_o g') / g^2
+    dratio = safe_div_scalar(dg_o * g_u - g_o * dg_u, g_u * g_u)
+    # q_dot = (g_o/g)' (.) (X_dot_t + chi sign(g_o)) + (g_o/g) (.) X_ddot_t
+    return dratio * (v_t + chi * np.sign(g_o)) + ratio * a_t
 
 
 #: Bound on the rate of the bounded q weight, 1/s (its analytic rate has no bound where both
@@ -217,12 +232,9 @@ def q_term_rate(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, chi, in_obs):
     dQ = np.zeros((n, 3))
     for i in range(n):
         if in_obs[i] > 0.5:
-            ratio = safe_div(grad_O[i], grad_U[i])
-            # d/dt (g_o / g) = (g_o' g - g_o g') / g^2
-            dratio = safe_div(dgrad_O[i] * grad_U[i] - grad_O[i] * dgrad_U[i],
-                              grad_U[i] * grad_U[i])
-            # q_dot = (g_o/g)' (.) (X_dot_t + chi sign(g_o)) + (g_o/g) (.) X_ddot_t
-            dQ[i] = dratio * (v_t + chi * np.sign(grad_O[i])) + ratio * a_t
+            for c in range(3):
+                dQ[i, c] = q_rate_component(grad_O[i, c], grad_U[i, c], dgrad_O[i, c],
+                                            dgrad_U[i, c], v_t[c], a_t[c], chi)
     return dQ
 
 

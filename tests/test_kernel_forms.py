@@ -640,3 +640,42 @@ def test_projected_twin_and_projected_slot_equal_the_array_forms(compiled):
             moved += bool(np.any(got[0] != 0.0))
             still += not np.any(got[0] != 0.0)
     assert moved >= 25 and still >= 40
+
+
+def _q_terms_arrays(grad_O, grad_U, dgrad_O, dgrad_U, v_t, a_t, chi, in_obs):  # noqa: N803
+    """q_term and q_term_rate as they were written on (3,) rows with safe_div (the
+    pre-optimisation forms)."""
+    from flightstack.mathutil import safe_div
+
+    n = grad_O.shape[0]
+    Q, dQ = np.zeros((n, 3)), np.zeros((n, 3))  # noqa: N806
+    for i in range(n):
+        if in_obs[i] > 0.5:
+            Q[i] = safe_div(grad_O[i], grad_U[i]) * (v_t + chi * np.sign(grad_O[i]))
+            ratio = safe_div(grad_O[i], grad_U[i])
+            dratio = safe_div(dgrad_O[i] * grad_U[i] - grad_O[i] * dgrad_U[i],
+                              grad_U[i] * grad_U[i])
+            dQ[i] = dratio * (v_t + chi * np.sign(grad_O[i])) + ratio * a_t
+    return Q, dQ
+
+
+def test_q_terms_of_components_equal_the_row_forms():
+    """GIVEN random field gradients of 5 vehicles (components of either sign, tiny ones below
+    the division floor, exact zeros) inside and outside the obstacle field
+    WHEN Eq. (42)'s q and its rate are computed from q_component and q_rate_component
+    (q_term, q_term_rate; CPython and compiled)
+    THEN they equal the (3,)-row forms with safe_div exactly."""
+    from flightstack import position_law as pl
+
+    k = accel.compile_modules(["flightstack.mathutil", "flightstack.euler", "flightstack.apf",
+                               "flightstack.position_law"])
+    rng = np.random.default_rng(37)
+    for _ in range(100):
+        args = [rng.normal(size=(5, 3)) * rng.choice([1e-12, 1e-3, 1.0, 50.0], (5, 3))
+                * (rng.random((5, 3)) > 0.1) for _ in range(4)]
+        args += [rng.normal(size=3), rng.normal(size=3), 0.5, (rng.random(5) > 0.4) * 1.0]
+        want = _q_terms_arrays(*args)
+        for q, q_rate in ((pl.q_term, pl.q_term_rate), (k["q_term"], k["q_term_rate"])):
+            got = (q(args[0], args[1], args[4], args[6], args[7]), q_rate(*args))
+            for a, b in zip(got, want, strict=True):
+                assert a.tobytes() == b.tobytes()
