@@ -92,6 +92,17 @@ def local_formation_terms(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, param
     Returns :class:`LocalTerms` such that, for the whole swarm at one instant,
     ``-m_i ([H^-1 r]_i + l_i) + m_i g z - d_hat_i`` is row i of ``position_law``'s u.
     """
+    return local_formation_terms_own(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, params,
+                                     (h[i, 0], h[i, 1], h[i, 2]),
+                                     (v_W[i, 0], v_W[i, 1], v_W[i, 2]))
+
+
+def local_formation_terms_own(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, params, h_i,
+                              v_i):  # noqa: N803
+    """:func:`local_formation_terms` with vehicle i's own offset ``h_i`` and velocity ``v_i``
+    (3-tuples) in place of rows i of ``h`` and ``v_W`` (which are not read): Extension P's
+    moved slot without copying the (N, 3) arrays to change one row.
+    """
     p_t, v_t, a_t = lead.p, lead.v, lead.a
     gF, gT, gO = fg.grad_F, fg.grad_T, fg.grad_O  # noqa: N806
     dgF, dgT, dgO = fg.dgrad_F, fg.dgrad_T, fg.dgrad_O  # noqa: N806
@@ -107,17 +118,19 @@ def local_formation_terms(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, param
     for j in range(n):
         if H[i, j] != 0.0:
             for c in range(3):
+                h_jc = h_i[c] if j == i else h[j, c]
+                v_jc = v_i[c] if j == i else v_W[j, c]
                 # e_X,i = sum_j H_ij (X_j - X_t - h_j) ;  e_dot_X,i = sum_j H_ij (X_dot_j - X_dot_t)
-                e_X[c] = e_X[c] + H[i, j] * (p_W[j, c] - p_t[c] - h[j, c])
-                de_X[c] = de_X[c] + H[i, j] * (v_W[j, c] - v_t[c])
+                e_X[c] = e_X[c] + H[i, j] * (p_W[j, c] - p_t[c] - h_jc)
+                de_X[c] = de_X[c] + H[i, j] * (v_jc - v_t[c])
     for c in range(3):
-        e_w[c] = p_W[i, c] - p_t[c] - h[i, c]
+        e_w[c] = p_W[i, c] - p_t[c] - h_i[c]
     if params.slot_surface:
         # Extension F: the surface on the own slot error, e_w,i = X_i - X_t - h_i and
         # e_dot_w,i = X_dot_i - X_dot_t, in place of e_X,i and e_dot_X,i
         for c in range(3):
             e_X[c] = e_w[c]
-            de_X[c] = v_W[i, c] - v_t[c]
+            de_X[c] = v_i[c] - v_t[c]
     eb0, eb1, eb2, e_scale = clip_norm3(e_X[0], e_X[1], e_X[2], params.e_max)
     # grad U = grad_F + grad_T + grad_O and its rate
     gU = (gF[0] + gT[0] + gO[0], gF[1] + gT[1] + gO[1], gF[2] + gT[2] + gO[2])  # noqa: N806
@@ -285,7 +298,9 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
     in_any_i, in_obs_i = field_membership_row(i, d_uav_i, d_lead_i, d_obs_i, apf_p.delta_uav,
                                               apf_p.delta_leader, apf_p.delta_obs,
                                               in_any_prev, in_obs_prev, pos_p.hysteresis)
-    h_form = cfg.h
+    # vehicle i's own slot offset and velocity for its formation terms (moved by Extension P)
+    h_own = (cfg.h[i, 0], cfg.h[i, 1], cfg.h[i, 2])
+    v_own = (v_form[i, 0], v_form[i, 1], v_form[i, 2])
     p_slot = p_t + cfg.h[i]
     v_slot = v_t.copy()
     if projected:
@@ -297,15 +312,14 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         bodies, m_o = transit_bodies(i, p_W, v_W, v_t, obs, apf_p.d_uav, clear)
         shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, cfg.h[i], bodies,
                                            clear, saf_p, m_o)
-        h_form = cfg.h.copy()
-        h_form[i] = cfg.h[i] + shift
-        v_form = v_form.copy()
-        v_form[i] = v_form[i] - shift_rate
+        h_own = (cfg.h[i, 0] + shift[0], cfg.h[i, 1] + shift[1], cfg.h[i, 2] + shift[2])
+        v_own = (v_form[i, 0] - shift_rate[0], v_form[i, 1] - shift_rate[1],
+                 v_form[i, 2] - shift_rate[2])
         p_slot = p_slot + shift
         v_slot = v_slot + shift_rate
     fg_i = FieldGradients(gF_i, gT_i, gO_i, dgF_i, dgT_i, dgO_i)
-    terms = local_formation_terms(i, p_form, v_form, lead, h_form, cfg.H, fg_i, in_any_i,
-                                  in_obs_i, pos_p)
+    terms = local_formation_terms_own(i, p_form, v_form, lead, cfg.h, cfg.H, fg_i, in_any_i,
+                                      in_obs_i, pos_p, h_own, v_own)
     if pos_p.slot_surface:
         # Extension F: the term is (H (x) I3) f(e_w) for the swarm, so [H^-1 (H f)]_i = f_i
         # exactly, for every law: no exchange and no sweep
