@@ -637,8 +637,12 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
         dv2 = v_W[j, 2] - v_t[2]
         # w_j = clip(|v_j - v_t| - TRANSIT_MPS, 0, 1)
         w_j = min(1.0, max(0.0, np.sqrt(dv0 ** 2 + dv1 ** 2 + dv2 ** 2) - TRANSIT_MPS))
-        if w_j == 0.0 and _finite_row(p_W, v_W, j):
-            # a zero shell (R = 0) holds no slot: :func:`projected_slot` would pass it by
+        if w_j == 0.0 and (np.isfinite(p_W[j, 0]) and np.isfinite(p_W[j, 1])
+                           and np.isfinite(p_W[j, 2]) and np.isfinite(v_W[j, 0])
+                           and np.isfinite(v_W[j, 1]) and np.isfinite(v_W[j, 2])):
+            # a zero shell (R = 0) holds no slot: :func:`projected_slot` would pass it by (its
+            # state finite: written out here, a call passing the arrays costs their reference
+            # counts per neighbour)
             continue
         for c in range(3):
             bodies[k, c] = p_W[j, c]
@@ -647,12 +651,6 @@ def transit_bodies(i, p_W, v_W, v_t, obs, d_uav, clear):
         bodies[k, 3] = w_j * (d_uav + TRANSIT_CLEAR_M) - clear
         k += 1
     return bodies[:k], m_o
-
-
-def _finite_row(p_W, v_W, j):  # noqa: N803
-    """Whether vehicle j's known position and velocity are finite."""
-    return (np.isfinite(p_W[j, 0]) and np.isfinite(p_W[j, 1]) and np.isfinite(p_W[j, 2])
-            and np.isfinite(v_W[j, 0]) and np.isfinite(v_W[j, 1]) and np.isfinite(v_W[j, 2]))
 
 
 def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp, n_clip=-1):
