@@ -297,6 +297,12 @@ def quat_NF_from_euler(Theta):
     ``pitch = -theta``, ``yaw = pi/2 - psi`` (the relation the tests prove through matrices),
     which is ~10x cheaper than building the matrices (it runs per HIL_STATE_QUATERNION).
     """
+    return np.array(quat_NF_tuple(Theta))
+
+
+def quat_NF_tuple(Theta):
+    """:func:`quat_NF_from_euler` as a tuple of Python floats ``(w, x, y, z)`` (the HIL
+    encoder's form: no array to build and take apart per message)."""
     phi, theta, psi = float(Theta[0]), float(Theta[1]), float(Theta[2])
     hr, hp, hy = 0.5 * phi, -0.5 * theta, 0.5 * (0.5 * math.pi - psi)
     cr, sr = math.cos(hr), math.sin(hr)
@@ -308,7 +314,7 @@ def quat_NF_from_euler(Theta):
     z = cr * cp * sy - sr * sp * cy
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
-    return np.array((w, x, y, z))
+    return w, x, y, z
 
 
 def euler_from_quat_NF(q_NF):

@@ -31,14 +31,12 @@ from comms.frames import (
     accel_mg_from_a_B,
     deg_to_e7,
     e7_to_deg,
-    enu_to_ned,
     euler_from_quat_NF,
-    flu_to_frd,
     frd_to_flu,
     m_to_mm,
     mm_to_m,
     ned_to_enu,
-    quat_NF_from_euler,
+    quat_NF_tuple,
     velocity_ned_cm_s,
 )
 from comms.mavfast import FastPacker
@@ -65,6 +63,12 @@ def vehicle_reads_state(fw) -> bool:
     (``estimator = "truth"``) come from it (``flightstack.firmware.Firmware.estimate``, the only
     reader of the decoded truth). Otherwise the SITL does not send it."""
     return fw.attitude == "truth" or fw.estimator == "truth"
+
+
+def _floats(v) -> list[float]:
+    """A vector's components as Python floats (the encoders' frame flips on scalars: a sign
+    flip is exact, so the values are those of :mod:`comms.frames`' array forms)."""
+    return np.asarray(v, dtype=float).tolist()
 
 
 def _packer(msg_id: int, fast: bool):
@@ -95,52 +99,51 @@ class HilEncoder:
 
     def sensor(self, t_usec: int, imu) -> bytes:
         """HIL_SENSOR: accelerometer specific force and gyro in FRD, magnetometer, barometer."""
-        f_F = flu_to_frd(imu.f_B)
-        w_F = flu_to_frd(imu.w_B)
-        m_F = flu_to_frd(imu.m_B)
+        # FLU -> FRD (comms.frames.flu_to_frd) on Python floats: y and z negated
+        fx, fy, fz = _floats(imu.f_B)
+        wx, wy, wz = _floats(imu.w_B)
+        mx, my, mz = _floats(imu.m_B)
         return self._sensor(
-            self.mav, t_usec, f_F[0], f_F[1], f_F[2], w_F[0], w_F[1], w_F[2], m_F[0], m_F[1],
-            m_F[2], imu.pressure_hpa, 0.0, imu.pressure_alt_m + self.tangent.alt0_m,
-            TEMPERATURE_C, HIL_SENSOR_UPDATED, 0)
+            self.mav, t_usec, fx, -fy, -fz, wx, -wy, -wz, mx, -my, -mz, imu.pressure_hpa, 0.0,
+            imu.pressure_alt_m + self.tangent.alt0_m, TEMPERATURE_C, HIL_SENSOR_UPDATED, 0)
 
     def gps(self, t_usec: int, fix, eph_cm: int) -> bytes:
         """HIL_GPS: 3-D fix, lat/lon degE7, alt mm AMSL, NED velocity cm/s."""
         lat, lon, alt = self.tangent.geodetic_from_W(fix.p_W)
-        v_N = enu_to_ned(fix.v_W)
-        vn, ve, vd = velocity_ned_cm_s(fix.v_W)   # int16, saturating
-        speed = min(65535, int(round(100.0 * math.hypot(v_N[0], v_N[1]))))
-        cog = int(round(math.degrees(math.atan2(v_N[1], v_N[0])) % 360.0 * 100.0)) % 36000
+        # ENU -> NED (comms.frames.enu_to_ned) on Python floats: v_N = (v_E[1], v_E[0], -v_E[2])
+        ve, vn_m, _vu = _floats(fix.v_W)
+        vn, ve_cm, vd = velocity_ned_cm_s(fix.v_W)   # int16, saturating
+        speed = min(65535, int(round(100.0 * math.hypot(vn_m, ve))))
+        cog = int(round(math.degrees(math.atan2(ve, vn_m)) % 360.0 * 100.0)) % 36000
         return self._gps(self.mav, t_usec, 3, deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt),
-                         eph_cm, eph_cm, speed, vn, ve, vd, cog, 16, 0, 0)
+                         eph_cm, eph_cm, speed, vn, ve_cm, vd, cog, 16, 0, 0)
 
     def state(self, t_usec: int, s) -> bytes:
         """HIL_STATE_QUATERNION: ground truth (attitude FRD->NED, rates FRD, position, velocity)."""
-        q = quat_NF_from_euler(s.truth_Theta)
-        w_F = flu_to_frd(s.truth_w_B)
+        q = quat_NF_tuple(s.truth_Theta)
+        wx, wy, wz = _floats(s.truth_w_B)
         lat, lon, alt = self.tangent.geodetic_from_W(s.truth_p_W)
         vx, vy, vz = velocity_ned_cm_s(s.truth_v_W)   # int16, saturating
         # kinematic acceleration in the body (FRD mG on the wire, as PX4's simulator sends it)
         ax, ay, az = accel_mg_from_a_B(rotation_matrix(s.truth_Theta).T @ s.truth_a_W)
-        return self._state(self.mav, t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2],
-                           deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0,
-                           ax, ay, az)
+        return self._state(self.mav, t_usec, list(q), wx, -wy, -wz, deg_to_e7(lat),
+                           deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0, ax, ay, az)
 
     def follow_target(self, t_usec: int, p_t, v_t, a_t) -> bytes:
         """FOLLOW_TARGET: the leader's position (degE7, alt m), NED velocity and acceleration."""
         lat, lon, alt = self.tangent.geodetic_from_W(p_t)
-        v_N = enu_to_ned(v_t)
-        a_N = enu_to_ned(a_t)
+        # ENU -> NED (comms.frames.enu_to_ned) on Python floats
+        vx, vy, vz = _floats(v_t)
+        ax, ay, az = _floats(a_t)
         return self._follow(self.mav, t_usec // 1000, FOLLOW_CAPS, deg_to_e7(lat),
-                            deg_to_e7(lon), alt, [float(c) for c in v_N],
-                            [float(c) for c in a_N], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0],
-                            [0.0, 0.0, 0.0], 0)
+                            deg_to_e7(lon), alt, [vy, vx, -vz], [ay, ax, -az],
+                            [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0)
 
     def obstacle(self, t_usec: int, obstacle_id: int, p_o_W, range_m: float) -> bytes:
         """OBSTACLE_DISTANCE_3D: obstacle ``obstacle_id``'s centre in MAV_FRAME_LOCAL_NED (m)."""
-        p_N = enu_to_ned(p_o_W)
+        x, y, z = _floats(p_o_W)   # ENU -> NED: (y, x, -z)
         return self._obstacle(self.mav, t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN,
-                              mav.MAV_FRAME_LOCAL_NED, obstacle_id, p_N[0], p_N[1], p_N[2],
-                              0.0, range_m)
+                              mav.MAV_FRAME_LOCAL_NED, obstacle_id, y, x, -z, 0.0, range_m)
 
     def step(self, s, eph_cm: int, range_m: float) -> bytes:
         """All messages of one lockstep step for one vehicle, HIL_SENSOR last (and

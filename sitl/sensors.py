@@ -61,18 +61,28 @@ class SensorSuite:
             self.accel_bias = np.zeros(3)
             self.gyro_bias = np.zeros(3)
         self.mag_W = np.array(MAG_FIELD_W)
+        # one draw of the step's IMU noise: accelerometer (3), gyro (3), magnetometer (3),
+        # barometer (1), in the order of their former separate draws; the generator's
+        # ``normal(0, s)`` is ``0 + s * standard_normal()``, so ``s * z`` here is the same number
+        # from the same stream (the sign of a zero aside: no zero is ever drawn)
+        self._imu_std = np.array([model.accel_noise_std] * 3 + [model.gyro_noise_std] * 3
+                                 + [model.mag_noise_std] * 3 + [model.baro_noise_std])
+        # the GPS fix's: north/east position (2), altitude (1), velocity (3)
+        self._gps_std = np.array([model.gps_pos_std] * 2 + [model.gps_alt_std]
+                                 + [model.gps_vel_std] * 3)
 
     def imu(self, R_WB: np.ndarray, f_W: np.ndarray, w_B: np.ndarray, z_W: float) -> ImuSample:
         """Accelerometer, gyro, magnetometer and barometer from the truth at one instant."""
-        f_B = R_WB.T @ f_W
-        m_B = R_WB.T @ self.mag_W
+        R_BW = R_WB.T
+        f_B = R_BW @ f_W
+        m_B = R_BW @ self.mag_W
         alt = z_W
         if self.noise:
-            m = self.model
-            f_B = f_B + self.accel_bias + self.rng.normal(0.0, m.accel_noise_std, 3)
-            w_B = w_B + self.gyro_bias + self.rng.normal(0.0, m.gyro_noise_std, 3)
-            m_B = m_B + self.rng.normal(0.0, m.mag_noise_std, 3)
-            alt = alt + self.rng.normal(0.0, m.baro_noise_std)
+            nz = self._imu_std * self.rng.standard_normal(10)
+            f_B = f_B + self.accel_bias + nz[0:3]
+            w_B = w_B + self.gyro_bias + nz[3:6]
+            m_B = m_B + nz[6:9]
+            alt = alt + float(nz[9])
         else:
             w_B = w_B.copy()
         return ImuSample(f_B, w_B, m_B, pressure_hpa(self.home_alt_m + alt), alt)
@@ -81,11 +91,8 @@ class SensorSuite:
         """A GPS fix from the true position and velocity."""
         if not self.noise:
             return GpsSample(p_W.copy(), v_W.copy())
-        m = self.model
-        dp = np.array([self.rng.normal(0.0, m.gps_pos_std), self.rng.normal(0.0, m.gps_pos_std),
-                       self.rng.normal(0.0, m.gps_alt_std)])
-        dv = self.rng.normal(0.0, m.gps_vel_std, 3)
-        return GpsSample(p_W + dp, v_W + dv)
+        nz = self._gps_std * self.rng.standard_normal(6)   # one draw (see `_imu_std`)
+        return GpsSample(p_W + nz[0:3], v_W + nz[3:6])
 
 
 def eph_cm(model: SensorModel, noise: bool) -> int:

@@ -76,6 +76,8 @@ class World(ChunkedLog):
         self.n_recorded = 0    # samples recorded in all
         self.sink = None
         self._work = np.empty((6, self.n, 3))   # the disturbance rows of the RK4 steps
+        self._d_W = np.empty((self.n, 3))         # the disturbance rows of `samples`
+        self._g_W = np.array([0.0, 0.0, self.plant.g])
 
     def _shape(self, name: str) -> tuple[int, ...]:
         n, m = self.n_log, self.n
@@ -107,7 +109,9 @@ class World(ChunkedLog):
         """What every vehicle senses at the current sample ``t_k`` (noise drawn here, in order)."""
         k = self.k
         st = self.state
-        d_W, _tau_d = self._disturbance_now()
+        # the disturbance rows of t_k in a preallocated (N, 3) (as _disturbance_now's d_W)
+        d_W = self._d_W
+        d_W[...] = self.traj.d_half[2 * k * self.cfg.substeps]
         f_W = self.kern.specific_force_W(st, d_W, self.plant)
         if self.ground:
             f_W = self._ground_reaction(st, f_W, self.plant.g)
@@ -116,25 +120,31 @@ class World(ChunkedLog):
             f_W = f_W + self._contact_dv_W / self.dt
         world = k % self.world_every == 0
         gps = k % self.gps_every == 0
-        p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
         obs = self.traj.obs[k]
+        leader = None
         if world:   # distances to each obstacle's surface, as the APF measures them
             d_obs = self.kern.obstacle_surface_distances(st.p_W, obs)
-        g_W = np.array([0.0, 0.0, self.plant.g])
+            # one copy of the leader's state for every vehicle (the encoders only read it)
+            leader = (self.traj.p_t[k].copy(), self.traj.v_t[k].copy(),
+                      self.traj.a_t[k].copy())
+        t_usec = self.t_usec
+        g_W = self._g_W
+        rotation_matrix, euler_rate_matrix = self.kern.rotation_matrix, self.kern.euler_rate_matrix
+        p_W, v_W = st.p_W, st.v_W
         out = []
         for i in range(self.n):
             Theta = st.Theta[i].copy()
-            R_WB = self.kern.rotation_matrix(Theta)
-            w_B = self.kern.euler_rate_matrix(Theta) @ st.Theta_dot[i]
+            R_WB = rotation_matrix(Theta)
+            w_B = euler_rate_matrix(Theta) @ st.Theta_dot[i]
             suite = self.suites[i]
-            imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
-            fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
-            leader = (p_t.copy(), v_t.copy(), a_t.copy()) if world else None
+            f_W_i = f_W[i]
+            imu = suite.imu(R_WB, f_W_i, w_B, p_W[i, 2])
+            p_i, v_i = p_W[i].copy(), v_W[i].copy()
+            fix = suite.gps(p_i, v_i) if gps else None
             obstacles = ([(m, obs[m, :3].copy()) for m in range(obs.shape[0])
                           if d_obs[i, m] < self.obstacle_range] if world else [])
-            a_W = f_W[i] - g_W
-            out.append(VehicleSample(self.t_usec, imu, fix, leader, obstacles,
-                                     st.p_W[i].copy(), st.v_W[i].copy(), Theta, w_B, a_W))
+            out.append(VehicleSample(t_usec, imu, fix, leader, obstacles, p_i, v_i, Theta,
+                                     w_B, f_W_i - g_W))
         return out
 
     def record(self) -> None:
