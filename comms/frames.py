@@ -318,8 +318,32 @@ def quat_NF_tuple(Theta):
 
 
 def euler_from_quat_NF(q_NF):
-    """Paper ``Theta = [phi, theta, psi]`` (psi in (-pi, pi]) from a MAVLink quaternion ``q_NF``."""
-    return euler_from_R_WB(R_WB_from_R_NF(R_from_quat(q_NF)))
+    """Paper ``Theta = [phi, theta, psi]`` (psi in (-pi, pi]) from a MAVLink quaternion ``q_NF``.
+
+    ``euler_from_R_WB(R_WB_from_R_NF(R_from_quat(q_NF)))`` on the five entries of ``R_WB`` it
+    reads, each computed as :func:`R_from_quat` computes it and flipped as
+    :func:`R_WB_from_R_NF` flips it (``R_WB = P R_NF Q``: r11 = R_NF[1, 0], r21 = R_NF[0, 0],
+    r31 = -R_NF[2, 0], r32 = R_NF[2, 1], r33 = R_NF[2, 2]), without the matrices: the same
+    floats (tests/test_frames.py), a few microseconds less per HIL_STATE_QUATERNION.
+    """
+    w = float(q_NF[0])
+    x = float(q_NF[1])
+    y = float(q_NF[2])
+    z = float(q_NF[3])
+    n2 = w * w + x * x + y * y + z * z
+    if not n2 > 0.0:
+        raise ValueError(f"quaternion {q_NF!r} has no direction")
+    s = 2.0 / n2
+    r11 = s * (x * y + w * z)
+    r21 = 1.0 - s * (y * y + z * z)
+    r31 = -(s * (x * z - w * y))
+    r32 = s * (y * z + w * x)
+    r33 = 1.0 - s * (x * x + y * y)
+    # as euler_from_R_WB: phi = atan2(r32, r33), theta = atan2(-r31, C theta), psi = atan2(r21, r11)
+    phi = math.atan2(r32, r33)
+    theta = math.atan2(-r31, math.hypot(r11, r21))
+    psi = math.atan2(r21, r11)
+    return np.array((wrap_angle(phi), theta, wrap_angle(psi)))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -32,10 +32,8 @@ from comms.frames import (
     deg_to_e7,
     e7_to_deg,
     euler_from_quat_NF,
-    frd_to_flu,
     m_to_mm,
     mm_to_m,
-    ned_to_enu,
     quat_NF_tuple,
     velocity_ned_cm_s,
 )
@@ -256,6 +254,24 @@ def _finite_within(xs, bound: float) -> bool:
     return True
 
 
+def _sum_squares(xs) -> float:
+    """``sum(c * c for c in xs)`` (the same additions from 0, in order) without the generator."""
+    total = 0
+    for c in xs:
+        total += c * c
+    return total
+
+
+def _enu_from_ned(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`comms.frames.ned_to_enu` of one vector given as three floats: ``(y, x, -z)``."""
+    return np.array((float(y), float(x), -float(z)))
+
+
+def _flu_from_frd(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`comms.frames.frd_to_flu` of one vector given as three floats: ``(x, -y, -z)``."""
+    return np.array((float(x), -float(y), -float(z)))
+
+
 def _geodetic_ok(lat_e7: int, lon_e7: int) -> bool:
     return -900_000_000 <= lat_e7 <= 900_000_000 and -1_800_000_000 <= lon_e7 <= 1_800_000_000
 
@@ -329,8 +345,8 @@ class HilDecoder:
             h = self.last_imu
             return ImuMsg(t, h.f_B.copy(), h.w_B.copy(), h.m_B.copy(), h.pressure_alt_m)
         self._t_imu = t
-        self.last_imu = ImuMsg(t, frd_to_flu(np.array(f)), frd_to_flu(np.array(w)),
-                               frd_to_flu(np.array(b)), alt - self.tangent.alt0_m)
+        self.last_imu = ImuMsg(t, _flu_from_frd(*f), _flu_from_frd(*w), _flu_from_frd(*b),
+                               alt - self.tangent.alt0_m)
         return self.last_imu
 
     def _gps(self, m) -> GpsMsg | None:
@@ -342,7 +358,7 @@ class HilDecoder:
             self._refuse("HIL_GPS.value")
             return None
         self._t_last["gps"] = m.time_usec
-        v_W = ned_to_enu(np.array([m.vn, m.ve, m.vd]) / 100.0)
+        v_W = _enu_from_ned(m.vn / 100.0, m.ve / 100.0, m.vd / 100.0)
         return GpsMsg(m.time_usec, p_W, v_W, m.fix_type, m.lat, m.lon, m.alt, m.eph, m.epv,
                       m.vel, m.cog, m.satellites_visible)
 
@@ -354,14 +370,14 @@ class HilDecoder:
         rates = (m.rollspeed, m.pitchspeed, m.yawspeed)
         p_W = self._position(m.lat, m.lon, mm_to_m(m.alt))
         if not (_finite_within(q, 1.0 + QUAT_NORM_TOL) and _finite_within(rates, GYRO_MAX_RADS)
-                and abs(math.sqrt(sum(c * c for c in q)) - 1.0) <= QUAT_NORM_TOL
+                and abs(math.sqrt(_sum_squares(q)) - 1.0) <= QUAT_NORM_TOL
                 and p_W is not None):
             self._refuse("HIL_STATE_QUATERNION.value")
             return None
         self._t_last["truth"] = m.time_usec
-        v_W = ned_to_enu(np.array([m.vx, m.vy, m.vz]) / 100.0)
-        Theta = euler_from_quat_NF(np.array(q))
-        w_B = frd_to_flu(np.array(rates))
+        v_W = _enu_from_ned(m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
+        Theta = euler_from_quat_NF(q)
+        w_B = _flu_from_frd(*rates)
         return TruthMsg(m.time_usec, Theta, w_B, p_W, v_W)
 
     def _leader(self, m) -> LeaderMsg | None:
@@ -374,8 +390,8 @@ class HilDecoder:
             self._refuse("FOLLOW_TARGET.value")
             return None
         self._t_last["leader"] = m.timestamp * 1000
-        return LeaderMsg(m.timestamp / 1000.0, p_W, ned_to_enu(np.array(m.vel)),
-                         ned_to_enu(np.array(m.acc)))
+        return LeaderMsg(m.timestamp / 1000.0, p_W, _enu_from_ned(*m.vel),
+                         _enu_from_ned(*m.acc))
 
     def _obstacle(self, m) -> ObstacleMsg | None:
         kind = f"obstacle{m.obstacle_id}"
@@ -387,7 +403,7 @@ class HilDecoder:
             self._refuse("OBSTACLE_DISTANCE_3D.value")
             return None
         self._t_last[kind] = m.time_boot_ms * 1000
-        return ObstacleMsg(m.time_boot_ms / 1000.0, ned_to_enu(np.array(xyz)), m.obstacle_id)
+        return ObstacleMsg(m.time_boot_ms / 1000.0, _enu_from_ned(*xyz), m.obstacle_id)
 
     def feed(self, data: bytes) -> list:
         """Parse ``data`` (any chunking); return the accepted messages in arrival order."""

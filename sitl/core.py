@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from comms.frames import LocalTangent
-from comms.hil import ActuatorDecoder, HilEncoder, speed_from_hil_command, vehicle_reads_state
+from comms.hil import ActuatorDecoder, HilEncoder, vehicle_reads_state
 from sitl.sensors import eph_cm
 from sitl.world import World
 
@@ -40,6 +40,7 @@ class SitlCore:
         self.held_answers = [0] * n
         self.omega_min = scn.airframe.omega_min
         self.omega_max = scn.airframe.omega_max
+        self._omega_span = self.omega_max - self.omega_min
 
     @property
     def n(self) -> int:
@@ -77,8 +78,11 @@ class SitlCore:
                 continue
             self.armed[i] = m.armed
             if m.armed:
-                self.omega_cmd[i] = speed_from_hil_command(m.controls[:4], self.omega_min,
-                                                          self.omega_max)
+                # comms.hil.speed_from_hil_command on the 4 floats (np.clip on a 4-vector costs
+                # more than the rest of the answer): w_min + clip(c, 0, 1) (w_max - w_min)
+                lo, span = self.omega_min, self._omega_span
+                self.omega_cmd[i] = [lo + min(max(c, 0.0), 1.0) * span
+                                     for c in m.controls[:4].tolist()]
             else:
                 self.omega_cmd[i] = 0.0
         return bool(self.answered[i])

@@ -98,7 +98,10 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                 if not data:
                     raise StopError(f"vehicle {i} closed its link before its HEARTBEAT")
                 core.decoders[i].feed(data)
-            c.setblocking(False)
+            # blocking from here on: sendall writes the whole step, and recv runs only on a
+            # socket select found readable (no per-step switch of the blocking mode: two
+            # syscalls per vehicle and step)
+            c.setblocking(True)
         print(f"sitl: {n} vehicles connected, flying {core.world.info['duration_s']:g} s "
               f"({'realtime' if realtime else 'lockstep'})", flush=True)
         info["fly_start_wall_s"] = time.perf_counter() - t_wall0
@@ -111,13 +114,11 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             with sigs.deferred():
                 outs = core.begin_step()
             for i, c in enumerate(conns):
-                c.setblocking(True)
                 try:
                     c.sendall(outs[i])
                 except OSError as exc:
                     raise StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
                                      f"{exc}") from None
-                c.setblocking(False)
             pending = set(range(n))
             # the first answer may wait for the vehicles to load their compiled kernels
             wait = connect_timeout_s if core.world.k == 0 else timeout

@@ -222,6 +222,28 @@ def test_euler_quat_round_trip(Theta):
     assert min(np.abs(qm - q).max(), np.abs(qm + q).max()) < 1e-14
 
 
+quat_any = arrays(np.float64, 4, elements=st.floats(-2.0, 2.0)).filter(
+    lambda q: float(q @ q) > 1e-6
+)
+
+
+@given(q=quat_any)
+def test_euler_from_quat_is_the_matrix_route_bit_for_bit(q):
+    """GIVEN any quaternion (not unit, either sign of w)
+    WHEN Theta comes from the closed form (five entries of R_WB) or from the matrix route
+    THEN the two are the same floats, and quat_NF_tuple is quat_NF_from_euler's floats."""
+    ref = fr.euler_from_R_WB(fr.R_WB_from_R_NF(fr.R_from_quat(q)))
+    got = fr.euler_from_quat_NF(q)
+    assert got.tobytes() == ref.tobytes()
+    assert fr.euler_from_quat_NF(list(q)).tobytes() == ref.tobytes()
+    assert np.array(fr.quat_NF_tuple(ref)).tobytes() == fr.quat_NF_from_euler(ref).tobytes()
+
+
+def test_euler_from_quat_refuses_a_zero_quaternion():
+    with pytest.raises(ValueError):
+        fr.euler_from_quat_NF([0.0, 0.0, 0.0, 0.0])
+
+
 def test_euler_from_quat_psi_wrapped_at_pi():
     """GIVEN the vehicle nose west (psi = pi, or its twin -pi)
     WHEN Theta comes back from the quaternion

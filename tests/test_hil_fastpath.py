@@ -6,7 +6,8 @@ payload): the fast packer writes pymavlink's frame, the fast decoder returns pym
 (bit for bit, NaN payloads included), the framer with the fast path yields the same messages and
 counts the same refusals as with pymavlink on mutated streams, and the X.25 CRC forms equal
 pymavlink's pure-Python CRC for every length 0..300. Then: the SITL sends no
-HIL_STATE_QUATERNION to a vehicle that does not read it, and that vehicle still flies.
+HIL_STATE_QUATERNION to a vehicle that does not read it, and that vehicle still flies; and the
+codec's frame flips on Python floats are comms.frames' array forms bit for bit, both ways.
 """
 
 from __future__ import annotations
@@ -20,9 +21,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from comms import frames as fr
 from comms.frames import LocalTangent
 from comms.hil import (
+    HIL_SENSOR_UPDATED,
     SITL_RX_IDS,
+    TEMPERATURE_C,
     VEHICLE_RX_IDS,
     ActuatorDecoder,
     ActuatorEncoder,
@@ -41,6 +45,7 @@ from comms.mavfast import (
 )
 from comms.mavframe import MavStream, frame_crc_pymavlink
 from comms.mavlink import mav
+from flightstack.euler import rotation_matrix
 
 TANGENT = LocalTangent(47.397742, 8.545594, 488.0)
 #: random messages per hot type (each packed and decoded both ways)
@@ -405,3 +410,106 @@ def test_a_vehicle_without_truth_gets_none_and_flies(paper_scenario):
     assert tilt < np.abs(res["truth"][2]["Theta"][:, :, :2]).max() + 0.1
     e_filter, e_truth = tel["e_form"][-1], res["truth"][2]["e_form"][-1]   # (N,) m
     assert np.all(e_filter < e_truth + 0.5), (e_filter, e_truth)
+
+
+class _ArrayFlipEncoder(HilEncoder):
+    """The encoder as it was before the sign flips moved onto Python floats: every frame flip
+    through :mod:`comms.frames`' array forms (the reference of the scalar flips)."""
+
+    def sensor(self, t_usec, imu):
+        f_F, w_F, m_F = (fr.flu_to_frd(imu.f_B), fr.flu_to_frd(imu.w_B),
+                         fr.flu_to_frd(imu.m_B))
+        return self._sensor(
+            self.mav, t_usec, f_F[0], f_F[1], f_F[2], w_F[0], w_F[1], w_F[2], m_F[0], m_F[1],
+            m_F[2], imu.pressure_hpa, 0.0, imu.pressure_alt_m + self.tangent.alt0_m,
+            TEMPERATURE_C, HIL_SENSOR_UPDATED, 0)
+
+    def gps(self, t_usec, fix, eph_cm):
+        lat, lon, alt = self.tangent.geodetic_from_W(fix.p_W)
+        v_N = fr.enu_to_ned(fix.v_W)
+        vn, ve, vd = fr.velocity_ned_cm_s(fix.v_W)
+        speed = min(65535, int(round(100.0 * math.hypot(v_N[0], v_N[1]))))
+        cog = int(round(math.degrees(math.atan2(v_N[1], v_N[0])) % 360.0 * 100.0)) % 36000
+        return self._gps(self.mav, t_usec, 3, fr.deg_to_e7(lat), fr.deg_to_e7(lon),
+                         fr.m_to_mm(alt), eph_cm, eph_cm, speed, vn, ve, vd, cog, 16, 0, 0)
+
+    def state(self, t_usec, s):
+        q = fr.quat_NF_from_euler(s.truth_Theta)
+        w_F = fr.flu_to_frd(s.truth_w_B)
+        lat, lon, alt = self.tangent.geodetic_from_W(s.truth_p_W)
+        vx, vy, vz = fr.velocity_ned_cm_s(s.truth_v_W)
+        ax, ay, az = fr.accel_mg_from_a_B(rotation_matrix(s.truth_Theta).T @ s.truth_a_W)
+        return self._state(self.mav, t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2],
+                           fr.deg_to_e7(lat), fr.deg_to_e7(lon), fr.m_to_mm(alt), vx, vy, vz,
+                           0, 0, ax, ay, az)
+
+    def follow_target(self, t_usec, p_t, v_t, a_t):
+        lat, lon, alt = self.tangent.geodetic_from_W(p_t)
+        v_N, a_N = fr.enu_to_ned(v_t), fr.enu_to_ned(a_t)
+        return self._follow(self.mav, t_usec // 1000, 7, fr.deg_to_e7(lat), fr.deg_to_e7(lon),
+                            alt, [float(c) for c in v_N], [float(c) for c in a_N],
+                            [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0)
+
+    def obstacle(self, t_usec, obstacle_id, p_o_W, range_m):
+        p_N = fr.enu_to_ned(p_o_W)
+        return self._obstacle(self.mav, t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN,
+                              mav.MAV_FRAME_LOCAL_NED, obstacle_id, p_N[0], p_N[1], p_N[2],
+                              0.0, range_m)
+
+
+def _with_zeros(rng: random.Random, v: np.ndarray) -> np.ndarray:
+    """``v`` with some components replaced by 0.0 or -0.0 (the flips' sign-of-zero cases)."""
+    v = v.copy()
+    for j in range(3):
+        if rng.random() < 0.2:
+            v[j] = rng.choice((0.0, -0.0))
+    return v
+
+
+def _array_form_values(m) -> dict:
+    """What the decoder's scalar flips must give for the raw message ``m``, by
+    :mod:`comms.frames`' array forms (the decoder's former code)."""
+    t = m.get_type()
+    if t == "HIL_SENSOR":
+        return {"f_B": fr.frd_to_flu(np.array((m.xacc, m.yacc, m.zacc))),
+                "w_B": fr.frd_to_flu(np.array((m.xgyro, m.ygyro, m.zgyro))),
+                "m_B": fr.frd_to_flu(np.array((m.xmag, m.ymag, m.zmag)))}
+    if t == "HIL_GPS":
+        return {"v_W": fr.ned_to_enu(np.array([m.vn, m.ve, m.vd]) / 100.0)}
+    if t == "HIL_STATE_QUATERNION":
+        R_WB = fr.R_WB_from_R_NF(fr.R_from_quat(np.array(m.attitude_quaternion)))
+        return {"v_W": fr.ned_to_enu(np.array([m.vx, m.vy, m.vz]) / 100.0),
+                "Theta": fr.euler_from_R_WB(R_WB),
+                "w_B": fr.frd_to_flu(np.array((m.rollspeed, m.pitchspeed, m.yawspeed)))}
+    if t == "FOLLOW_TARGET":
+        return {"v_W": fr.ned_to_enu(np.array(m.vel)), "a_W": fr.ned_to_enu(np.array(m.acc))}
+    return {"p_W": fr.ned_to_enu(np.array((m.x, m.y, m.z)))}
+
+
+def test_scalar_frame_flips_are_the_array_forms_bit_for_bit():
+    """GIVEN 300 random steps (every message kind; components 0.0 and -0.0 among them)
+    WHEN the encoder flips frames on Python floats and the decoder builds its vectors from the
+    fields THEN the SITL's bytes are those of the array forms of comms.frames (the former code)
+    and every decoded vector is theirs bit for bit (the sign of zero included)."""
+    rng = random.Random(11)
+    enc, ref = HilEncoder(1, TANGENT), _ArrayFlipEncoder(1, TANGENT)
+    dec, raw = HilDecoder(TANGENT), MavStream(VEHICLE_RX_IDS)
+    checked = 0
+    for k in range(300):
+        s = _sample(rng, k, gps=k % 4 == 0, leader=k % 3 == 0)
+        s.imu.f_B, s.imu.w_B, s.imu.m_B = (_with_zeros(rng, s.imu.f_B),
+                                           _with_zeros(rng, s.imu.w_B),
+                                           _with_zeros(rng, s.imu.m_B))
+        s.truth_w_B, s.truth_v_W = _with_zeros(rng, s.truth_w_B), _with_zeros(rng, s.truth_v_W)
+        if s.gps is not None:
+            s.gps.v_W = _with_zeros(rng, s.gps.v_W)
+        if s.leader is not None:
+            s.leader = tuple(_with_zeros(rng, x) for x in s.leader)
+            s.obstacles = [(m, _with_zeros(rng, p)) for m, p in s.obstacles]
+        data = enc.step(s, 50, 10.0)
+        assert data == ref.step(s, 50, 10.0)
+        for got, m in zip(dec.feed(data), raw.feed(data), strict=True):
+            for name, want in _array_form_values(m).items():
+                assert getattr(got, name).tobytes() == want.tobytes(), (m.get_type(), name)
+                checked += 1
+    assert checked > 300 * 5
