@@ -36,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import select
 import socket
 import struct
 import time
@@ -190,6 +191,10 @@ class GcsLink:
         s.bind((self.host, self.port))
         s.setblocking(False)
         self.sock = s
+        # readiness without an exception: poll() asks this before each recvfrom (a recvfrom on
+        # an empty socket raises BlockingIOError, at every step of the flight)
+        self._poller = select.poll()
+        self._poller.register(s, select.POLLIN)
         if self.tlog_path is not None:
             self.tlog = open(self.tlog_path, "ab")  # noqa: SIM115 - closed in __exit__
         return self
@@ -315,7 +320,10 @@ class GcsLink:
         if self.sock is None:
             return out
         self.tick()
+        ready = self._poller.poll
         for _ in range(max_packets):
+            if not ready(0):   # nothing waiting (nor a pending error: POLLERR is reported)
+                break
             try:
                 data, addr = self.sock.recvfrom(65536)
             except (BlockingIOError, InterruptedError):

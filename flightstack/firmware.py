@@ -605,11 +605,14 @@ class Firmware(ChunkedLog):
         if pos:
             flags = (FLAG_VALID if fl[fc.F_POS_VALID] else 0) | \
                 (FLAG_IN_FIELD if self.in_any > 0.5 else 0)
-            msg = NeighbourState(self.i, self.bus_seq, t, tuple(st.p), tuple(st.v),
-                                 tuple(st.r_all[self.i]), tuple(st.x_all[self.i]), flags)
+            # the vectors as tuples of Python floats (tolist: the same values as tuple(array)'s
+            # numpy scalars, a few microseconds cheaper; encode_state packs either alike)
+            msg = NeighbourState(self.i, self.bus_seq, t, tuple(st.p.tolist()),
+                                 tuple(st.v.tolist()), tuple(st.r_all[self.i].tolist()),
+                                 tuple(st.x_all[self.i].tolist()), flags)
         p_W, v_W = st.p.copy(), st.v.copy()  # noqa: N806
         self._status(p_W, v_W, st.Theta.copy(), imu.w_B, bool(fl[fc.F_VALID]),
-                     bool(st.sat.any()))
+                     any(st.sat.tolist()))
         if self.k % self.log_every == 0 and self.n_recorded < self.n_log:
             self._log_row(t, st.Theta_d, st.u_W, sc[fc.S_THRUST], st.tau_B, st.sat, st.d_hat,
                           st.tau_d_hat, p_W, v_W, st.Theta)
@@ -740,20 +743,31 @@ class Firmware(ChunkedLog):
         """`take_neighbours` but this vehicle's own row (which needs the step's estimate)."""
         i = self.i
         lost: list[int] = []
+        fresh: list[int] = []
+        events = self.link_events
+        states = self.link_state
+        seq = self.bus_seq
+        period = self.dt_nominal * self.pos_div
         for j, nb in neighbours.items():
-            age = self.bus_seq - nb.seq    # bus periods; 1 in lockstep
-            if link_state(age, self.dt_nominal * self.pos_div) == "fresh":
-                self.p_known[j] = nb.p_W
-                self.v_known[j] = nb.v_W
-                self.r_all[j] = nb.r
-                self.x_all[j] = nb.a
+            age = seq - nb.seq    # bus periods; 1 in lockstep
+            # link_state's first case inline (the lockstep normal)
+            if age <= STALE_PERIODS or link_state(age, period) == "fresh":
+                fresh.append(j)
                 state = "fresh"
             else:
                 state = self._degraded(j, nb, age, lost)
-            if self.link_state.get(j, "fresh") != state:
-                self.link_events.append({"t_s": t, "seq": self.bus_seq, "vehicle": j,
-                                         "state": state, "age_periods": age}, state)
-            self.link_state[j] = state
+            if states.get(j, "fresh") != state:
+                events.append({"t_s": t, "seq": seq, "vehicle": j, "state": state,
+                               "age_periods": age}, state)
+            states[j] = state
+        if fresh:
+            # the fresh neighbours' rows in one assignment per table (the same values as row
+            # by row: each row is written once, no other row of these tables changes above)
+            nbs = [neighbours[j] for j in fresh]
+            self.p_known[fresh] = [nb.p_W for nb in nbs]
+            self.v_known[fresh] = [nb.v_W for nb in nbs]
+            self.r_all[fresh] = [nb.r for nb in nbs]
+            self.x_all[fresh] = [nb.a for nb in nbs]
         missing = (self.n - 1) - sum(1 for j in neighbours if j != i)
         if self.k > 0 and missing > 0:
             self.counters.neighbour_missing += missing
