@@ -455,7 +455,9 @@ class ActuatorEncoder:
     def actuators(self, t_usec: int, controls, armed: bool, lockstep: bool = True) -> bytes:
         """HIL_ACTUATOR_CONTROLS with ``controls`` (up to 16, motors 0..1) for ``t_usec``."""
         c = [0.0] * 16
-        for j, x in enumerate(controls):
+        # an array's items as Python floats at once (iterating it makes numpy scalars)
+        for j, x in enumerate(controls.tolist() if isinstance(controls, np.ndarray)
+                              else controls):
             c[j] = float(x)
         mode = mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
         flags = LOCKSTEP_FLAG if lockstep else 0

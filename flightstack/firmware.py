@@ -501,6 +501,10 @@ class Firmware(ChunkedLog):
         sc[fc.S_LANDED_Z], sc[fc.S_LANDED_VZ] = LANDED_Z, LANDED_VZ
         sc[fc.S_TAKEOFF_SPEED], sc[fc.S_LAND_SPEED] = TAKEOFF_SPEED, LAND_SPEED
         sc[fc.S_FAR] = NO_OBSTACLE_W[0]
+        #: (name, core array) of `_CORE_SHARED` (the core's arrays are never rebound), and the
+        #: motor frame ``st.order`` holds
+        self._core_shared = tuple((name, getattr(st, name)) for name in _CORE_SHARED)
+        self._order_frame = self.motor_frame
         self._fobs_view = ForceObserverState(st.fo_x_a, st.fo_xe_hat, st.fo_xe_tilde)
         self._tobs_view = TorqueObserverState(st.to_int33, st.to_J_a, st.to_theta_e,
                                               st.to_theta_e_hat, st.to_theta_e_tilde)
@@ -511,8 +515,8 @@ class Firmware(ChunkedLog):
         """Before a core step: state a stage method rebound (tests drive stages alone) is
         copied into the core's arrays, and the attributes point at them again."""
         st = self.core
-        for name in _CORE_SHARED:
-            a, b = getattr(self, name), getattr(st, name)
+        for name, b in self._core_shared:
+            a = getattr(self, name)
             if a is not b:
                 b[...] = a
                 setattr(self, name, b)
@@ -530,7 +534,9 @@ class Firmware(ChunkedLog):
         sc[fc.S_IN_ANY], sc[fc.S_IN_OBS], sc[fc.S_LAST_E] = self.in_any, self.in_obs, self.last_e
         sc[fc.S_SIGMA] = self.sigma
         sc[fc.S_LPF_WN] = self.lpf_wn
-        st.order[:] = ORDERINGS[self.motor_frame]   # mot.order may have changed
+        if self.motor_frame != self._order_frame:   # mot.order has changed
+            st.order[:] = ORDERINGS[self.motor_frame]
+            self._order_frame = self.motor_frame
 
     def _clock(self, imu: ImuMsg) -> tuple[bool, float, float]:
         """The step's ``(first, dt, t)`` from the HIL_SENSOR stamp: ``dt`` from consecutive
