@@ -484,10 +484,11 @@ class ActuatorMsg:
 
 def actuators_valid(controls, flags: int) -> bool:
     """HIL_ACTUATOR_CONTROLS' fields within their accepted ranges (docs/interfaces.md)."""
-    lo = -CONTROL_TOL
-    ok_motors = all(math.isfinite(c) and lo <= c <= 1.0 + CONTROL_TOL for c in controls[:4])
-    ok_rest = _finite_within(controls[4:], 1.0 + CONTROL_TOL)
-    return ok_motors and ok_rest and flags & ~FLAG_BITS == 0
+    lo, hi = -CONTROL_TOL, 1.0 + CONTROL_TOL
+    for c in controls[:4]:   # a loop, not a generator: it runs per answer on the SITL
+        if not lo <= c <= hi:   # NaN fails the comparison itself, the infinities the bounds
+            return False
+    return _finite_within(controls[4:], hi) and flags & ~FLAG_BITS == 0
 
 
 class ActuatorDecoder:

@@ -135,7 +135,7 @@ class PositionVelocityKF:
         vel_var = _check_std("gps_vel_std", gps_vel_std, False) ** 2
         p0_var = _check_std("p0_std", p0_std, True) ** 2
         v0_var = _check_std("v0_std", v0_std, True) ** 2
-        if not (np.all(np.isfinite(p0)) and np.all(np.isfinite(v0))):
+        if not (np.isfinite(p0).all() and np.isfinite(v0).all()):
             raise ValueError("p0_W and v0_W must be finite")
 
         kf = KalmanFilter(dim_x=6, dim_z=6, dim_u=3)
@@ -182,7 +182,7 @@ class PositionVelocityKF:
         u[0, 0] = a_W[0]
         u[1, 0] = a_W[1]
         u[2, 0] = a_W[2]
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             u[:, 0] = 0.0
         # x = F x + B u;  P = F P F^T + Q
         self._kf.predict(u=u)
@@ -219,7 +219,7 @@ class PositionVelocityKF:
             z[0, 0] = p_W[0]
             z[1, 0] = p_W[1]
             z[2, 0] = p_W[2]
-            if not np.all(np.isfinite(z)):
+            if not np.isfinite(z).all():
                 return False
             # K = P H^T (H P H^T + R)^-1, x += K (z - H x), H = [I 0]
             kf.update(z, R=self._R_pos, H=self._H_pos)
@@ -231,7 +231,7 @@ class PositionVelocityKF:
             z[3, 0] = v_W[0]
             z[4, 0] = v_W[1]
             z[5, 0] = v_W[2]
-            if not np.all(np.isfinite(z)):
+            if not np.isfinite(z).all():
                 return False
             # K = P (P + R)^-1, x += K (z - x), H = I
             kf.update(z)
@@ -360,7 +360,7 @@ class AttitudeFilter:
         """Set the attitude to Euler ``Theta`` (e.g. ground truth) and the gyro bias estimate."""
         t = _vec3("Theta", Theta)
         b = _vec3("gyro_bias_B", gyro_bias_B)
-        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(b))):
+        if not (np.isfinite(t).all() and np.isfinite(b).all()):
             raise ValueError("Theta and gyro_bias_B must be finite")
         self._q = _quat_from_euler(float(t[0]), float(t[1]), float(t[2]))
         self._b = (float(b[0]), float(b[1]), float(b[2]))

@@ -179,14 +179,14 @@ class World(ChunkedLog):
 
         Returns False (and does not advance) when the state is no longer finite.
         """
-        if not np.all(np.isfinite(omega_cmd)):
+        if not np.isfinite(omega_cmd).all():
             return False
         s = self.cfg.substeps
         # the period's RK4 steps in one compiled call
         state = self.kern.plant_substeps(self.state, omega_cmd, self.traj.d_half,
                                          self.traj.taud_half, 2 * self.k * s, s, self.plant,
                                          self.dt / s, self._work)
-        if not np.all(np.isfinite(state.p_W)):
+        if not np.isfinite(state.p_W).all():
             return False
         if self.ground:
             v_before = state.v_W
@@ -206,7 +206,7 @@ class World(ChunkedLog):
         at rest by the contact (``_ground_contact``), so it measures ``+g`` up, not free fall.
         Only in contact: airborne vehicles and lifting-off ones keep ``(u + d) / m``."""
         held = (state.p_W[:, 2] <= 0.0) & (f_W[:, 2] < g)
-        if not np.any(held):
+        if not held.any():
             return f_W
         f_W = f_W.copy()
         f_W[held] = (0.0, 0.0, g)
@@ -216,7 +216,7 @@ class World(ChunkedLog):
     def _ground_contact(state):
         """A vehicle below z = 0 rests on the ground: z = 0, at rest, level (keeps its yaw)."""
         below = state.p_W[:, 2] < 0.0
-        if not np.any(below):
+        if not below.any():
             return state
         p, v = state.p_W.copy(), state.v_W.copy()
         Th, Thd = state.Theta.copy(), state.Theta_dot.copy()
