@@ -128,23 +128,24 @@ class World(ChunkedLog):
             leader = (self.traj.p_t[k].copy(), self.traj.v_t[k].copy(),
                       self.traj.a_t[k].copy())
         t_usec = self.t_usec
-        g_W = self._g_W
         rotation_matrix, euler_rate_matrix = self.kern.rotation_matrix, self.kern.euler_rate_matrix
-        p_W, v_W = st.p_W, st.v_W
+        # one copy of each truth table per step (rows of it go to the samples: nothing writes
+        # them, the next step's state is new arrays) and the kinematic accelerations at once
+        p_W, v_W, Th_all = st.p_W.copy(), st.v_W.copy(), st.Theta.copy()
+        a_W = f_W - self._g_W
         out = []
         for i in range(self.n):
-            Theta = st.Theta[i].copy()
+            Theta = Th_all[i]
             R_WB = rotation_matrix(Theta)
             w_B = euler_rate_matrix(Theta) @ st.Theta_dot[i]
             suite = self.suites[i]
-            f_W_i = f_W[i]
-            imu = suite.imu(R_WB, f_W_i, w_B, p_W[i, 2])
-            p_i, v_i = p_W[i].copy(), v_W[i].copy()
+            imu = suite.imu(R_WB, f_W[i], w_B, p_W[i, 2])
+            p_i, v_i = p_W[i], v_W[i]
             fix = suite.gps(p_i, v_i) if gps else None
             obstacles = ([(m, obs[m, :3].copy()) for m in range(obs.shape[0])
                           if d_obs[i, m] < self.obstacle_range] if world else [])
             out.append(VehicleSample(t_usec, imu, fix, leader, obstacles, p_i, v_i, Theta,
-                                     w_B, f_W_i - g_W))
+                                     w_B, a_W[i]))
         return out
 
     def record(self) -> None:
