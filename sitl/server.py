@@ -99,7 +99,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                     raise StopError(f"vehicle {i} closed its link before its HEARTBEAT")
                 core.decoders[i].feed(data)
             # blocking from here on: sendall writes the whole step, and recv runs only on a
-            # socket select found readable (no per-step switch of the blocking mode: two
+            # socket poll found readable (no per-step switch of the blocking mode: two
             # syscalls per vehicle and step)
             c.setblocking(True)
         print(f"sitl: {n} vehicles connected, flying {core.world.info['duration_s']:g} s "
@@ -107,10 +107,14 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         info["fly_start_wall_s"] = time.perf_counter() - t_wall0
         t_fly0 = time.perf_counter()
         next_status = 0.0
-        fd_to_i = {c.fileno(): i for i, c in enumerate(conns)}
+        fds = [c.fileno() for c in conns]
+        fd_to_i = {fd: i for i, fd in enumerate(fds)}
+        # the sockets still to answer the step are registered (a poll object is built once:
+        # select.select rebuilt its fd sets from a list of sockets at every call)
+        poller = select.poll()
         while True:
             # compiled kernels run deferred: a stop signal raises only in the blocking
-            # calls (sendall, select, recv; record.StopSignals)
+            # calls (sendall, poll, recv; record.StopSignals)
             with sigs.deferred():
                 outs = core.begin_step()
             for i, c in enumerate(conns):
@@ -120,15 +124,19 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                     raise StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
                                      f"{exc}") from None
             pending = set(range(n))
+            for fd in fds:
+                poller.register(fd, select.POLLIN)
             # the first answer may wait for the vehicles to load their compiled kernels
             wait = connect_timeout_s if core.world.k == 0 else timeout
             while pending:
-                ready, _, _ = select.select([conns[i] for i in pending], [], [], wait)
+                # readable, or an error or hang-up (reported unasked): recv tells which
+                ready = poller.poll(wait * 1000.0)
                 if not ready:
                     raise StopError(f"vehicles {sorted(pending)} did not answer step "
                                      f"{core.world.k} within {wait:g} s")
-                for c in ready:
-                    i = fd_to_i[c.fileno()]
+                for fd, _event in ready:
+                    i = fd_to_i[fd]
+                    c = conns[i]
                     try:
                         data = c.recv(65536)
                     except OSError as exc:
@@ -140,6 +148,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                         answered = core.take_actuators(i, data)
                     if answered:
                         pending.discard(i)
+                        poller.unregister(fd)
             if core.done:
                 info["ok"] = True
                 info["reason"] = "completed"
