@@ -31,14 +31,10 @@ from comms.frames import (
     accel_mg_from_a_B,
     deg_to_e7,
     e7_to_deg,
-    enu_to_ned,
     euler_from_quat_NF,
-    flu_to_frd,
-    frd_to_flu,
     m_to_mm,
     mm_to_m,
-    ned_to_enu,
-    quat_NF_from_euler,
+    quat_NF_tuple,
     velocity_ned_cm_s,
 )
 from comms.mavfast import FastPacker
@@ -65,6 +61,12 @@ def vehicle_reads_state(fw) -> bool:
     (``estimator = "truth"``) come from it (``flightstack.firmware.Firmware.estimate``, the only
     reader of the decoded truth). Otherwise the SITL does not send it."""
     return fw.attitude == "truth" or fw.estimator == "truth"
+
+
+def _floats(v) -> list[float]:
+    """A vector's components as Python floats (the encoders' frame flips on scalars: a sign
+    flip is exact, so the values are those of :mod:`comms.frames`' array forms)."""
+    return np.asarray(v, dtype=float).tolist()
 
 
 def _packer(msg_id: int, fast: bool):
@@ -95,52 +97,51 @@ class HilEncoder:
 
     def sensor(self, t_usec: int, imu) -> bytes:
         """HIL_SENSOR: accelerometer specific force and gyro in FRD, magnetometer, barometer."""
-        f_F = flu_to_frd(imu.f_B)
-        w_F = flu_to_frd(imu.w_B)
-        m_F = flu_to_frd(imu.m_B)
+        # FLU -> FRD (comms.frames.flu_to_frd) on Python floats: y and z negated
+        fx, fy, fz = _floats(imu.f_B)
+        wx, wy, wz = _floats(imu.w_B)
+        mx, my, mz = _floats(imu.m_B)
         return self._sensor(
-            self.mav, t_usec, f_F[0], f_F[1], f_F[2], w_F[0], w_F[1], w_F[2], m_F[0], m_F[1],
-            m_F[2], imu.pressure_hpa, 0.0, imu.pressure_alt_m + self.tangent.alt0_m,
-            TEMPERATURE_C, HIL_SENSOR_UPDATED, 0)
+            self.mav, t_usec, fx, -fy, -fz, wx, -wy, -wz, mx, -my, -mz, imu.pressure_hpa, 0.0,
+            imu.pressure_alt_m + self.tangent.alt0_m, TEMPERATURE_C, HIL_SENSOR_UPDATED, 0)
 
     def gps(self, t_usec: int, fix, eph_cm: int) -> bytes:
         """HIL_GPS: 3-D fix, lat/lon degE7, alt mm AMSL, NED velocity cm/s."""
         lat, lon, alt = self.tangent.geodetic_from_W(fix.p_W)
-        v_N = enu_to_ned(fix.v_W)
-        vn, ve, vd = velocity_ned_cm_s(fix.v_W)   # int16, saturating
-        speed = min(65535, int(round(100.0 * math.hypot(v_N[0], v_N[1]))))
-        cog = int(round(math.degrees(math.atan2(v_N[1], v_N[0])) % 360.0 * 100.0)) % 36000
+        # ENU -> NED (comms.frames.enu_to_ned) on Python floats: v_N = (v_E[1], v_E[0], -v_E[2])
+        ve, vn_m, _vu = _floats(fix.v_W)
+        vn, ve_cm, vd = velocity_ned_cm_s(fix.v_W)   # int16, saturating
+        speed = min(65535, int(round(100.0 * math.hypot(vn_m, ve))))
+        cog = int(round(math.degrees(math.atan2(ve, vn_m)) % 360.0 * 100.0)) % 36000
         return self._gps(self.mav, t_usec, 3, deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt),
-                         eph_cm, eph_cm, speed, vn, ve, vd, cog, 16, 0, 0)
+                         eph_cm, eph_cm, speed, vn, ve_cm, vd, cog, 16, 0, 0)
 
     def state(self, t_usec: int, s) -> bytes:
         """HIL_STATE_QUATERNION: ground truth (attitude FRD->NED, rates FRD, position, velocity)."""
-        q = quat_NF_from_euler(s.truth_Theta)
-        w_F = flu_to_frd(s.truth_w_B)
+        q = quat_NF_tuple(s.truth_Theta)
+        wx, wy, wz = _floats(s.truth_w_B)
         lat, lon, alt = self.tangent.geodetic_from_W(s.truth_p_W)
         vx, vy, vz = velocity_ned_cm_s(s.truth_v_W)   # int16, saturating
         # kinematic acceleration in the body (FRD mG on the wire, as PX4's simulator sends it)
         ax, ay, az = accel_mg_from_a_B(rotation_matrix(s.truth_Theta).T @ s.truth_a_W)
-        return self._state(self.mav, t_usec, [float(c) for c in q], w_F[0], w_F[1], w_F[2],
-                           deg_to_e7(lat), deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0,
-                           ax, ay, az)
+        return self._state(self.mav, t_usec, list(q), wx, -wy, -wz, deg_to_e7(lat),
+                           deg_to_e7(lon), m_to_mm(alt), vx, vy, vz, 0, 0, ax, ay, az)
 
     def follow_target(self, t_usec: int, p_t, v_t, a_t) -> bytes:
         """FOLLOW_TARGET: the leader's position (degE7, alt m), NED velocity and acceleration."""
         lat, lon, alt = self.tangent.geodetic_from_W(p_t)
-        v_N = enu_to_ned(v_t)
-        a_N = enu_to_ned(a_t)
+        # ENU -> NED (comms.frames.enu_to_ned) on Python floats
+        vx, vy, vz = _floats(v_t)
+        ax, ay, az = _floats(a_t)
         return self._follow(self.mav, t_usec // 1000, FOLLOW_CAPS, deg_to_e7(lat),
-                            deg_to_e7(lon), alt, [float(c) for c in v_N],
-                            [float(c) for c in a_N], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0],
-                            [0.0, 0.0, 0.0], 0)
+                            deg_to_e7(lon), alt, [vy, vx, -vz], [ay, ax, -az],
+                            [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0)
 
     def obstacle(self, t_usec: int, obstacle_id: int, p_o_W, range_m: float) -> bytes:
         """OBSTACLE_DISTANCE_3D: obstacle ``obstacle_id``'s centre in MAV_FRAME_LOCAL_NED (m)."""
-        p_N = enu_to_ned(p_o_W)
+        x, y, z = _floats(p_o_W)   # ENU -> NED: (y, x, -z)
         return self._obstacle(self.mav, t_usec // 1000, mav.MAV_DISTANCE_SENSOR_UNKNOWN,
-                              mav.MAV_FRAME_LOCAL_NED, obstacle_id, p_N[0], p_N[1], p_N[2],
-                              0.0, range_m)
+                              mav.MAV_FRAME_LOCAL_NED, obstacle_id, y, x, -z, 0.0, range_m)
 
     def step(self, s, eph_cm: int, range_m: float) -> bytes:
         """All messages of one lockstep step for one vehicle, HIL_SENSOR last (and
@@ -253,6 +254,24 @@ def _finite_within(xs, bound: float) -> bool:
     return True
 
 
+def _sum_squares(xs) -> float:
+    """``sum(c * c for c in xs)`` (the same additions from 0, in order) without the generator."""
+    total = 0
+    for c in xs:
+        total += c * c
+    return total
+
+
+def _enu_from_ned(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`comms.frames.ned_to_enu` of one vector given as three floats: ``(y, x, -z)``."""
+    return np.array((float(y), float(x), -float(z)))
+
+
+def _flu_from_frd(x: float, y: float, z: float) -> np.ndarray:
+    """:func:`comms.frames.frd_to_flu` of one vector given as three floats: ``(x, -y, -z)``."""
+    return np.array((float(x), -float(y), -float(z)))
+
+
 def _geodetic_ok(lat_e7: int, lon_e7: int) -> bool:
     return -900_000_000 <= lat_e7 <= 900_000_000 and -1_800_000_000 <= lon_e7 <= 1_800_000_000
 
@@ -326,8 +345,8 @@ class HilDecoder:
             h = self.last_imu
             return ImuMsg(t, h.f_B.copy(), h.w_B.copy(), h.m_B.copy(), h.pressure_alt_m)
         self._t_imu = t
-        self.last_imu = ImuMsg(t, frd_to_flu(np.array(f)), frd_to_flu(np.array(w)),
-                               frd_to_flu(np.array(b)), alt - self.tangent.alt0_m)
+        self.last_imu = ImuMsg(t, _flu_from_frd(*f), _flu_from_frd(*w), _flu_from_frd(*b),
+                               alt - self.tangent.alt0_m)
         return self.last_imu
 
     def _gps(self, m) -> GpsMsg | None:
@@ -339,7 +358,7 @@ class HilDecoder:
             self._refuse("HIL_GPS.value")
             return None
         self._t_last["gps"] = m.time_usec
-        v_W = ned_to_enu(np.array([m.vn, m.ve, m.vd]) / 100.0)
+        v_W = _enu_from_ned(m.vn / 100.0, m.ve / 100.0, m.vd / 100.0)
         return GpsMsg(m.time_usec, p_W, v_W, m.fix_type, m.lat, m.lon, m.alt, m.eph, m.epv,
                       m.vel, m.cog, m.satellites_visible)
 
@@ -351,14 +370,14 @@ class HilDecoder:
         rates = (m.rollspeed, m.pitchspeed, m.yawspeed)
         p_W = self._position(m.lat, m.lon, mm_to_m(m.alt))
         if not (_finite_within(q, 1.0 + QUAT_NORM_TOL) and _finite_within(rates, GYRO_MAX_RADS)
-                and abs(math.sqrt(sum(c * c for c in q)) - 1.0) <= QUAT_NORM_TOL
+                and abs(math.sqrt(_sum_squares(q)) - 1.0) <= QUAT_NORM_TOL
                 and p_W is not None):
             self._refuse("HIL_STATE_QUATERNION.value")
             return None
         self._t_last["truth"] = m.time_usec
-        v_W = ned_to_enu(np.array([m.vx, m.vy, m.vz]) / 100.0)
-        Theta = euler_from_quat_NF(np.array(q))
-        w_B = frd_to_flu(np.array(rates))
+        v_W = _enu_from_ned(m.vx / 100.0, m.vy / 100.0, m.vz / 100.0)
+        Theta = euler_from_quat_NF(q)
+        w_B = _flu_from_frd(*rates)
         return TruthMsg(m.time_usec, Theta, w_B, p_W, v_W)
 
     def _leader(self, m) -> LeaderMsg | None:
@@ -371,8 +390,8 @@ class HilDecoder:
             self._refuse("FOLLOW_TARGET.value")
             return None
         self._t_last["leader"] = m.timestamp * 1000
-        return LeaderMsg(m.timestamp / 1000.0, p_W, ned_to_enu(np.array(m.vel)),
-                         ned_to_enu(np.array(m.acc)))
+        return LeaderMsg(m.timestamp / 1000.0, p_W, _enu_from_ned(*m.vel),
+                         _enu_from_ned(*m.acc))
 
     def _obstacle(self, m) -> ObstacleMsg | None:
         kind = f"obstacle{m.obstacle_id}"
@@ -384,7 +403,7 @@ class HilDecoder:
             self._refuse("OBSTACLE_DISTANCE_3D.value")
             return None
         self._t_last[kind] = m.time_boot_ms * 1000
-        return ObstacleMsg(m.time_boot_ms / 1000.0, ned_to_enu(np.array(xyz)), m.obstacle_id)
+        return ObstacleMsg(m.time_boot_ms / 1000.0, _enu_from_ned(*xyz), m.obstacle_id)
 
     def feed(self, data: bytes) -> list:
         """Parse ``data`` (any chunking); return the accepted messages in arrival order."""
@@ -436,7 +455,9 @@ class ActuatorEncoder:
     def actuators(self, t_usec: int, controls, armed: bool, lockstep: bool = True) -> bytes:
         """HIL_ACTUATOR_CONTROLS with ``controls`` (up to 16, motors 0..1) for ``t_usec``."""
         c = [0.0] * 16
-        for j, x in enumerate(controls):
+        # an array's items as Python floats at once (iterating it makes numpy scalars)
+        for j, x in enumerate(controls.tolist() if isinstance(controls, np.ndarray)
+                              else controls):
             c[j] = float(x)
         mode = mav.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
         flags = LOCKSTEP_FLAG if lockstep else 0
@@ -463,10 +484,11 @@ class ActuatorMsg:
 
 def actuators_valid(controls, flags: int) -> bool:
     """HIL_ACTUATOR_CONTROLS' fields within their accepted ranges (docs/interfaces.md)."""
-    lo = -CONTROL_TOL
-    ok_motors = all(math.isfinite(c) and lo <= c <= 1.0 + CONTROL_TOL for c in controls[:4])
-    ok_rest = _finite_within(controls[4:], 1.0 + CONTROL_TOL)
-    return ok_motors and ok_rest and flags & ~FLAG_BITS == 0
+    lo, hi = -CONTROL_TOL, 1.0 + CONTROL_TOL
+    for c in controls[:4]:   # a loop, not a generator: it runs per answer on the SITL
+        if not lo <= c <= hi:   # NaN fails the comparison itself, the infinities the bounds
+            return False
+    return _finite_within(controls[4:], hi) and flags & ~FLAG_BITS == 0
 
 
 class ActuatorDecoder:

@@ -76,6 +76,8 @@ class World(ChunkedLog):
         self.n_recorded = 0    # samples recorded in all
         self.sink = None
         self._work = np.empty((6, self.n, 3))   # the disturbance rows of the RK4 steps
+        self._d_W = np.empty((self.n, 3))         # the disturbance rows of `samples`
+        self._g_W = np.array([0.0, 0.0, self.plant.g])
 
     def _shape(self, name: str) -> tuple[int, ...]:
         n, m = self.n_log, self.n
@@ -107,7 +109,9 @@ class World(ChunkedLog):
         """What every vehicle senses at the current sample ``t_k`` (noise drawn here, in order)."""
         k = self.k
         st = self.state
-        d_W, _tau_d = self._disturbance_now()
+        # the disturbance rows of t_k in a preallocated (N, 3) (as _disturbance_now's d_W)
+        d_W = self._d_W
+        d_W[...] = self.traj.d_half[2 * k * self.cfg.substeps]
         f_W = self.kern.specific_force_W(st, d_W, self.plant)
         if self.ground:
             f_W = self._ground_reaction(st, f_W, self.plant.g)
@@ -116,25 +120,32 @@ class World(ChunkedLog):
             f_W = f_W + self._contact_dv_W / self.dt
         world = k % self.world_every == 0
         gps = k % self.gps_every == 0
-        p_t, v_t, a_t = self.traj.p_t[k], self.traj.v_t[k], self.traj.a_t[k]
         obs = self.traj.obs[k]
+        leader = None
         if world:   # distances to each obstacle's surface, as the APF measures them
             d_obs = self.kern.obstacle_surface_distances(st.p_W, obs)
-        g_W = np.array([0.0, 0.0, self.plant.g])
+            # one copy of the leader's state for every vehicle (the encoders only read it)
+            leader = (self.traj.p_t[k].copy(), self.traj.v_t[k].copy(),
+                      self.traj.a_t[k].copy())
+        t_usec = self.t_usec
+        rotation_matrix, euler_rate_matrix = self.kern.rotation_matrix, self.kern.euler_rate_matrix
+        # one copy of each truth table per step (rows of it go to the samples: nothing writes
+        # them, the next step's state is new arrays) and the kinematic accelerations at once
+        p_W, v_W, Th_all = st.p_W.copy(), st.v_W.copy(), st.Theta.copy()
+        a_W = f_W - self._g_W
         out = []
         for i in range(self.n):
-            Theta = st.Theta[i].copy()
-            R_WB = self.kern.rotation_matrix(Theta)
-            w_B = self.kern.euler_rate_matrix(Theta) @ st.Theta_dot[i]
+            Theta = Th_all[i]
+            R_WB = rotation_matrix(Theta)
+            w_B = euler_rate_matrix(Theta) @ st.Theta_dot[i]
             suite = self.suites[i]
-            imu = suite.imu(R_WB, f_W[i], w_B, st.p_W[i, 2])
-            fix = suite.gps(st.p_W[i], st.v_W[i]) if gps else None
-            leader = (p_t.copy(), v_t.copy(), a_t.copy()) if world else None
+            imu = suite.imu(R_WB, f_W[i], w_B, p_W[i, 2])
+            p_i, v_i = p_W[i], v_W[i]
+            fix = suite.gps(p_i, v_i) if gps else None
             obstacles = ([(m, obs[m, :3].copy()) for m in range(obs.shape[0])
                           if d_obs[i, m] < self.obstacle_range] if world else [])
-            a_W = f_W[i] - g_W
-            out.append(VehicleSample(self.t_usec, imu, fix, leader, obstacles,
-                                     st.p_W[i].copy(), st.v_W[i].copy(), Theta, w_B, a_W))
+            out.append(VehicleSample(t_usec, imu, fix, leader, obstacles, p_i, v_i, Theta,
+                                     w_B, a_W[i]))
         return out
 
     def record(self) -> None:
@@ -169,14 +180,14 @@ class World(ChunkedLog):
 
         Returns False (and does not advance) when the state is no longer finite.
         """
-        if not np.all(np.isfinite(omega_cmd)):
+        if not np.isfinite(omega_cmd).all():
             return False
         s = self.cfg.substeps
         # the period's RK4 steps in one compiled call
         state = self.kern.plant_substeps(self.state, omega_cmd, self.traj.d_half,
                                          self.traj.taud_half, 2 * self.k * s, s, self.plant,
                                          self.dt / s, self._work)
-        if not np.all(np.isfinite(state.p_W)):
+        if not np.isfinite(state.p_W).all():
             return False
         if self.ground:
             v_before = state.v_W
@@ -196,7 +207,7 @@ class World(ChunkedLog):
         at rest by the contact (``_ground_contact``), so it measures ``+g`` up, not free fall.
         Only in contact: airborne vehicles and lifting-off ones keep ``(u + d) / m``."""
         held = (state.p_W[:, 2] <= 0.0) & (f_W[:, 2] < g)
-        if not np.any(held):
+        if not held.any():
             return f_W
         f_W = f_W.copy()
         f_W[held] = (0.0, 0.0, g)
@@ -206,7 +217,7 @@ class World(ChunkedLog):
     def _ground_contact(state):
         """A vehicle below z = 0 rests on the ground: z = 0, at rest, level (keeps its yaw)."""
         below = state.p_W[:, 2] < 0.0
-        if not np.any(below):
+        if not below.any():
             return state
         p, v = state.p_W.copy(), state.v_W.copy()
         Th, Thd = state.Theta.copy(), state.Theta_dot.copy()
