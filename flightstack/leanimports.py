@@ -125,7 +125,7 @@ def defer_package(name: str, light: str | None = None) -> ModuleType:
 
 def _deferred_logpdf() -> Callable:
     def logpdf(*args, **kwargs):
-        from filterpy.stats.stats import logpdf as real   # scipy.stats, on the first call
+        from filterpy.stats.stats import logpdf as real  # scipy.stats, on the first call
 
         return real(*args, **kwargs)
 

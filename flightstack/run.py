@@ -563,8 +563,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             with compiling(progress) as comp, sigs.deferred():
                 import tempfile
 
-                from flightstack.kernels import firmware_kernel
                 from flightstack.firmware import VehicleCore
+                from flightstack.kernels import firmware_kernel
 
                 with tempfile.TemporaryFile() as aside_log:
                     aside = _compile_aside(scn, noise, _child_env(), aside_log)
