@@ -522,9 +522,25 @@ def bus_pool(rng: random.Random, key, count: int) -> list[tuple[str, bytes]]:
     return out
 
 
+def _key_readable(path: Path) -> bool:
+    """Whether the run's bus key file is there and whole (it is written after it is created)."""
+    from comms.buskey import read_key_file
+
+    try:
+        read_key_file(str(path))
+    except Exception:   # noqa: BLE001 - absent, empty or half written: not yet
+        return False
+    return True
+
+
 def bus_flood(bus_port: int, key_file: Path, total: int, rate_hz: float,
-              stop: threading.Event, sent: list[int], seed: int) -> None:
-    """Join the vehicles' peer mesh and put ``total`` refusable frames at ``rate_hz``."""
+              stop: threading.Event, sent: list[int], seed: int,
+              go: threading.Event | None = None) -> None:
+    """Join the vehicles' peer mesh and put ``total`` refusable frames at ``rate_hz``.
+
+    With ``go``, the session joins at once (its connects retried every 50-200 ms while the
+    vehicles start listening) and the frames start when ``go`` is set: the links' set-up does
+    not eat into a short flight."""
     import zenoh
 
     from comms.buskey import read_key_file
@@ -537,9 +553,15 @@ def bus_flood(bus_port: int, key_file: Path, total: int, rate_hz: float,
     cfg.insert_json5("listen/endpoints", "[]")
     cfg.insert_json5("connect/endpoints", json.dumps(
         [f"tcp/127.0.0.1:{bus_port + i}" for i in range(N_VEHICLES)]))
+    # (Zenoh's default retry backs off 1 s, 2 s, 4 s: longer than a short flight's start)
+    cfg.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 200, '
+                     '"period_increase_factor": 1.5}')
     with zenoh.open(cfg) as session:
         pubs = {k: session.declare_publisher(k) for k in {k for k, _ in pool}}
-        time.sleep(0.5)   # links up
+        if go is not None:
+            while not go.wait(0.05) and not stop.is_set():
+                pass
+        time.sleep(0.5 if go is None else 0.05)   # links up
         t0 = time.monotonic()
         k = 0
         while k < total and not stop.is_set():
@@ -705,23 +727,31 @@ def soak(args) -> dict:
     t1 = time.monotonic()
     proc = start_run(scn, fuzzed, args.duration, dict(env, **{HIL_DIAL_ENV: str(relay_port)}))
     # the floods start once the flight does, and are paced to end within half the clean
-    # flight's time in the air (the fuzzed one is slower)
-    threads = []
+    # flight's time in the air (the fuzzed one is slower; at least 0.2 s: a short flight of a
+    # fast build flies 1.5 s in under 1 s, and a floor of 1 s let it land before the floods
+    # were through)
+    fly_wall = json.loads((clean / "sitl.json").read_text()).get("fly_wall_s", wall)
+    span = max(0.2, 0.5 * fly_wall)
+    report["flood_span_s"] = round(span, 2)
+    # the bus flood joins the mesh while the vehicles start; both floods go at the first step
+    go = threading.Event()
+    while not _key_readable(fuzzed / "bus.key") and proc.poll() is None \
+            and time.monotonic() - t1 < 600:
+        time.sleep(0.02)
+    bus_thread = threading.Thread(target=bus_flood, args=(
+        args.bus_port, fuzzed / "bus.key", args.frames, args.frames / span, stop, bus_sent,
+        args.seed + 1, go), daemon=True)
+    bus_thread.start()
+    threads = [bus_thread]
     while flight_t(fuzzed) < 0.02 and proc.poll() is None and time.monotonic() - t1 < 600:
         time.sleep(0.05)
-    fly_wall = json.loads((clean / "sitl.json").read_text()).get("fly_wall_s", wall)
-    span = max(1.0, 0.5 * fly_wall)
-    report["flood_span_s"] = round(span, 2)
+    go.set()
     if proc.poll() is None:
-        threads = [
-            threading.Thread(target=gcs_flood, args=(
-                [args.gcs_port + i for i in range(N_VEHICLES)], args.frames, args.frames / span,
-                stop, gcs_sent, args.seed), daemon=True),
-            threading.Thread(target=bus_flood, args=(
-                args.bus_port, fuzzed / "bus.key", args.frames, args.frames / span, stop,
-                bus_sent, args.seed + 1), daemon=True)]
-        for t in threads:
-            t.start()
+        gcs_thread = threading.Thread(target=gcs_flood, args=(
+            [args.gcs_port + i for i in range(N_VEHICLES)], args.frames, args.frames / span,
+            stop, gcs_sent, args.seed), daemon=True)
+        gcs_thread.start()
+        threads.append(gcs_thread)
     code, log = finish_run(proc, fuzzed, args.timeout)
     stop.set()
     for t in threads + relays:
