@@ -233,8 +233,9 @@ def quat_from_R(R):
     return np.array((w / n, x / n, y / n, z / n))
 
 
-def R_from_quat(q):
-    """Rotation matrix of ``q = [w, x, y, z]`` (normalised here): ``v_ref = R v_body``."""
+def _quat_parts(q):
+    """``(w, x, y, z, 2 / |q|^2)`` of ``q = [w, x, y, z]`` as floats (what :func:`R_from_quat`
+    and :func:`euler_from_quat_NF` build the rotation from); ValueError for a zero quaternion."""
     w = float(q[0])
     x = float(q[1])
     y = float(q[2])
@@ -242,7 +243,12 @@ def R_from_quat(q):
     n2 = w * w + x * x + y * y + z * z
     if not n2 > 0.0:
         raise ValueError(f"quaternion {q!r} has no direction")
-    s = 2.0 / n2
+    return w, x, y, z, 2.0 / n2
+
+
+def R_from_quat(q):
+    """Rotation matrix of ``q = [w, x, y, z]`` (normalised here): ``v_ref = R v_body``."""
+    w, x, y, z, s = _quat_parts(q)
     R = np.empty((3, 3))
     # R = I + 2 w [v]x + 2 [v]x^2 for unit q (here divided by |q|^2)
     R[0, 0] = 1.0 - s * (y * y + z * z)
@@ -326,14 +332,7 @@ def euler_from_quat_NF(q_NF):
     r31 = -R_NF[2, 0], r32 = R_NF[2, 1], r33 = R_NF[2, 2]), without the matrices: the same
     floats (tests/test_frames.py), a few microseconds less per HIL_STATE_QUATERNION.
     """
-    w = float(q_NF[0])
-    x = float(q_NF[1])
-    y = float(q_NF[2])
-    z = float(q_NF[3])
-    n2 = w * w + x * x + y * y + z * z
-    if not n2 > 0.0:
-        raise ValueError(f"quaternion {q_NF!r} has no direction")
-    s = 2.0 / n2
+    w, x, y, z, s = _quat_parts(q_NF)
     r11 = s * (x * y + w * z)
     r21 = 1.0 - s * (y * y + z * z)
     r31 = -(s * (x * z - w * y))
