@@ -60,7 +60,7 @@ from mixers.airframe import (  # noqa: F401 (initial_state, tau_p_integrand re-e
     tau_p_integrand,
 )
 from mixers.allocation import speeds_from_wrench
-from sitl.dynamics import plant_rk4_step, specific_force_W
+from sitl.dynamics import plant_rk4_step, rk4_disturbance_rows, specific_force_W
 
 
 class ChainConfig(NamedTuple):
@@ -238,12 +238,8 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
     r_new = carry.r_new
     x_new = carry.x_new
     # disturbance work buffers of the plant substeps (filled per substep, read-only downstream)
-    d0 = np.empty((n, 3))
-    dm = np.empty((n, 3))
-    d1 = np.empty((n, 3))
-    q0 = np.empty((n, 3))
-    qm = np.empty((n, 3))
-    q1 = np.empty((n, 3))
+    work = np.empty((6, n, 3))
+    d0, dm, d1, q0, qm, q1 = work[0], work[1], work[2], work[3], work[4], work[5]
     p_known = np.empty((n, 3))
     v_known = np.empty((n, 3))
     k_stop = min(k_end, cfg.n_steps + 1)
@@ -409,16 +405,9 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
         int_tau_p = np.zeros((n, 3))
         f_prev = tau_p_integrand(state, plant)
         for sstep in range(cfg.substeps):
-            b = base + 2 * sstep
-            # d0 .. q1 are work buffers allocated once before the loop, refilled here
+            # d0 .. q1: rows of the work buffer allocated once before the loop, refilled here
             # (plant_rk4_step only reads them)
-            for i in range(n):
-                d0[i] = traj.d_half[b]
-                dm[i] = traj.d_half[b + 1]
-                d1[i] = traj.d_half[b + 2]
-                q0[i] = traj.taud_half[b]
-                qm[i] = traj.taud_half[b + 1]
-                q1[i] = traj.taud_half[b + 2]
+            rk4_disturbance_rows(work, traj.d_half, traj.taud_half, base + 2 * sstep)
             state = plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1, plant, hp)
             f_next = tau_p_integrand(state, plant)
             for i in range(n):

@@ -65,13 +65,12 @@ def specific_force_W(state, d_W, params):  # noqa: N802 N803 - frame suffix
     return f_W
 
 
-#: The flat per-vehicle state of the RK4 hot loop, a 16-tuple:
-#: ``(p_W, v_W, Theta, Theta_dot, omega)``, the rows of :class:`PlantState` one after the other.
-FLAT_STATE = 16
+# The flat per-vehicle state of the RK4 hot loop, a 16-tuple:
+# ``(p_W, v_W, Theta, Theta_dot, omega)``, the rows of :class:`PlantState` one after the other.
 
 
 def vehicle_state(state, i):
-    """Row ``i`` of :class:`PlantState` ``state`` as the flat 16-tuple (:data:`FLAT_STATE`)."""
+    """Row ``i`` of :class:`PlantState` ``state`` as the flat 16-tuple."""
     p, v, th, td, w = state.p_W, state.v_W, state.Theta, state.Theta_dot, state.omega
     return (p[i, 0], p[i, 1], p[i, 2], v[i, 0], v[i, 1], v[i, 2], th[i, 0], th[i, 1], th[i, 2],
             td[i, 0], td[i, 1], td[i, 2], w[i, 0], w[i, 1], w[i, 2], w[i, 3])
@@ -104,7 +103,7 @@ def row3(a, i):
 def vehicle_derivative(x, cmd, d_W, tau_d, vc):  # noqa: N803
     """One vehicle's time derivative under Eqs. (2)-(7) and the rotor lag, on tuples.
 
-    ``x`` the flat 16-tuple state (:data:`FLAT_STATE`); ``cmd`` the 4 rotor speed commands,
+    ``x`` the flat 16-tuple state (:func:`vehicle_state`); ``cmd`` the 4 rotor speed commands,
     rad/s, clipped to ``omega_max`` (below ``omega_min``: stop); ``d_W`` (3) N world frame;
     ``tau_d`` (3) N m in Euler-angle coordinates (Eq. (3)); ``vc`` :func:`vehicle_constants`.
     Returns the derivative as a 16-tuple in the same layout.
@@ -263,17 +262,19 @@ def plant_substeps(state, omega_cmd, d_half, taud_half, base, substeps, params, 
     for every vehicle), ``base`` the row of the period's start; ``work`` (6, N, 3) is refilled
     with the rows each RK4 step reads (:func:`plant_rk4_step`'s ``d0 .. taud1``).
     """
-    n = state.p_W.shape[0]
     d0, dm, d1, q0, qm, q1 = work[0], work[1], work[2], work[3], work[4], work[5]
     for sstep in range(substeps):
-        b = base + 2 * sstep
-        for i in range(n):
-            for a in range(3):
-                d0[i, a] = d_half[b, a]
-                dm[i, a] = d_half[b + 1, a]
-                d1[i, a] = d_half[b + 2, a]
-                q0[i, a] = taud_half[b, a]
-                qm[i, a] = taud_half[b + 1, a]
-                q1[i, a] = taud_half[b + 2, a]
+        rk4_disturbance_rows(work, d_half, taud_half, base + 2 * sstep)
         state = plant_rk4_step(state, omega_cmd, d0, dm, d1, q0, qm, q1, params, h)
     return state
+
+
+def rk4_disturbance_rows(work, d_half, taud_half, b):
+    """Fill ``work`` (6, N, 3) with what one RK4 step from half-step row ``b`` reads
+    (:func:`plant_rk4_step`'s ``d0, dm, d1, taud0, taudm, taud1``: rows b, b + 1, b + 2 of
+    ``d_half`` and ``taud_half``, the same for every vehicle)."""
+    for i in range(work.shape[1]):
+        for a in range(3):
+            for o in range(3):
+                work[o, i, a] = d_half[b + o, a]
+                work[3 + o, i, a] = taud_half[b + o, a]

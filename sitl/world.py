@@ -76,7 +76,8 @@ class World(ChunkedLog):
         self.n_recorded = 0    # samples recorded in all
         self.sink = None
         self._work = np.empty((6, self.n, 3))   # the disturbance rows of the RK4 steps
-        self._d_W = np.empty((self.n, 3))         # the disturbance rows of `samples`
+        self._d_W = np.empty((self.n, 3))         # _disturbance_now's rows
+        self._tau_d = np.empty((self.n, 3))
         self._g_W = np.array([0.0, 0.0, self.plant.g])
 
     def _shape(self, name: str) -> tuple[int, ...]:
@@ -100,18 +101,18 @@ class World(ChunkedLog):
         return int(round(self.k * self.dt * 1e6))
 
     def _disturbance_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """The disturbance force and torque of every vehicle at ``t_k``, (N, 3) each, in
+        buffers refilled per call (read only until the next call)."""
         base = 2 * self.k * self.cfg.substeps
-        d_W = np.tile(self.traj.d_half[base], (self.n, 1))
-        tau_d = np.tile(self.traj.taud_half[base], (self.n, 1))
-        return d_W, tau_d
+        self._d_W[...] = self.traj.d_half[base]
+        self._tau_d[...] = self.traj.taud_half[base]
+        return self._d_W, self._tau_d
 
     def samples(self) -> list[VehicleSample]:
         """What every vehicle senses at the current sample ``t_k`` (noise drawn here, in order)."""
         k = self.k
         st = self.state
-        # the disturbance rows of t_k in a preallocated (N, 3) (as _disturbance_now's d_W)
-        d_W = self._d_W
-        d_W[...] = self.traj.d_half[2 * k * self.cfg.substeps]
+        d_W, _tau_d = self._disturbance_now()
         f_W = self.kern.specific_force_W(st, d_W, self.plant)
         if self.ground:
             f_W = self._ground_reaction(st, f_W, self.plant.g)
