@@ -29,6 +29,14 @@ rates = st.lists(st.floats(-5.0, 5.0), min_size=3, max_size=3)
 inertias = st.lists(st.floats(0.005, 0.2), min_size=3, max_size=3)
 
 
+def _random_plant_state(rng, n):
+    """A random plant state of n vehicles (positions, velocities, attitudes within +-1.5 rad
+    mostly, rates, rotor speeds 300-900 rad/s)."""
+    return dyn.PlantState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
+                          rng.normal(0, 0.5, (n, 3)), rng.normal(0, 2, (n, 3)),
+                          rng.uniform(300, 900, (n, 4)))
+
+
 def _check_euler_forms(f, Th, Td, I_diag, tau_B):  # noqa: N803
     c, s = np.cos(Th), np.sin(Th)
     c_term, p = f("coriolis_terms")(c[0], s[0], c[1], s[1], Td, I_diag)
@@ -96,9 +104,7 @@ def test_plant_derivative_and_tau_p_bit_identical_compiled():
     params = dyn.PlantParams(np.full(n, 1.2), np.tile([0.01, 0.012, 0.02], (n, 1)), 9.81,
                            1e-5, 2e-7, 0.2, 0.03, 100.0, 1000.0)
     for _ in range(20):
-        state = dyn.PlantState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
-                             rng.normal(0, 0.5, (n, 3)), rng.normal(0, 2, (n, 3)),
-                             rng.uniform(300, 900, (n, 4)))
+        state = _random_plant_state(rng, n)
         cmd = rng.uniform(0, 1200, (n, 4))
         d_W, tau_d = rng.normal(size=(n, 3)), rng.normal(0, 0.1, (n, 3))  # noqa: N806
         py = dyn.plant_derivative(state, cmd, d_W, tau_d, params)
@@ -150,9 +156,7 @@ def test_flat_rk4_step_bit_identical_to_composition():
     params = dyn.PlantParams(rng.uniform(0.8, 1.6, n), rng.uniform(0.008, 0.03, (n, 3)), 9.81,
                              1e-5, 2e-7, 0.2, 0.03, 100.0, 1000.0)
     for _ in range(20):
-        state = dyn.PlantState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
-                               rng.normal(0, 0.5, (n, 3)), rng.normal(0, 2, (n, 3)),
-                               rng.uniform(300, 900, (n, 4)))
+        state = _random_plant_state(rng, n)
         cmd = rng.uniform(0, 1200, (n, 4))
         dist = [rng.normal(size=(n, 3)) for _ in range(3)] + [
             rng.normal(0, 0.1, (n, 3)) for _ in range(3)]
@@ -350,9 +354,7 @@ def test_plant_substeps_equal_rk4_steps():
     n, s, h = 3, 4, 5e-4
     params = dyn.PlantParams(rng.uniform(0.8, 1.6, n), rng.uniform(0.008, 0.03, (n, 3)), 9.81,
                              1e-5, 2e-7, 0.2, 0.03, 100.0, 1000.0)
-    state = dyn.PlantState(rng.normal(size=(n, 3)), rng.normal(size=(n, 3)),
-                           rng.normal(0, 0.5, (n, 3)), rng.normal(0, 2, (n, 3)),
-                           rng.uniform(300, 900, (n, 4)))
+    state = _random_plant_state(rng, n)
     cmd = rng.uniform(0, 1200, (n, 4))
     d_half = rng.normal(size=(2 * 3 * s + 1, 3))
     taud_half = rng.normal(0, 0.1, (2 * 3 * s + 1, 3))
