@@ -24,15 +24,15 @@ part of the digest.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import os
 import types
 import weakref
-from pathlib import Path
 
-#: LLVM's optimisation level for the kernels when ``$NUMBA_OPT`` is not set (module docstring).
-OPT_LEVEL = "1"
+from flightstack.kcache import OPT_LEVEL, cache_base, source_digest
+
+__all__ = ["OPT_LEVEL", "available", "cache_base", "compile_modules", "compile_progress",
+           "plain_functions", "source_digest"]
 
 if "NUMBA_OPT" not in os.environ:
     os.environ["NUMBA_OPT"] = OPT_LEVEL   # read by numba at import, or at its next reload
@@ -49,26 +49,6 @@ except ImportError:  # pragma: no cover - exercised only on broken installs
 def available() -> bool:
     """True when numba can be imported."""
     return numba is not None
-
-
-def cache_base() -> Path:
-    """The folder under which every source digest gets its numba cache."""
-    for var in ("FLIGHTSTACK_CACHE_DIR", "NUMBA_CACHE_DIR"):
-        if os.environ.get(var):
-            return Path(os.environ[var])
-    xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(xdg) / "flightstack" / "numba"
-
-
-def source_digest(mods: list[types.ModuleType]) -> str:
-    """SHA-256 (hex, 16 digits) over numba's version and optimisation level and the source
-    bytes of ``mods``."""
-    opt = int(numba.config.OPT) if numba is not None else "-"
-    h = hashlib.sha256(f"numba {getattr(numba, '__version__', '-')} opt {opt}\n".encode())
-    for m in sorted(mods, key=lambda m: m.__name__):
-        h.update(m.__name__.encode() + b"\n")
-        h.update(Path(m.__file__).read_bytes())
-    return h.hexdigest()[:16]
 
 
 def _defined_functions(mods: list[types.ModuleType]) -> dict[tuple[str, str], types.FunctionType]:

@@ -185,6 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing key file of the ground-station link (64 hex "
                         "digits, mode 0600; default: the scenario's firmware.gcs_key, else "
                         "unsigned)")
+    v.add_argument("--core-module", metavar="FILE",
+                   help="the firmware core built ahead of time (`run` builds it and passes it; "
+                        "default: numba's JIT compiles the core)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")
@@ -414,7 +417,7 @@ def _child(args: argparse.Namespace) -> int:
     return vehicle_main(scn, args.id, args.out, duration_s=args.duration, noise=args.noise,
                         zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
                         params_file=args.params, bus_mode=args.bus, bus_key=args.bus_key,
-                        gcs_key=args.gcs_key)
+                        gcs_key=args.gcs_key, core_module=args.core_module)
 
 
 def stop_in_chain(exc: BaseException | None) -> bool:

@@ -56,6 +56,7 @@ from comms.hil import (
     hil_command_as_sent,
     speed_from_hil_command,
 )
+from flightstack import aot
 from flightstack import fwcore as fc
 from flightstack.autopilot import ON_GROUND_VZ_M_S, ON_GROUND_Z_M, Autopilot, Mode, Snapshot
 from flightstack.chunklog import BoundedEvents, ChunkedLog
@@ -69,7 +70,7 @@ from flightstack.distributed import (
 )
 from flightstack.errors import ConfigError
 from flightstack.estimator import AttitudeFilter, PositionVelocityKF
-from flightstack.kernels import Kernel, entry_point
+from flightstack.kernels import Kernel, entry_point, firmware_kernel
 from flightstack.observers import ForceObserverState, TorqueObserverState
 from flightstack.params import param_specs
 from flightstack.paramtable import ParamTable
@@ -190,11 +191,17 @@ class LoopCounters:
     neighbour_lost: int = 0     # neighbour-steps flown with the neighbour on its slot
 
 
+def _is_compiled(kern: Kernel) -> bool:
+    """True when ``kern``'s functions are numba dispatchers (not the plain Python ones)."""
+    return hasattr(kern.firmware_core_step, "overloads")
+
+
 class Firmware(ChunkedLog):
     """Controller state of vehicle ``vehicle_id`` and its step (see the module docstring)."""
 
-    def __init__(self, scn, vehicle_id: int, kern: Kernel, *, noise: bool,
-                 duration_s: float | None = None, stages: bool = False) -> None:
+    def __init__(self, scn, vehicle_id: int, kern: Kernel | None, *, noise: bool,
+                 duration_s: float | None = None, stages: bool = False,
+                 core_module: aot.CoreModule | None = None) -> None:
         built = vehicle_setup(scn, duration_s=duration_s)
         cfg = built   # the vehicle and grid fields (mass, inertia, g, dt_control, ...)
         state0, plant, apf, afr, n_log = (built.state0, built.plant, built.apf, built.airframe,
@@ -210,7 +217,7 @@ class Firmware(ChunkedLog):
         if not 0 <= i < n:
             raise ConfigError("--id", "id", i, f"must be in 0..{n - 1} for this scenario")
         fw = scn.firmware
-        self.i, self.n, self.kern = i, n, kern
+        self.i, self.n, self._kern = i, n, kern
         # noisy sensors (the caller knows what feeds this vehicle): observers low-passed
         self.noise = bool(noise)
         self.fw = fw
@@ -320,6 +327,11 @@ class Firmware(ChunkedLog):
         self.stages = bool(stages)
         self.core = self._make_core()
         self._leader_in_core: LeaderMsg | None = None
+        #: the ahead-of-time core (flightstack.aot) the core entries come from when its
+        #: fingerprint is the arguments' (else numba's JIT: ``core_source`` says which)
+        self.core_module = core_module
+        self.core_source = ""
+        self.core_module_refused = ""
         self._core_entry = None
         self._core_entry_version = -1
         if not self.stages:
@@ -626,20 +638,44 @@ class Firmware(ChunkedLog):
         self.counters.steps += 1
         return st.controls.copy(), msg
 
+    @property
+    def kern(self) -> Kernel:
+        """The kernel set: the one given, else (None: a vehicle flying the ahead-of-time core)
+        the compiled firmware kernels, imported (numba) when first asked for."""
+        if self._kern is None:
+            self._kern = firmware_kernel(True)
+        return self._kern
+
+    def core_arguments(self) -> tuple[tuple, tuple]:
+        """The arguments of the core step and of the Kalman propagation (this step's arrays)."""
+        st = self.core
+        kf_x, kf_P = self.kf.arrays()  # noqa: N806
+        return ((st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p, self.tobs_p,
+                 self.pos_p, self.att_p, self.saf_p, self.out_p), (st, kf_x, kf_P, self.g))
+
     def _core_entries(self) -> tuple:
-        """The compiled entries of the core step and of the Kalman propagation alone, for the
-        arguments' types: both compiled at the first step (a ``run`` compiles in its warm-up
-        flight, before the vehicles start: a kernel compiled later, at the first GPS fix,
-        stalled the lockstep), taken again when the parameters' NamedTuples are rebuilt (their
-        types may differ)."""
+        """The compiled entries of the core step and of the Kalman propagation, for the
+        arguments' types: the ahead-of-time module's when it was built for them, else numba's
+        (compiled at the first step: a ``run`` compiles in its warm-up flight, before the
+        vehicles start: a kernel compiled later, at the first GPS fix, stalled the lockstep).
+        Taken again when the parameters' NamedTuples are rebuilt (their types may differ)."""
         if self._core_entry_version != self._params_version:
-            st, kern = self.core, self.kern
-            kf_x, kf_P = self.kf.arrays()  # noqa: N806
-            self._core_entry = (
-                entry_point(kern.firmware_core_step,
-                            (st, kf_x, kf_P, self.plant1, self.vcfg, self.apf, self.fobs_p,
-                             self.tobs_p, self.pos_p, self.att_p, self.saf_p, self.out_p)),
-                entry_point(kern.kf_propagate, (st, kf_x, kf_P, self.g)))
+            core_args, kf_args = self.core_arguments()
+            mod = self.core_module
+            if mod is not None and self._kern is not None and not _is_compiled(self._kern):
+                mod = None   # a plain kernel set asks for the Python core (the reference)
+            fp = aot.core_fingerprint(core_args, kf_args) if mod is not None else ""
+            if mod is not None and mod.fingerprint == fp:
+                self._core_entry = (mod.firmware_core_step, mod.kf_propagate)
+                self.core_source = f"ahead of time ({mod.path.name})"
+            else:
+                if mod is not None:
+                    self.core_module_refused = (f"{mod.path.name} was built for other argument "
+                                                "types; numba's JIT compiles the core instead")
+                kern = self.kern
+                self._core_entry = (entry_point(kern.firmware_core_step, core_args),
+                                    entry_point(kern.kf_propagate, kf_args))
+                self.core_source = "jit" if _is_compiled(kern) else "python"
             self._core_entry_version = self._params_version
         return self._core_entry
 
@@ -925,13 +961,13 @@ class Firmware(ChunkedLog):
 class VehicleCore:
     """The firmware behind its HIL codec and its autopilot: bytes in, bytes and bus messages out."""
 
-    def __init__(self, scn, vehicle_id: int, kern: Kernel, *, noise: bool,
+    def __init__(self, scn, vehicle_id: int, kern: Kernel | None, *, noise: bool,
                  duration_s: float | None = None, wait_gcs: bool = False,
-                 stages: bool = False) -> None:
+                 stages: bool = False, core_module: aot.CoreModule | None = None) -> None:
         sp = scn.sitl
         tangent = LocalTangent(sp.home_lat_deg, sp.home_lon_deg, sp.home_alt_m)
         self.firmware = Firmware(scn, vehicle_id, kern, duration_s=duration_s, noise=noise,
-                                 stages=stages)
+                                 stages=stages, core_module=core_module)
         self.decoder = HilDecoder(tangent)
         self.encoder = ActuatorEncoder(vehicle_id)
         armed = bool(scn.firmware.arm_at_start) and not wait_gcs

@@ -5,14 +5,13 @@ chain (``flightstack sim``) and the SITL compile them all. ``FIRMWARE_KERNEL_MOD
 part a vehicle's firmware runs: no plant (``sitl.dynamics``) and no coupled chain
 (``flightstack.chain``, which steps the plant), so the firmware compiles and flies without the
 ``sitl`` package. Modules are named as strings and imported when compiled, so importing this
-module imports no kernel.
+module imports no kernel, and it imports numba (:mod:`flightstack.accel`) only when a kernel
+set is asked for: a vehicle flying the ahead-of-time core (:mod:`flightstack.aot`) never does.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-
-from flightstack import accel
 
 #: Every kernel module (shared namespace when compiled: function names are unique across it).
 KERNEL_MODULES = [
@@ -71,6 +70,8 @@ _COMPILED: dict[tuple[str, ...], Kernel] = {}
 
 def kernel(compiled: bool = True, modules: list[str] | None = None) -> Kernel:
     """The functions of ``modules`` (default: all), compiled (cached on disk by numba) or plain."""
+    from flightstack import accel   # imports numba
+
     names = list(KERNEL_MODULES if modules is None else modules)
     if not compiled:
         return Kernel(accel.plain_functions(names))

@@ -213,7 +213,7 @@ def load_record(npz: str | Path) -> dict[str, np.ndarray] | None:
 
 #: Top-level packages whose modules in a child process :func:`loaded_modules` reports (the
 #: children import matplotlib not at all, scipy and filterpy in part: flightstack.leanimports).
-WATCHED_PACKAGES = ("scipy", "matplotlib", "filterpy")
+WATCHED_PACKAGES = ("scipy", "matplotlib", "filterpy", "numba", "llvmlite")
 
 #: At most this many module names of a watched package are listed (the count is exact).
 WATCHED_NAMES_MAX = 40

@@ -18,7 +18,7 @@ from sitl.core import SitlCore
 
 
 def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
-           progress=None, signals=None, stages: bool = False):
+           progress=None, signals=None, stages: bool = False, core_module=None):
     """Fly ``scn`` through the firmware path in one process.
 
     Returns ``(sitl_core, vehicle_cores, info)``; ``progress(t_s)`` is called now and then.
@@ -26,14 +26,15 @@ def replay(scn, *, duration_s: float | None = None, noise: bool | None = None,
     and a stop signal ends it before the next world step: ``info["stopped"]`` is then the
     signal's name (else None). A signal while numba compiles raises KeyboardInterrupt.
     ``stages``: the firmware runs its Python stages (the reference) instead of the compiled
-    core (:mod:`flightstack.fwcore`).
+    core (:mod:`flightstack.fwcore`). ``core_module``: the core built ahead of time
+    (:mod:`flightstack.aot`) the vehicles fly, as `run`'s vehicle processes do.
     """
     import contextlib
     kern = firmware_kernel(True)   # what each vehicle process compiles (no plant, no chain)
     sitl = SitlCore(scn, duration_s=duration_s, noise=noise)
     # the vehicles' sensors are as noisy as the SITL makes them
     vehicles = [VehicleCore(scn, i, kern, duration_s=duration_s, noise=sitl.world.noise,
-                            stages=stages) for i in range(sitl.n)]
+                            stages=stages, core_module=core_module) for i in range(sitl.n)]
 
     def tick(s: SitlCore) -> None:
         if s.world.k % 500 == 0:

@@ -46,6 +46,9 @@ from flightstack.record import (
 from flightstack.telemetry import check_out_dir as _check_out_dir
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ, TRUTH_REC
 
+#: ``0``: the vehicles fly numba's JIT core, not the one built ahead of time (flightstack.aot).
+AOT_ENV = "FLIGHTSTACK_AOT"
+
 #: The per-run swarm key `run` draws when none is given (hex, mode 0600; docs/security.md).
 BUS_KEY = "bus.key"
 #: What `run` writes first into the run folder: the scenario file, the vehicles and how to
@@ -154,6 +157,39 @@ def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
     elif text:
         print(f"  simulator kernels, in a second process: {text}", file=sys.stderr,
               flush=True)
+
+
+def _firmware_core(scn, noise: bool | None, progress: bool):
+    """The vehicles' firmware core: built ahead of time (:mod:`flightstack.aot`; its callees
+    compile with numba first, reported by the caller's progress) and returned, or, when it
+    cannot be built or ``$FLIGHTSTACK_AOT`` is ``0``, compiled by numba's JIT here (the
+    vehicles load it from numba's cache) and None returned."""
+    from flightstack import aot
+    from flightstack.firmware import VehicleCore
+    from flightstack.kernels import firmware_kernel
+
+    noisy = bool(scn.sitl.noise if noise is None else noise)
+    if os.environ.get(AOT_ENV, "1") != "0":
+        fw = VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy,
+                         stages=True).firmware
+        core_args, kf_args = fw.core_arguments()
+        try:
+            found = aot.find(core_args, kf_args)
+            if found is not None:
+                return found
+            t0 = time.perf_counter()
+            mod = aot.build(fw.kern, core_args, kf_args)
+            if progress:
+                print(f"  firmware core built ahead of time in {time.perf_counter() - t0:.1f} "
+                      f"s: {mod.path.name} (the vehicles load it without numba)",
+                      file=sys.stderr, flush=True)
+            return mod
+        except RuntimeError as exc:
+            if progress:
+                print(f"  the firmware core was not built ahead of time ({exc}); the vehicles "
+                      "load numba's JIT core", file=sys.stderr, flush=True)
+    VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy)
+    return None
 
 
 def _spawn(cmd: list[str], log, env: dict[str, str]) -> subprocess.Popen:
@@ -559,24 +595,21 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             # compiles every kernel the children call; deferred: a signal raises only while
             # numba compiles, never in a compiled call (record.CommandSignals). The
             # simulator's kernels compile in a second process meanwhile (both cores), the
-            # firmware's here; the 10 ms replay then loads them all (and compiles any left)
+            # firmware's here (its core built ahead of time: _firmware_core); the 10 ms
+            # replay then loads them all (and compiles any left)
             with compiling(progress) as comp, sigs.deferred():
                 import tempfile
-
-                from flightstack.firmware import VehicleCore
-                from flightstack.kernels import firmware_kernel
 
                 with tempfile.TemporaryFile() as aside_log:
                     aside = _compile_aside(scn, noise, _child_env(), aside_log)
                     try:
-                        VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=bool(
-                            scn.sitl.noise if noise is None else noise))
+                        core_module = _firmware_core(scn, noise, progress)
                     except BaseException:   # interrupted (or failed): the aside stops too
                         aside.kill()
                         aside.wait()
                         raise
                     _join_aside(aside, aside_log, progress)
-                replay(scn, duration_s=0.01, noise=noise)
+                replay(scn, duration_s=0.01, noise=noise, core_module=core_module)
             stage = "starting the processes"
             extra = []
             if duration_s is not None:
@@ -590,6 +623,8 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                 ["--ground"] if wait_gcs else [])
             veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + [
                 "--bus", bus_mode, "--bus-key", str(key_file)]
+            if core_module is not None:
+                veh_extra += ["--core-module", str(core_module.path)]
             if params_file:
                 veh_extra += ["--params", str(Path(params_file).resolve())]
             if gcs_key is not None:

@@ -31,6 +31,7 @@ from comms.bus import Bus
 from comms.busconfig import client_config, config_from_file, loopback_peer_config
 from comms.buskey import read_key_file
 from comms.gcs import GcsLink, read_gcs_key_file
+from flightstack import aot
 from flightstack.chunklog import LoopTiming
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
@@ -158,8 +159,14 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                  noise: bool | None = None, zenoh_config: str | None = None,
                  peer_timeout_s: float = 120.0, wait_gcs: bool = False,
                  params_file: str | None = None, bus_mode: str | None = None,
-                 bus_key: str | None = None, gcs_key: str | None = None) -> int:
+                 bus_key: str | None = None, gcs_key: str | None = None,
+                 core_module: str | None = None) -> int:
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status.
+
+    ``core_module``: the firmware core built ahead of time (:mod:`flightstack.aot`; `run`
+    builds it and passes its path): this process then imports no numba. A module that does not
+    load, or was built for other argument types, is told in the log and numba's JIT compiles
+    the core instead.
 
     ``bus_key``: the swarm key file; default the scenario's ``firmware.bus_key`` (relative to
     the scenario's folder). Without either the vehicle refuses to start (ConfigError).
@@ -189,13 +196,24 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         signing = read_gcs_key_file(gcs_key_path) if gcs_key_path else None
         info["gcs_key"] = ({"path": str(gcs_key_path), "fingerprint": signing.fingerprint}
                            if signing else None)
-        kern = firmware_kernel(True)
+        mod = None
+        if core_module:
+            try:
+                mod = aot.load(core_module)
+            except (OSError, ImportError, ValueError) as exc:
+                print(f"vehicle {i}: the ahead-of-time core did not load ({exc}); numba's JIT "
+                      "compiles it instead", file=sys.stderr, flush=True)
+        kern = None if mod is not None else firmware_kernel(True)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
         noisy = scn.sitl.noise if noise is None else bool(noise)
         with sigs.deferred():   # compiled kernels inside (record.StopSignals)
             core = VehicleCore(scn, i, kern, duration_s=duration_s, noise=noisy,
-                               wait_gcs=wait_gcs)
+                               wait_gcs=wait_gcs, core_module=mod)
         fw = core.firmware
+        info["core"] = fw.core_source
+        if fw.core_module_refused:
+            info["core_refused"] = fw.core_module_refused
+            print(f"vehicle {i}: {fw.core_module_refused}", file=sys.stderr, flush=True)
         ap = core.autopilot
         timing = LoopTiming(fw.dt_nominal)
         rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})

@@ -214,7 +214,8 @@ def test_run_children_have_no_matplotlib_and_only_scipys_top_and_blas(tmp_path, 
     vehicle processes end THEN each one's own record of sys.modules (sitl.json,
     vehicle_<i>.json) shows no matplotlib, of scipy only its top package, the deferred
     scipy.linalg (its __init__ not run) and the BLAS extension numba calls; of filterpy (the
-    vehicles) the deferred packages, kalman_filter.py and helpers.py only."""
+    vehicles) the deferred packages, kalman_filter.py and helpers.py only; the vehicles fly
+    the core built ahead of time and import neither numba nor llvmlite."""
     scn = paper_on_ports(tmp_path, REPO, HIL_PORT, BUS_PORT, GCS_PORT)
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "flightstack", "run", "--scenario", str(scn),
@@ -239,3 +240,6 @@ def test_run_children_have_no_matplotlib_and_only_scipys_top_and_blas(tmp_path, 
         else:
             assert m["filterpy_modules"] == VEHICLE_FILTERPY, who
             assert set(FILTERPY_DEFERRED) <= set(m["deferred"]), who
+            # the core built ahead of time (flightstack.aot): no numba, no LLVM
+            assert info["core"].startswith("ahead of time"), who
+            assert m["numba"] == 0 and m["llvmlite"] == 0, who

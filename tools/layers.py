@@ -4,7 +4,7 @@ Layers, bottom to top (docs/architecture.md "Layers"); a module may import its o
 the layers below, never above:
 
 0. ``kernel``     pure math, numpy only (kernel-compatible, compiled by numba)
-1. ``compile``    the kernel list and the numba compile step
+1. ``compile``    the kernel list, the numba compile step, the core built ahead of time
 2. ``config``     scenario, vehicle file, expressions, parameters, errors, kernel parameters
 3. ``codec``      frames, MAVLink dialect and HIL codec, bus frame (bytes <-> values, no I/O)
 4. ``core``       the firmware and the simulator (each behind its codec, no I/O)
@@ -53,6 +53,8 @@ MODULES: dict[str, tuple[str, str | None]] = {
     # 1 compile
     "flightstack.accel": ("compile", None),
     "flightstack.kernels": ("compile", None),
+    "flightstack.kcache": ("compile", None),
+    "flightstack.aot": ("compile", FIRMWARE),
     # 2 config
     "flightstack.leanimports": ("config", None),
     "flightstack.errors": ("config", None),
