@@ -11,7 +11,9 @@ and helper library linked in. Loading it needs numpy only.
 - :func:`build` (imports numba; needs a C compiler) compiles the module for the argument types
   of a :class:`flightstack.firmware.Firmware`'s core and caches it on disk.
 - :func:`find` and :func:`load` (numba-free) give it back: a vehicle started by
-  ``flightstack run`` gets the path (``--core-module``) from the parent, which built it.
+  ``flightstack run`` gets the path (``--core-module``) from the parent, which built it; one
+  started by hand finds the cached module for its core's types. ``$FLIGHTSTACK_AOT=0`` turns
+  all of it off (numba's JIT core everywhere).
 - :func:`type_fingerprint` describes argument types as numba types them (numpy dtype,
   dimensions, layout, writeable; NamedTuple class and fields; bool / int / float), in
   plain Python. A module is used only for arguments with its fingerprint: the compiled wrapper
@@ -51,6 +53,9 @@ from flightstack import kcache
 #: Bumped when what is built changes (exports, compiler options): part of the cache key.
 FORMAT = 1
 
+#: ``0`` in the environment: no module is built or used; numba's JIT compiles the core.
+AOT_ENV = "FLIGHTSTACK_AOT"
+
 #: The kernel functions the module exports (by the same names).
 EXPORTS = ("firmware_core_step", "kf_propagate")
 
@@ -65,6 +70,11 @@ class CoreModule(NamedTuple):
     fingerprint: str
     firmware_core_step: object
     kf_propagate: object
+
+
+def enabled() -> bool:
+    """False when ``$FLIGHTSTACK_AOT`` is ``0`` (every process of a run inherits it)."""
+    return os.environ.get(AOT_ENV, "1").strip() != "0"
 
 
 def type_fingerprint(value) -> str:
@@ -162,6 +172,8 @@ def load(path: str | os.PathLike) -> CoreModule:
 
 def find(core_args: tuple, kf_args: tuple) -> CoreModule | None:
     """The cached module for these arguments' types, loaded; None when none is built."""
+    if not enabled():
+        return None
     fp = core_fingerprint(core_args, kf_args)
     path = module_path(fp)
     if not path.exists():

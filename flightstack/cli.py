@@ -187,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "unsigned)")
     v.add_argument("--core-module", metavar="FILE",
                    help="the firmware core built ahead of time (`run` builds it and passes it; "
-                        "default: numba's JIT compiles the core)")
+                        "default: the one cached for this vehicle's core, else numba's JIT "
+                        "compiles the core)")
     sensors(v)
 
     ro = sub.add_parser("router", help="a Zenoh router for swarms across machines")

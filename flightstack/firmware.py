@@ -640,8 +640,9 @@ class Firmware(ChunkedLog):
 
     @property
     def kern(self) -> Kernel:
-        """The kernel set: the one given, else (None: a vehicle flying the ahead-of-time core)
-        the compiled firmware kernels, imported (numba) when first asked for."""
+        """The kernel set: the one given, else (None: the ahead-of-time core when one is given
+        or cached for the core's argument types) the compiled firmware kernels, imported
+        (numba) when first asked for."""
         if self._kern is None:
             self._kern = firmware_kernel(True)
         return self._kern
@@ -664,6 +665,8 @@ class Firmware(ChunkedLog):
             mod = self.core_module
             if mod is not None and self._kern is not None and not _is_compiled(self._kern):
                 mod = None   # a plain kernel set asks for the Python core (the reference)
+            if mod is None and self._kern is None:   # the cached module for these types, if
+                mod = aot.find(core_args, kf_args)  # one is built (numba-free)
             fp = aot.core_fingerprint(core_args, kf_args) if mod is not None else ""
             if mod is not None and mod.fingerprint == fp:
                 self._core_entry = (mod.firmware_core_step, mod.kf_propagate)

@@ -70,7 +70,7 @@ _COMPILED: dict[tuple[str, ...], Kernel] = {}
 
 def kernel(compiled: bool = True, modules: list[str] | None = None) -> Kernel:
     """The functions of ``modules`` (default: all), compiled (cached on disk by numba) or plain."""
-    from flightstack import accel   # imports numba
+    from flightstack import accel  # imports numba
 
     names = list(KERNEL_MODULES if modules is None else modules)
     if not compiled:

@@ -46,9 +46,6 @@ from flightstack.record import (
 from flightstack.telemetry import check_out_dir as _check_out_dir
 from sitl.server import SITL_JSON, STATUS_JSON, TRUTH_NPZ, TRUTH_REC
 
-#: ``0``: the vehicles fly numba's JIT core, not the one built ahead of time (flightstack.aot).
-AOT_ENV = "FLIGHTSTACK_AOT"
-
 #: The per-run swarm key `run` draws when none is given (hex, mode 0600; docs/security.md).
 BUS_KEY = "bus.key"
 #: What `run` writes first into the run folder: the scenario file, the vehicles and how to
@@ -169,7 +166,7 @@ def _firmware_core(scn, noise: bool | None, progress: bool):
     from flightstack.kernels import firmware_kernel
 
     noisy = bool(scn.sitl.noise if noise is None else noise)
-    if os.environ.get(AOT_ENV, "1") != "0":
+    if aot.enabled():
         fw = VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy,
                          stages=True).firmware
         core_args, kf_args = fw.core_arguments()

@@ -35,7 +35,6 @@ from flightstack import aot
 from flightstack.chunklog import LoopTiming
 from flightstack.errors import ConfigError
 from flightstack.firmware import VehicleCore
-from flightstack.kernels import firmware_kernel
 from flightstack.paramfile import load_params
 from flightstack.ports import hil_dial_port
 from flightstack.record import (
@@ -164,9 +163,10 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status.
 
     ``core_module``: the firmware core built ahead of time (:mod:`flightstack.aot`; `run`
-    builds it and passes its path): this process then imports no numba. A module that does not
-    load, or was built for other argument types, is told in the log and numba's JIT compiles
-    the core instead.
+    builds it and passes its path); without it the module cached for the core's argument types,
+    if one was built. Flying one, this process imports no numba. A module that does not load,
+    or was built for other argument types, is told in the log, and numba's JIT compiles the
+    core instead (as it does when none is built).
 
     ``bus_key``: the swarm key file; default the scenario's ``firmware.bus_key`` (relative to
     the scenario's folder). Without either the vehicle refuses to start (ConfigError).
@@ -203,7 +203,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
             except (OSError, ImportError, ValueError) as exc:
                 print(f"vehicle {i}: the ahead-of-time core did not load ({exc}); numba's JIT "
                       "compiles it instead", file=sys.stderr, flush=True)
-        kern = None if mod is not None else firmware_kernel(True)
+        kern = None   # the ahead-of-time core if there is one, else numba's (Firmware.kern)
         # the sensors' noise: as told (--noise/--ideal), else the scenario's sitl.noise
         noisy = scn.sitl.noise if noise is None else bool(noise)
         with sigs.deferred():   # compiled kernels inside (record.StopSignals)

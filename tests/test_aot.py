@@ -134,12 +134,16 @@ def test_ahead_of_time_core_flies_the_jit_flight_bit_for_bit(tmp_path, core_modu
 @pytest.mark.slow
 def test_module_is_found_again_and_sidecar_says_what_it_is(core_module):
     """GIVEN the built module THEN the cache gives it back for the same argument types, under
-    the firmware kernels' source digest, with a sidecar naming its fingerprint and exports."""
+    the firmware kernels' source digest, with a sidecar naming its fingerprint and exports; a
+    firmware given no kernel set and no module (a vehicle started by hand) flies it."""
     from flightstack.firmware import Firmware
 
     fw = Firmware(load_scenario("paper"), 2, None, noise=True, duration_s=0.01, stages=True)
     found = aot.find(*fw.core_arguments())
     assert found is not None and found.path == core_module.path
+    fw2 = Firmware(load_scenario("paper"), 1, None, noise=True, duration_s=0.01)
+    assert fw2.core_source == f"ahead of time ({core_module.path.name})"
+    assert fw2._kern is None   # numba's kernels never asked for
     assert core_module.path.is_relative_to(kcache.cache_base() / aot.firmware_digest())
     side = json.loads(core_module.path.with_name(
         core_module.path.name.split(".")[0] + ".json").read_text())
@@ -205,3 +209,15 @@ def test_load_refuses_what_is_not_a_built_module(tmp_path, monkeypatch):
     path.write_bytes(b"not an ELF file")
     path.with_name(path.name.split(".")[0] + ".json").write_text(json.dumps({"fingerprint": fp}))
     assert aot.find(core_args, kf_args) is None
+
+
+@pytest.mark.slow
+def test_environment_turns_it_off(core_module, monkeypatch):
+    """GIVEN the built module and FLIGHTSTACK_AOT=0 THEN nothing finds it and a firmware given
+    no kernel set flies numba's JIT core."""
+    from flightstack.firmware import Firmware
+
+    monkeypatch.setenv(aot.AOT_ENV, "0")
+    fw = Firmware(load_scenario("paper"), 1, None, noise=True, duration_s=0.01)
+    assert aot.find(*fw.core_arguments()) is None
+    assert fw.core_source == "jit"
