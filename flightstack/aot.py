@@ -43,6 +43,7 @@ import sysconfig
 import tempfile
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -185,10 +186,21 @@ def find(core_args: tuple, kf_args: tuple) -> CoreModule | None:
     return mod if mod.fingerprint == fp else None
 
 
+def _import_pycc():
+    """``numba.pycc`` (its CC class and compiler probe). numba marks the module "pending
+    deprecation" since 0.57, its replacement not yet released: the warning is silenced here,
+    and a numba without it makes :func:`compiler_missing` say so (the JIT core flies)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*pycc.*", category=Warning)
+        from numba.pycc import CC
+        from numba.pycc.platform import external_compiler_works
+    return CC, external_compiler_works
+
+
 def compiler_missing() -> str | None:
     """Why a module cannot be built here (no numba.pycc, no working C compiler), else None."""
     try:
-        from numba.pycc.platform import external_compiler_works
+        _, external_compiler_works = _import_pycc()
     except ImportError as exc:
         return f"numba's ahead-of-time compiler is not available ({exc})"
     if not external_compiler_works():
@@ -209,7 +221,8 @@ def build(kern, core_args: tuple, kf_args: tuple) -> CoreModule:
     if why:
         raise RuntimeError(why)
     import numba
-    from numba.pycc import CC
+
+    CC, _ = _import_pycc()
 
     fp = core_fingerprint(core_args, kf_args)
     path = module_path(fp)

@@ -221,3 +221,17 @@ def test_environment_turns_it_off(core_module, monkeypatch):
     fw = Firmware(load_scenario("paper"), 1, None, noise=True, duration_s=0.01)
     assert aot.find(*fw.core_arguments()) is None
     assert fw.core_source == "jit"
+
+
+def test_no_c_compiler_is_a_clear_refusal(tmp_path, monkeypatch):
+    """GIVEN an empty cache and a C compiler that does not exist (CC) THEN build refuses with
+    the reason before compiling anything (`run` then says so and flies numba's JIT core)."""
+    from flightstack.firmware import Firmware
+
+    monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    fw = Firmware(load_scenario("paper"), 0, firmware_kernel(False), noise=False,
+                  duration_s=0.01)
+    with pytest.raises(RuntimeError, match="no working C compiler"):
+        aot.build(fw.kern, *fw.core_arguments())
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("*.so"))
