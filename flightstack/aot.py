@@ -197,6 +197,77 @@ def _import_pycc():
     return CC, external_compiler_works
 
 
+#: The core's callee compiled in a second process during `run`'s first warm-up (the largest:
+#: ~9 of the core's ~23 s of numba compiling; docs/performance.md).
+ASIDE_CALLEES = ("vehicle_position_step",)
+
+
+def traced_callees(core_args: tuple) -> dict[str, list[tuple]]:
+    """``{name: [argument values, one per distinct type fingerprint]}`` of the kernel functions
+    :func:`flightstack.fwcore.firmware_core_step` calls directly, from two steps of the plain
+    (Python) core on copies of ``core_args``' writeable arrays (a first step, then a position
+    step with the Kalman propagation), run over a copy of the module's globals whose kernel
+    functions record their arguments (nothing of the module is changed).
+
+    numba types a compiled call's arguments from the caller's code, the same types for every
+    value; compiling a callee for these values' types ahead of the caller puts the caller's
+    signature in numba's cache when the two typings agree (tests/test_aot.py checks that they
+    do for :data:`ASIDE_CALLEES`), and costs nothing else when they do not."""
+    import types
+
+    from flightstack import fwcore as fc
+
+    seen: dict[str, dict[str, tuple]] = {}
+    glob = dict(vars(fc))
+
+    def recorder(name: str, f):
+        def call(*args):
+            seen.setdefault(name, {}).setdefault(type_fingerprint(args), args)
+            return f(*args)
+        return call
+
+    code = fc.firmware_core_step.__code__
+    for name in code.co_names:
+        f = glob.get(name)
+        if isinstance(f, types.FunctionType) and f.__module__.split(".")[0] in (
+                "flightstack", "mixers"):
+            glob[name] = recorder(name, f)
+    step = types.FunctionType(code, glob, code.co_name)
+    args = _copy_writeable(core_args)
+    st = args[0]
+    st.scal[fc.S_DT] = st.scal[fc.S_KF_DT] = 0.002
+    for first in (1, 0):
+        st.flags[:] = 0
+        st.flags[fc.F_FIRST], st.flags[fc.F_PREDICT] = first, 1 - first
+        st.flags[fc.F_POSITION] = st.flags[fc.F_FORMATION] = st.flags[fc.F_ARMED] = 1
+        with np.errstate(all="ignore"):
+            step(*args)
+    return {name: list(v.values()) for name, v in seen.items()}
+
+
+def _copy_writeable(value):
+    """``value`` with every writeable array copied (read-only ones kept: a copy would be
+    writeable, another numba type), tuples and NamedTuples rebuilt around them."""
+    if isinstance(value, np.ndarray):
+        return value.copy() if value.flags.writeable else value
+    if isinstance(value, tuple):
+        items = [_copy_writeable(v) for v in value]
+        return tuple(items) if type(value) is tuple else type(value)(*items)
+    return value
+
+
+def compile_callees(kern, traced: dict[str, list[tuple]], names) -> list[str]:
+    """Compile (or load) the kernel functions ``names`` of ``kern`` for the traced argument
+    types (:func:`traced_callees`); returns the names compiled for."""
+    done = []
+    for name in names:
+        disp = getattr(kern, name)
+        for args in traced.get(name, []):
+            disp.compile(tuple(disp.typeof_pyval(a) for a in args))
+            done.append(name)
+    return done
+
+
 def compiler_missing() -> str | None:
     """Why a module cannot be built here (no numba.pycc, no working C compiler), else None."""
     try:

@@ -110,10 +110,30 @@ def warm_simulator(scenario_path: str, noise: bool | None) -> None:
         sitl.end_step()
 
 
+def warm_core_callees(scenario_path: str, noise: bool | None, marker: str) -> None:
+    """Compile (or load) the firmware core's callees :data:`flightstack.aot.ASIDE_CALLEES` for
+    the types the core calls them with (:func:`flightstack.aot.traced_callees`), then create
+    the file ``marker``: the parent compiles the core's other callees meanwhile and the core
+    once the marker is there, finding these in numba's cache."""
+    from flightstack import aot
+    from flightstack.firmware import Firmware
+    from flightstack.kernels import firmware_kernel
+    from flightstack.scenario import load_scenario
+
+    scn = load_scenario(scenario_path)
+    noisy = bool(scn.sitl.noise if noise is None else noise)
+    fw = Firmware(scn, 0, firmware_kernel(True), noise=noisy, duration_s=0.01, stages=True)
+    core_args, kf_args = fw.core_arguments()
+    if aot.find(core_args, kf_args) is None:   # else the core needs no compiling
+        aot.compile_callees(fw.kern, aot.traced_callees(core_args), aot.ASIDE_CALLEES)
+    Path(marker).touch()
+
+
 def _warm_simulator_main() -> None:
-    """``python -P -c ...`` entry of :func:`_compile_aside`: argv = scenario, noise (1/0/-);
-    prints ``compiled N of M kernel functions in S s`` when numba compiled (nothing when all
-    came from the cache)."""
+    """``python -P -c ...`` entry of :func:`_compile_aside`: argv = scenario, noise (1/0/-),
+    and a marker file: the core's :data:`flightstack.aot.ASIDE_CALLEES` first
+    (:func:`warm_core_callees`), then the simulator's kernels; prints ``compiled N of M kernel
+    functions in S s`` when numba compiled (nothing when all came from the cache)."""
     import io
 
     from flightstack import accel
@@ -121,22 +141,40 @@ def _warm_simulator_main() -> None:
     path, noise = sys.argv[1], {"1": True, "0": False, "-": None}[sys.argv[2]]
     out = io.StringIO()
     with accel.compile_progress(stream=out):   # reports nothing without numba
+        if len(sys.argv) > 3:
+            warm_core_callees(path, noise, sys.argv[3])
         warm_simulator(path, noise)
     summary = [ln for ln in out.getvalue().splitlines() if ln.strip().startswith("compiled ")]
     if summary:
         print(summary[-1].strip(), flush=True)
 
 
-def _compile_aside(scn, noise: bool | None, env: dict[str, str], log) -> subprocess.Popen:
-    """Start the simulator's kernels compiling in a second process (the first run's warm-up
-    uses both cores: this process compiles the firmware's meanwhile)."""
+def _compile_aside(scn, noise: bool | None, env: dict[str, str], log,
+                   marker: Path) -> subprocess.Popen:
+    """Start the firmware core's largest callee (:func:`warm_core_callees`, then ``marker``)
+    and the simulator's kernels compiling in a second process (the first run's warm-up uses
+    both cores: this process compiles the rest of the firmware's meanwhile)."""
     flag = "-" if noise is None else ("1" if noise else "0")
     return subprocess.Popen(
         [sys.executable, "-P", "-c",
          "from flightstack.run import _warm_simulator_main; _warm_simulator_main()",
-         str(scn.path), flag],
+         str(scn.path), flag, str(marker)],
         stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
         start_new_session=True)
+
+
+#: How long the core waits for the second process's callees (s); then it compiles them itself.
+ASIDE_WAIT_S = 300.0
+
+
+def _wait_aside(proc: subprocess.Popen | None, marker: Path | None) -> None:
+    """Until the second process has made ``marker`` (its callees are in numba's cache), has
+    ended, or :data:`ASIDE_WAIT_S` passed."""
+    if proc is None or marker is None:
+        return
+    deadline = time.monotonic() + ASIDE_WAIT_S
+    while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
 
 
 def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
@@ -156,24 +194,30 @@ def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
               flush=True)
 
 
-def _firmware_core(scn, noise: bool | None, progress: bool):
+def _firmware_core(scn, noise: bool | None, progress: bool,
+                   aside: subprocess.Popen | None = None, marker: Path | None = None):
     """The vehicles' firmware core: built ahead of time (:mod:`flightstack.aot`; its callees
     compile with numba first, reported by the caller's progress) and returned, or, when it
     cannot be built or ``$FLIGHTSTACK_AOT`` is ``0``, compiled by numba's JIT here (the
-    vehicles load it from numba's cache) and None returned."""
+    vehicles load it from numba's cache) and None returned. The core's direct callees compile
+    first, but for :data:`flightstack.aot.ASIDE_CALLEES`, which the second process ``aside``
+    compiles meanwhile (:func:`_wait_aside`)."""
     from flightstack import aot
     from flightstack.firmware import VehicleCore
     from flightstack.kernels import firmware_kernel
 
     noisy = bool(scn.sitl.noise if noise is None else noise)
+    fw = VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy,
+                     stages=True).firmware
+    core_args, kf_args = fw.core_arguments()
+    found = aot.find(core_args, kf_args)
+    if found is not None:
+        return found
+    traced = aot.traced_callees(core_args)
+    aot.compile_callees(fw.kern, traced, [n for n in traced if n not in aot.ASIDE_CALLEES])
+    _wait_aside(aside, marker)
     if aot.enabled():
-        fw = VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy,
-                         stages=True).firmware
-        core_args, kf_args = fw.core_arguments()
         try:
-            found = aot.find(core_args, kf_args)
-            if found is not None:
-                return found
             t0 = time.perf_counter()
             mod = aot.build(fw.kern, core_args, kf_args)
             if progress:
@@ -597,10 +641,12 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             with compiling(progress) as comp, sigs.deferred():
                 import tempfile
 
-                with tempfile.TemporaryFile() as aside_log:
-                    aside = _compile_aside(scn, noise, _child_env(), aside_log)
+                with tempfile.TemporaryFile() as aside_log, \
+                        tempfile.TemporaryDirectory() as aside_dir:
+                    marker = Path(aside_dir) / "callees"
+                    aside = _compile_aside(scn, noise, _child_env(), aside_log, marker)
                     try:
-                        core_module = _firmware_core(scn, noise, progress)
+                        core_module = _firmware_core(scn, noise, progress, aside, marker)
                     except BaseException:   # interrupted (or failed): the aside stops too
                         aside.kill()
                         aside.wait()

@@ -235,3 +235,28 @@ def test_no_c_compiler_is_a_clear_refusal(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="no working C compiler"):
         aot.build(fw.kern, *fw.core_arguments())
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("*.so"))
+
+
+@pytest.mark.slow
+def test_traced_callee_types_are_the_ones_numba_infers_in_the_core():
+    """GIVEN the core's direct callees traced from the plain core (what `run`'s second process
+    compiles ahead of the core) THEN every traced signature is among the call signatures numba
+    infers compiling the core itself: compiled aside, they are the core's, found in the cache."""
+    import numba
+
+    from flightstack.firmware import Firmware
+
+    kern = firmware_kernel(True)
+    fw = Firmware(load_scenario("paper"), 0, kern, noise=True, duration_s=0.01, stages=True)
+    core_args, _ = fw.core_arguments()
+    traced = aot.traced_callees(core_args)
+    assert set(aot.ASIDE_CALLEES) <= set(traced)
+    assert len(traced) >= 10   # the stages: kinematics, observers, laws, outputs, ...
+    fresh = numba.njit(kern.firmware_core_step.py_func)   # not from the cache: typed here
+    fresh.compile(tuple(fresh.typeof_pyval(a) for a in core_args))
+    cres = next(iter(fresh.overloads.values()))
+    calls = {tuple(s.args) for s in cres.fndesc.calltypes.values() if s is not None}
+    for name, values in traced.items():
+        disp = getattr(kern, name)
+        for args in values:
+            assert tuple(disp.typeof_pyval(a) for a in args) in calls, name
