@@ -194,14 +194,9 @@ def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
               flush=True)
 
 
-def _firmware_core(scn, noise: bool | None, progress: bool,
-                   aside: subprocess.Popen | None = None, marker: Path | None = None):
-    """The vehicles' firmware core: built ahead of time (:mod:`flightstack.aot`; its callees
-    compile with numba first, reported by the caller's progress) and returned, or, when it
-    cannot be built or ``$FLIGHTSTACK_AOT`` is ``0``, compiled by numba's JIT here (the
-    vehicles load it from numba's cache) and None returned. The core's direct callees compile
-    first, but for :data:`flightstack.aot.ASIDE_CALLEES`, which the second process ``aside``
-    compiles meanwhile (:func:`_wait_aside`)."""
+def _firmware_probe(scn, noise: bool | None):
+    """Vehicle 0's firmware (its core not compiled) and the core module cached for its
+    arguments' types (None: none is, or ``$FLIGHTSTACK_AOT`` is ``0``)."""
     from flightstack import aot
     from flightstack.firmware import VehicleCore
     from flightstack.kernels import firmware_kernel
@@ -209,10 +204,23 @@ def _firmware_core(scn, noise: bool | None, progress: bool,
     noisy = bool(scn.sitl.noise if noise is None else noise)
     fw = VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy,
                      stages=True).firmware
+    return fw, aot.find(*fw.core_arguments())
+
+
+def _firmware_core(fw, scn, noise: bool | None, progress: bool,
+                   aside: subprocess.Popen | None = None, marker: Path | None = None):
+    """The vehicles' firmware core (``fw``: :func:`_firmware_probe`'s): built ahead of time
+    (:mod:`flightstack.aot`; its callees compile with numba first, reported by the caller's
+    progress) and returned, or, when it cannot be built or ``$FLIGHTSTACK_AOT`` is ``0``,
+    compiled by numba's JIT here (the vehicles load it from numba's cache) and None returned.
+    The core's direct callees compile first, but for :data:`flightstack.aot.ASIDE_CALLEES`,
+    which the second process ``aside`` compiles meanwhile (:func:`_wait_aside`)."""
+    from flightstack import aot
+    from flightstack.firmware import VehicleCore
+    from flightstack.kernels import firmware_kernel
+
+    noisy = bool(scn.sitl.noise if noise is None else noise)
     core_args, kf_args = fw.core_arguments()
-    found = aot.find(core_args, kf_args)
-    if found is not None:
-        return found
     traced = aot.traced_callees(core_args)
     aot.compile_callees(fw.kern, traced, [n for n in traced if n not in aot.ASIDE_CALLEES])
     _wait_aside(aside, marker)
@@ -641,17 +649,22 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
             with compiling(progress) as comp, sigs.deferred():
                 import tempfile
 
-                with tempfile.TemporaryFile() as aside_log, \
-                        tempfile.TemporaryDirectory() as aside_dir:
-                    marker = Path(aside_dir) / "callees"
-                    aside = _compile_aside(scn, noise, _child_env(), aside_log, marker)
-                    try:
-                        core_module = _firmware_core(scn, noise, progress, aside, marker)
-                    except BaseException:   # interrupted (or failed): the aside stops too
-                        aside.kill()
-                        aside.wait()
-                        raise
-                    _join_aside(aside, aside_log, progress)
+                fw, core_module = _firmware_probe(scn, noise)
+                if core_module is None:   # the core is to be built: both cores compile
+                    with tempfile.TemporaryFile() as aside_log, \
+                            tempfile.TemporaryDirectory() as aside_dir:
+                        marker = Path(aside_dir) / "callees"
+                        aside = _compile_aside(scn, noise, _child_env(), aside_log, marker)
+                        try:
+                            core_module = _firmware_core(fw, scn, noise, progress, aside,
+                                                         marker)
+                        except BaseException:   # interrupted (or failed): the aside stops too
+                            aside.kill()
+                            aside.wait()
+                            raise
+                        _join_aside(aside, aside_log, progress)
+                # the simulator's kernels, loaded (or compiled here when the core was built
+                # already but they were not: an edit of a simulator-side kernel module)
                 replay(scn, duration_s=0.01, noise=noise, core_module=core_module)
             stage = "starting the processes"
             extra = []
