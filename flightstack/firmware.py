@@ -32,7 +32,10 @@ In flight the stages after the attitude estimate run as one compiled call,
 the stages' attributes share: Python keeps the attitude source, the GPS update (filterpy), the
 bus intake, the mode's inputs, the bus message, the status and the log (`Firmware._step_core`).
 ``Firmware(..., stages=True)`` runs the stage methods instead: the reference the core is tested
-against (tests/test_fwcore.py: equal to rounding).
+against (tests/test_fwcore.py: equal to rounding). The compiled call is numba's (``kern``
+compiled) or the same function built ahead of time (:mod:`flightstack.aot`, ``core_module``,
+or with ``kern=None`` the one cached for the core's argument types): bit for bit the same
+(tests/test_aot.py), and loaded without numba.
 """
 
 from __future__ import annotations
