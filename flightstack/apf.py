@@ -431,10 +431,23 @@ def apf_gradient_rates(p_W, v_W, p_t, v_t, obs, v_o, params):
 
 def apf_gradients_row(i, p_W, p_t, obs, params):  # noqa: N803 - frame suffix
     """Row ``i`` of :func:`apf_gradients` (Eq. (16)): ``(grad_F[i], grad_T[i], grad_O[i])``."""
+    f0, f1, f2, t0, t1, t2, o0, o1, o2 = apf_gradients_row_tuple(i, p_W, p_t, obs, params)
+    return np.array([f0, f1, f2]), np.array([t0, t1, t2]), np.array([o0, o1, o2])
+
+
+def apf_gradients_row_tuple(i, p_W, p_t, obs, params):  # noqa: N803 - frame suffix
+    """:func:`apf_gradients_row` as a flat 9-tuple ``(grad_F[i], grad_T[i], grad_O[i])``.
+
+    Hot-loop twin of the array form, kept because the position step
+    (:func:`flightstack.distributed.vehicle_position_step`) reads the row once per vehicle and
+    step and the three (3,) arrays cost an allocation each and their reference counts in every
+    function they pass through (docs/performance.md); the same pair terms added in the same
+    order from the same +0.0 (tests/test_kernel_forms.py).
+    """
     n = p_W.shape[0]
-    g_f = np.zeros(3)
-    g_t = np.zeros(3)
-    g_o = np.zeros(3)
+    f0 = 0.0
+    f1 = 0.0
+    f2 = 0.0
     for j in range(n):
         if j == i:
             continue
@@ -445,34 +458,49 @@ def apf_gradients_row(i, p_W, p_t, obs, params):  # noqa: N803 - frame suffix
             params.d_uav, params.delta_uav, params.kappa_uav)
         # grad_{X_b} U_ab = -grad_{X_a} U_ab                                     (13)
         if j < i:
-            g_f[0] -= g0
-            g_f[1] -= g1
-            g_f[2] -= g2
+            f0 -= g0
+            f1 -= g1
+            f2 -= g2
         else:
-            g_f[0] += g0
-            g_f[1] += g1
-            g_f[2] += g2
+            f0 += g0
+            f1 += g1
+            f2 += g2
     # K_T (X_i - X_t) g_it(||X_i - X_t||)                                       (16)
-    g_t[0], g_t[1], g_t[2] = apf_pair_gradient_tuple(
+    t0, t1, t2 = apf_pair_gradient_tuple(
         p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], 0.0, params.d_leader,
         params.delta_leader, params.kappa_leader)
+    o0 = 0.0
+    o1 = 0.0
+    o2 = 0.0
     for m in range(obs.shape[0]):
         # sum_o K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||                       (16)
         g0, g1, g2 = apf_pair_gradient_tuple(
             p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2], obs[m, 3],
             params.d_obs, params.delta_obs, params.kappa_obs)
-        g_o[0] += g0
-        g_o[1] += g1
-        g_o[2] += g2
-    return g_f, g_t, g_o
+        o0 += g0
+        o1 += g1
+        o2 += g2
+    return f0, f1, f2, t0, t1, t2, o0, o1, o2
 
 
 def apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, v_o, params):  # noqa: N803
     """Row ``i`` of :func:`apf_gradient_rates`: ``(dgrad_F[i], dgrad_T[i], dgrad_O[i])``."""
+    f0, f1, f2, t0, t1, t2, o0, o1, o2 = apf_gradient_rates_row_tuple(i, p_W, v_W, p_t, v_t,
+                                                                      obs, v_o, params)
+    return np.array([f0, f1, f2]), np.array([t0, t1, t2]), np.array([o0, o1, o2])
+
+
+def apf_gradient_rates_row_tuple(i, p_W, v_W, p_t, v_t, obs, v_o, params):  # noqa: N803
+    """:func:`apf_gradient_rates_row` as a flat 9-tuple; ``v_o`` may be a 3-tuple.
+
+    Hot-loop twin of the array form, kept for the reason of :func:`apf_gradients_row_tuple`
+    (the position step's own row, once per vehicle and step); the same pair terms added in the
+    same order from the same +0.0 (tests/test_kernel_forms.py).
+    """
     n = p_W.shape[0]
-    d_f = np.zeros(3)
-    d_t = np.zeros(3)
-    d_o = np.zeros(3)
+    f0 = 0.0
+    f1 = 0.0
+    f2 = 0.0
     for j in range(n):
         if j == i:
             continue
@@ -484,28 +512,31 @@ def apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, v_o, params):  # noqa: N8
             params.d_uav, params.delta_uav, params.kappa_uav)
         # d/dt grad_{X_b} U_ab = -d/dt grad_{X_a} U_ab                           (13)
         if j < i:
-            d_f[0] -= r0
-            d_f[1] -= r1
-            d_f[2] -= r2
+            f0 -= r0
+            f1 -= r1
+            f2 -= r2
         else:
-            d_f[0] += r0
-            d_f[1] += r1
-            d_f[2] += r2
+            f0 += r0
+            f1 += r1
+            f2 += r2
     # d/dt [K_T (X_i - X_t) g_it]
-    d_t[0], d_t[1], d_t[2] = apf_pair_gradient_rate_tuple(
+    t0, t1, t2 = apf_pair_gradient_rate_tuple(
         p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], v_W[i, 0] - v_t[0],
         v_W[i, 1] - v_t[1], v_W[i, 2] - v_t[2], 0.0, params.d_leader, params.delta_leader,
         params.kappa_leader)
+    o0 = 0.0
+    o1 = 0.0
+    o2 = 0.0
     for m in range(obs.shape[0]):
         # d/dt sum_o [K_O (X_i - X_o) g_io(s) s / ||X_i - X_o||]
         r0, r1, r2 = apf_pair_gradient_rate_tuple(
             p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2],
             v_W[i, 0] - v_o[0], v_W[i, 1] - v_o[1], v_W[i, 2] - v_o[2], obs[m, 3],
             params.d_obs, params.delta_obs, params.kappa_obs)
-        d_o[0] += r0
-        d_o[1] += r1
-        d_o[2] += r2
-    return d_f, d_t, d_o
+        o0 += r0
+        o1 += r1
+        o2 += r2
+    return f0, f1, f2, t0, t1, t2, o0, o1, o2
 
 
 def apf_distances_row(i, p_W, p_t, obs):  # noqa: N803

@@ -34,8 +34,8 @@ import numpy as np
 from flightstack.apf import (
     APFParams,
     apf_distances_row,
-    apf_gradient_rates_row,
-    apf_gradients_row,
+    apf_gradient_rates_row_tuple,
+    apf_gradients_row_tuple,
 )
 from flightstack.attitude_law import (
     attitude_law,
@@ -47,7 +47,6 @@ from flightstack.attitude_law import (
 from flightstack.euler import body_torque_from_euler
 from flightstack.mathutil import sig
 from flightstack.position_law import (
-    FieldGradients,
     clip_norm3,
     field_membership_row,
     q_component,
@@ -56,10 +55,10 @@ from flightstack.position_law import (
     remark4_sat_scalar,
 )
 from flightstack.safety import (
-    blocking_direction,
-    escape_acceleration,
-    projected_slot,
-    safe_acceleration,
+    blocking_direction_tuple,
+    escape_acceleration_tuple,
+    projected_slot_tuple,
+    safe_acceleration_tuple,
     transit_bodies,
 )
 from mixers.allocation import speeds_from_wrench
@@ -103,35 +102,58 @@ def local_formation_terms_own(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, p
     (3-tuples) in place of rows i of ``h`` and ``v_W`` (which are not read): Extension P's
     moved slot without copying the (N, 3) arrays to change one row.
     """
-    p_t, v_t, a_t = lead.p, lead.v, lead.a
     gF, gT, gO = fg.grad_F, fg.grad_T, fg.grad_O  # noqa: N806
     dgF, dgT, dgO = fg.dgrad_F, fg.dgrad_T, fg.dgrad_O  # noqa: N806
+    r, l_i, e_w, e_X, sigma = local_formation_terms_tuple(  # noqa: N806
+        i, p_W, v_W, lead, h, H, (gF[0], gF[1], gF[2]), (gT[0], gT[1], gT[2]),
+        (gO[0], gO[1], gO[2]), (dgF[0], dgF[1], dgF[2]), (dgT[0], dgT[1], dgT[2]),
+        (dgO[0], dgO[1], dgO[2]), in_any_i, in_obs_i, params, h_i, v_i)
+    return LocalTerms(np.array(r), np.array(l_i), np.array(e_w), np.array(e_X), sigma)
+
+
+def local_formation_terms_tuple(i, p_W, v_W, lead, h, H, gF, gT, gO, dgF, dgT, dgO,  # noqa: N803
+                                in_any_i, in_obs_i, params, h_i, v_i):
+    """:func:`local_formation_terms_own` with the APF parts and rates as 3-tuples (``gF`` ..
+    ``dgO``: the fields of :class:`~flightstack.position_law.FieldGradients`), returning
+    ``(r, l_i, e_w, e_X, sigma)`` with 3-tuples for the (3,) arrays of :class:`LocalTerms`.
+
+    Hot-loop twin of the array form, kept because the position step calls it once per vehicle
+    and step and its five (3,) temporaries and four returned arrays cost an allocation each
+    (docs/performance.md); the same operations in the same order, equal to the array form
+    (tests/test_kernel_forms.py).
+    """
+    p_t, v_t, a_t = lead.p, lead.v, lead.a
     n = p_W.shape[0]
-    # Component by component in scalars (no small-array temporaries: they dominate the
-    # compiled cost), each the operations of the row form (position_law's functions on the
-    # (1, 3) row) in their order: bit-identical to it (tests/test_kernel_forms.py).
-    r = np.empty(3)
-    l_i = np.empty(3)
-    e_w = np.empty(3)
-    e_X = np.zeros(3)  # noqa: N806
-    de_X = np.zeros(3)  # noqa: N806
+    # Component by component in scalars, each the operations of the row form (position_law's
+    # functions on the (1, 3) row) in their order: bit-identical to it
+    # (tests/test_kernel_forms.py).
+    ex0 = 0.0
+    ex1 = 0.0
+    ex2 = 0.0
+    dx0 = 0.0
+    dx1 = 0.0
+    dx2 = 0.0
     for j in range(n):
-        if H[i, j] != 0.0:
-            for c in range(3):
-                h_jc = h_i[c] if j == i else h[j, c]
-                v_jc = v_i[c] if j == i else v_W[j, c]
-                # e_X,i = sum_j H_ij (X_j - X_t - h_j) ;  e_dot_X,i = sum_j H_ij (X_dot_j - X_dot_t)
-                e_X[c] = e_X[c] + H[i, j] * (p_W[j, c] - p_t[c] - h_jc)
-                de_X[c] = de_X[c] + H[i, j] * (v_jc - v_t[c])
-    for c in range(3):
-        e_w[c] = p_W[i, c] - p_t[c] - h_i[c]
+        hij = H[i, j]
+        if hij != 0.0:
+            h_j = h_i if j == i else (h[j, 0], h[j, 1], h[j, 2])
+            v_j = v_i if j == i else (v_W[j, 0], v_W[j, 1], v_W[j, 2])
+            # e_X,i = sum_j H_ij (X_j - X_t - h_j) ;  e_dot_X,i = sum_j H_ij (X_dot_j - X_dot_t)
+            ex0 = ex0 + hij * (p_W[j, 0] - p_t[0] - h_j[0])
+            dx0 = dx0 + hij * (v_j[0] - v_t[0])
+            ex1 = ex1 + hij * (p_W[j, 1] - p_t[1] - h_j[1])
+            dx1 = dx1 + hij * (v_j[1] - v_t[1])
+            ex2 = ex2 + hij * (p_W[j, 2] - p_t[2] - h_j[2])
+            dx2 = dx2 + hij * (v_j[2] - v_t[2])
+    e_w = (p_W[i, 0] - p_t[0] - h_i[0], p_W[i, 1] - p_t[1] - h_i[1], p_W[i, 2] - p_t[2] - h_i[2])
     if params.slot_surface:
         # Extension F: the surface on the own slot error, e_w,i = X_i - X_t - h_i and
         # e_dot_w,i = X_dot_i - X_dot_t, in place of e_X,i and e_dot_X,i
-        for c in range(3):
-            e_X[c] = e_w[c]
-            de_X[c] = v_i[c] - v_t[c]
-    eb0, eb1, eb2, e_scale = clip_norm3(e_X[0], e_X[1], e_X[2], params.e_max)
+        ex0, ex1, ex2 = e_w
+        dx0 = v_i[0] - v_t[0]
+        dx1 = v_i[1] - v_t[1]
+        dx2 = v_i[2] - v_t[2]
+    eb0, eb1, eb2, e_scale = clip_norm3(ex0, ex1, ex2, params.e_max)
     # grad U = grad_F + grad_T + grad_O and its rate
     gU = (gF[0] + gT[0] + gO[0], gF[1] + gT[1] + gO[1], gF[2] + gT[2] + gO[2])  # noqa: N806
     dgU = (dgF[0] + dgT[0] + dgO[0], dgF[1] + dgT[1] + dgO[1],  # noqa: N806
@@ -166,22 +188,29 @@ def local_formation_terms_own(i, p_W, v_W, lead, h, H, fg, in_any_i, in_obs_i, p
                                     params.zeta * gU[2], params.apf_max)
     zs = params.zeta * zscale
     zd0, zd1, zd2, _ = clip_norm3(zs * dgU[0], zs * dgU[1], zs * dgU[2], params.apf_rate_max)
-    eb = (eb0, eb1, eb2)
-    zg = (z0, z1, z2)
-    zd = (zd0, zd1, zd2)
-    for c in range(3):
-        deb = e_scale * de_X[c]
-        sat_f = remark4_sat_scalar(eb[c], deb, params.k, params.u_s)
-        # s_form = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X        (Eq. (41), formation part)
-        s_form = sigma * (params.beta1 * eb[c] + params.a * sig(eb[c], params.k)) + de_X[c]
-        # r_i = sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + eta1 s + eta2 sig^alpha1(s)  (Eq. (69))
-        r[c] = (sigma * (params.beta1 * deb + params.a * params.k * sat_f)
-                + params.eta1 * s_form + params.eta2 * sig(s_form, params.alpha1))
-        s_loc = zg[c] + Q[c]
-        # l_i = zeta d(grad U)/dt + q_dot - X_ddot_t + eta1 (zeta grad U + q) + eta2 sig^alpha1(.)
-        l_i[c] = (zd[c] + dQ[c] - a_t[c] + params.eta1 * s_loc
-                  + params.eta2 * sig(s_loc, params.alpha1))
-    return LocalTerms(r, l_i, e_w, e_X, sigma)
+    r0, l0 = _formation_component(eb0, dx0, e_scale, z0, Q[0], zd0, dQ[0], a_t[0], sigma,
+                                  params)
+    r1, l1 = _formation_component(eb1, dx1, e_scale, z1, Q[1], zd1, dQ[1], a_t[1], sigma,
+                                  params)
+    r2, l2 = _formation_component(eb2, dx2, e_scale, z2, Q[2], zd2, dQ[2], a_t[2], sigma,
+                                  params)
+    return (r0, r1, r2), (l0, l1, l2), e_w, (ex0, ex1, ex2), sigma
+
+
+def _formation_component(eb, de_X, e_scale, zg, q, zd, dq, a_t, sigma, params):  # noqa: N803
+    """One component of :func:`local_formation_terms_tuple`'s ``r_i`` and ``l_i`` (Eq. (41),
+    (69)) from the clipped error ``eb``, the error rate ``de_X`` and the APF terms."""
+    deb = e_scale * de_X
+    sat_f = remark4_sat_scalar(eb, deb, params.k, params.u_s)
+    # s_form = sigma (beta1 e_X + a sig^k(e_X)) + e_dot_X        (Eq. (41), formation part)
+    s_form = sigma * (params.beta1 * eb + params.a * sig(eb, params.k)) + de_X
+    # r_i = sigma (beta1 e_dot_X + a k sat(u_f, u_s)) + eta1 s + eta2 sig^alpha1(s)  (Eq. (69))
+    r = (sigma * (params.beta1 * deb + params.a * params.k * sat_f)
+         + params.eta1 * s_form + params.eta2 * sig(s_form, params.alpha1))
+    s_loc = zg + q
+    # l_i = zeta d(grad U)/dt + q_dot - X_ddot_t + eta1 (zeta grad U + q) + eta2 sig^alpha1(.)
+    l_c = (zd + dq - a_t + params.eta1 * s_loc + params.eta2 * sig(s_loc, params.alpha1))
+    return r, l_c
 
 
 def exchange_row(i, r_i, r_all, Hinv):
@@ -283,17 +312,18 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
     """
     p_t, v_t, a_t = lead.p, lead.v, lead.a
     i = cfg.i
-    zero3 = np.zeros(3)
     projected = saf_p.enabled and pos_p.slot_surface and saf_p.p_slack > 0.0
     if projected and saf_p.p_band > 0.0 and apf_p.d_obs + saf_p.p_band < apf_p.delta_obs:
         # Extension P: the obstacle field reaches p_band beyond its danger radius
         apf_p = APFParams(apf_p.d_uav, apf_p.delta_uav, apf_p.kappa_uav, apf_p.d_leader,
                           apf_p.delta_leader, apf_p.kappa_leader, apf_p.d_obs,
                           apf_p.d_obs + saf_p.p_band, apf_p.kappa_obs)
-    # vehicle i's rows only, O(N) (the swarm functions' rows, bit for bit)
-    gF_i, gT_i, gO_i = apf_gradients_row(i, p_W, p_t, obs, apf_p)  # noqa: N806
-    dgF_i, dgT_i, dgO_i = apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, zero3,  # noqa: N806
-                                                 apf_p)
+    # vehicle i's rows only, O(N) (the swarm functions' rows, bit for bit); 3-vectors as
+    # tuples down the call tree (the hot-loop twins: no (3,) array per term, only the outputs)
+    gF0, gF1, gF2, gT0, gT1, gT2, gO0, gO1, gO2 = apf_gradients_row_tuple(  # noqa: N806
+        i, p_W, p_t, obs, apf_p)
+    dgF0, dgF1, dgF2, dgT0, dgT1, dgT2, dgO0, dgO1, dgO2 = (  # noqa: N806
+        apf_gradient_rates_row_tuple(i, p_W, v_W, p_t, v_t, obs, (0.0, 0.0, 0.0), apf_p))
     d_uav_i, d_lead_i, d_obs_i = apf_distances_row(i, p_W, p_t, obs)
     in_any_i, in_obs_i = field_membership_row(i, d_uav_i, d_lead_i, d_obs_i, apf_p.delta_uav,
                                               apf_p.delta_leader, apf_p.delta_obs,
@@ -301,8 +331,8 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
     # vehicle i's own slot offset and velocity for its formation terms (moved by Extension P)
     h_own = (cfg.h[i, 0], cfg.h[i, 1], cfg.h[i, 2])
     v_own = (v_form[i, 0], v_form[i, 1], v_form[i, 2])
-    p_slot = p_t + cfg.h[i]
-    v_slot = v_t.copy()
+    p_slot = (p_t[0] + cfg.h[i, 0], p_t[1] + cfg.h[i, 1], p_t[2] + cfg.h[i, 2])
+    v_slot = (v_t[0], v_t[1], v_t[2])
     if projected:
         # Extension P: the slot moved out of the obstacles' fields and the switch's
         # hysteresis, s' = s + shift; the own-slot surface (Extension F) then reads
@@ -310,60 +340,74 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         clear = apf_p.delta_obs + pos_p.hysteresis + saf_p.p_slack
         # ... and off the paths of neighbours crossing the formation
         bodies, m_o = transit_bodies(i, p_W, v_W, v_t, obs, apf_p.d_uav, clear)
-        shift, shift_rate = projected_slot(p_W[i], v_W[i], p_slot, v_t, cfg.h[i], bodies,
-                                           clear, saf_p, m_o)
+        shift, shift_rate = projected_slot_tuple(p_W[i], v_W[i], p_slot[0], p_slot[1],
+                                                 p_slot[2], v_t[0], v_t[1], v_t[2], cfg.h[i],
+                                                 bodies, clear, saf_p, m_o)
         h_own = (cfg.h[i, 0] + shift[0], cfg.h[i, 1] + shift[1], cfg.h[i, 2] + shift[2])
         v_own = (v_form[i, 0] - shift_rate[0], v_form[i, 1] - shift_rate[1],
                  v_form[i, 2] - shift_rate[2])
-        p_slot = p_slot + shift
-        v_slot = v_slot + shift_rate
-    fg_i = FieldGradients(gF_i, gT_i, gO_i, dgF_i, dgT_i, dgO_i)
-    terms = local_formation_terms_own(i, p_form, v_form, lead, cfg.h, cfg.H, fg_i, in_any_i,
-                                      in_obs_i, pos_p, h_own, v_own)
+        # s' = s + shift (added even when zero, as the array sums did: -0.0 + 0.0 = +0.0)
+        p_slot = (p_slot[0] + shift[0], p_slot[1] + shift[1], p_slot[2] + shift[2])
+        v_slot = (v_slot[0] + shift_rate[0], v_slot[1] + shift_rate[1],
+                  v_slot[2] + shift_rate[2])
+    r, loc, _e_w, _e_X, sigma = local_formation_terms_tuple(  # noqa: N806
+        i, p_form, v_form, lead, cfg.h, cfg.H, (gF0, gF1, gF2), (gT0, gT1, gT2),
+        (gO0, gO1, gO2), (dgF0, dgF1, dgF2), (dgT0, dgT1, dgT2), (dgO0, dgO1, dgO2), in_any_i,
+        in_obs_i, pos_p, h_own, v_own)
     if pos_p.slot_surface:
         # Extension F: the term is (H (x) I3) f(e_w) for the swarm, so [H^-1 (H f)]_i = f_i
         # exactly, for every law: no exchange and no sweep
-        x_i = terms.r.copy()
+        x_i = r
     elif cfg.law == LAW_JACOBI:
-        x_i = jacobi_row(i, terms.r, x_all, cfg.H)
+        xa = jacobi_row(i, np.array([r[0], r[1], r[2]]), x_all, cfg.H)
+        x_i = (xa[0], xa[1], xa[2])
     elif cfg.law == LAW_SOLO:
         # H_ii x_i = r_i: the vehicle's own row, neighbours' terms taken as zero
-        x_i = terms.r / cfg.H[i, i]
+        x_i = (r[0] / cfg.H[i, i], r[1] / cfg.H[i, i], r[2] / cfg.H[i, i])
     else:
-        x_i = exchange_row(i, terms.r, r_all, cfg.Hinv)
+        xa = exchange_row(i, np.array([r[0], r[1], r[2]]), r_all, cfg.Hinv)
+        x_i = (xa[0], xa[1], xa[2])
     # u_i + d_hat_i = -m_i ([H^-1 r]_i + l_i) + m_i g z_I      (Eq. (69))
-    u_ff = -cfg.mass * (x_i + terms.loc)
-    u_ff[2] += cfg.mass * cfg.g
+    m_neg = -cfg.mass
+    u0 = m_neg * (x_i[0] + loc[0])
+    u1 = m_neg * (x_i[1] + loc[1])
+    u2 = m_neg * (x_i[2] + loc[2])
+    u2 += cfg.mass * cfg.g
     n_active = 0
     h_min = np.inf
-    slide_axis = np.zeros(3)
+    slide_axis = (0.0, 0.0, 0.0)
     if saf_p.enabled:
         # the acceleration the law asks for: m X_ddot = (u_ff - d_hat) + d - m g z, d_hat ~ d
-        a_nom = u_ff / cfg.mass
-        a_nom[2] -= cfg.g
+        a_nom = (u0 / cfg.mass, u1 / cfg.mass, u2 / cfg.mass - cfg.g)
         # Extension D: slide round a blocking body towards the slot
-        grad_i = gF_i + gT_i + gO_i
+        grad_i = (gF0 + gT0 + gO0, gF1 + gT1 + gO1, gF2 + gT2 + gO2)
         engaged = in_any_i
         if engaged < 0.5:
             # outside every field, but a body across the path to the slot within the safety
             # filter's reach holds the vehicle off: slide round that body
-            n_b, engaged = blocking_direction(i, p_W, p_slot, p_t, obs, apf_p.d_uav,
-                                              apf_p.d_leader, apf_p.d_obs,
-                                              apf_p.delta_uav, saf_p)
-            grad_i = n_b
-        a_esc, slide_axis = escape_acceleration(p_W[i], v_W[i], p_slot, v_slot, grad_i,
-                                                engaged, a_nom, slide_prev, saf_p)
-        a_nom = a_nom + a_esc
+            nb0, nb1, nb2, engaged = blocking_direction_tuple(
+                i, p_W, p_slot[0], p_slot[1], p_slot[2], p_t, obs, apf_p.d_uav,
+                apf_p.d_leader, apf_p.d_obs, apf_p.delta_uav, saf_p)
+            grad_i = (nb0, nb1, nb2)
+        a_esc, slide_axis = escape_acceleration_tuple(
+            (p_W[i, 0], p_W[i, 1], p_W[i, 2]), (v_W[i, 0], v_W[i, 1], v_W[i, 2]), p_slot,
+            v_slot, grad_i, engaged, a_nom, (slide_prev[0], slide_prev[1], slide_prev[2]),
+            saf_p)
         # Extension S: the closest acceleration whose closing speeds can still be braked
-        a_s, n_active, h_min = safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs,
-                                                 apf_p.d_uav, apf_p.d_leader, apf_p.d_obs,
-                                                 saf_p)
-        u_ff = cfg.mass * a_s
-        u_ff[2] += cfg.mass * cfg.g
+        as0, as1, as2, n_active, h_min = safe_acceleration_tuple(
+            i, a_nom[0] + a_esc[0], a_nom[1] + a_esc[1], a_nom[2] + a_esc[2], p_W, v_W, p_t,
+            v_t, a_t, obs, apf_p.d_uav, apf_p.d_leader, apf_p.d_obs, saf_p)
+        u0 = cfg.mass * as0
+        u1 = cfg.mass * as1
+        u2 = cfg.mass * as2
+        u2 += cfg.mass * cfg.g
     # the formation error as flown is to the slot itself (not the projected one)
-    e_w = p_W[i] - p_t - cfg.h[i]
-    return PositionStepOutput(u_ff, in_any_i, in_obs_i, terms.r, x_i, e_w,
-                              terms.sigma, n_active, h_min, slide_axis)
+    e_w = np.array([p_W[i, 0] - p_t[0] - cfg.h[i, 0], p_W[i, 1] - p_t[1] - cfg.h[i, 1],
+                    p_W[i, 2] - p_t[2] - cfg.h[i, 2]])
+    return PositionStepOutput(np.array([u0, u1, u2]), in_any_i, in_obs_i,
+                              np.array([r[0], r[1], r[2]]),
+                              np.array([x_i[0], x_i[1], x_i[2]]), e_w, sigma, n_active, h_min,
+                              np.array([slide_axis[0], slide_axis[1], slide_axis[2]]))
 
 
 def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg,

@@ -166,7 +166,18 @@ def qp_halfspaces(a_nom, A, b, n_rows, iters):
     Dual coordinate ascent on the multipliers: exact at convergence for a feasible problem;
     bounded (the last iterate) for an infeasible one. Returns ``(a, n_active)``.
     """
-    a = a_nom.copy()
+    a0, a1, a2, n_active = qp_halfspaces_tuple(a_nom[0], a_nom[1], a_nom[2], A, b, n_rows,
+                                               iters)
+    return np.array([a0, a1, a2]), n_active
+
+
+def qp_halfspaces_tuple(a0, a1, a2, A, b, n_rows, iters):  # noqa: N803
+    """:func:`qp_halfspaces` on the components of ``a_nom``: ``(a0, a1, a2, n_active)``.
+
+    Hot-loop twin of the array form, kept because :func:`safe_acceleration_tuple` runs it in
+    every position step of every vehicle (the copy of ``a_nom`` and the returned (3,) cost an
+    allocation each); the same operations in the same order (tests/test_kernel_forms.py).
+    """
     lam = np.zeros(n_rows)
     for _ in range(iters):
         moved = 0.0
@@ -174,13 +185,14 @@ def qp_halfspaces(a_nom, A, b, n_rows, iters):
             nk2 = A[k, 0] * A[k, 0] + A[k, 1] * A[k, 1] + A[k, 2] * A[k, 2]
             if nk2 <= 0.0:
                 continue
-            viol = b[k] - (A[k, 0] * a[0] + A[k, 1] * a[1] + A[k, 2] * a[2])
+            viol = b[k] - (A[k, 0] * a0 + A[k, 1] * a1 + A[k, 2] * a2)
             # lambda_k <- max(0, lambda_k + (b_k - A_k . a) / |A_k|^2)
             new = max(0.0, lam[k] + viol / nk2)
             dl = new - lam[k]
             if dl != 0.0:
-                for c in range(3):
-                    a[c] += dl * A[k, c]
+                a0 += dl * A[k, 0]
+                a1 += dl * A[k, 1]
+                a2 += dl * A[k, 2]
                 lam[k] = new
                 moved = max(moved, abs(dl))
         if moved < 1e-10:
@@ -189,7 +201,7 @@ def qp_halfspaces(a_nom, A, b, n_rows, iters):
     for k in range(n_rows):
         if lam[k] > 0.0:
             n_active += 1
-    return a, n_active
+    return a0, a1, a2, n_active
 
 
 def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d_obs, sp):
@@ -204,12 +216,28 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
     ``a_max`` before the filter, the result to ``2 a_max``), how many barriers bind, and the
     smallest barrier value (m/s).
     """
+    a0, a1, a2, n_active, h_min = safe_acceleration_tuple(i, a_nom[0], a_nom[1], a_nom[2], p_W,
+                                                          v_W, p_t, v_t, a_t, obs, d_uav,
+                                                          d_leader, d_obs, sp)
+    return np.array([a0, a1, a2]), n_active, h_min
+
+
+def safe_acceleration_tuple(i, an0, an1, an2, p_W, v_W, p_t, v_t, a_t, obs, d_uav,  # noqa: N803
+                            d_leader, d_obs, sp):
+    """:func:`safe_acceleration` on the components of ``a_nom``: ``(a0, a1, a2, n_active,
+    h_min)``.
+
+    Hot-loop twin of the array form, kept because the position step runs it for every vehicle
+    in every step (the (3,) copies of ``a_nom`` and of the result cost an allocation each);
+    the same operations in the same order (tests/test_kernel_forms.py). ``p_t``, ``v_t``,
+    ``a_t`` may be 3-tuples.
+    """
     n = p_W.shape[0]
-    a0 = a_nom.copy()
-    nrm = np.sqrt(a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2])
+    nrm = np.sqrt(an0 * an0 + an1 * an1 + an2 * an2)
     if nrm > sp.a_max:
-        for c in range(3):
-            a0[c] *= sp.a_max / nrm
+        an0 *= sp.a_max / nrm
+        an1 *= sp.a_max / nrm
+        an2 *= sp.a_max / nrm
     rows = n + obs.shape[0]
     A = np.zeros((rows, 3))
     b = np.zeros(rows)
@@ -258,27 +286,45 @@ def safe_acceleration(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader, d
         b[k] = beta
         h_min = min(h_min, h)
         k += 1
-    a, n_active = qp_halfspaces(a0, A, b, k, sp.iters)
+    a0, a1, a2, n_active = qp_halfspaces_tuple(an0, an1, an2, A, b, k, sp.iters)
     # an infeasible set (boxed in from opposite sides) leaves Hildreth's last iterate: bound it
-    nrm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    nrm = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if nrm > 2.0 * sp.a_max:
-        for c in range(3):
-            a[c] *= 2.0 * sp.a_max / nrm
-    return a, n_active, h_min
+        a0 *= 2.0 * sp.a_max / nrm
+        a1 *= 2.0 * sp.a_max / nrm
+        a2 *= 2.0 * sp.a_max / nrm
+    return a0, a1, a2, n_active, h_min
 
 
 def _block_gap(p_i, sh, e_n, c, clear, reach):
     """Gap (m) from vehicle ``p_i`` to the clearance ball (centre ``c``, radius ``clear``) when
     that ball lies across the straight path to the slot (unit ``sh``, length ``e_n``) and
     within ``reach``; ``inf`` otherwise."""
-    d = c - p_i
-    along = d[0] * sh[0] + d[1] * sh[1] + d[2] * sh[2]
+    return _block_gap_tuple(p_i[0], p_i[1], p_i[2], sh[0], sh[1], sh[2], e_n, c[0], c[1], c[2],
+                            clear, reach)
+
+
+def _block_gap_tuple(p0, p1, p2, sh0, sh1, sh2, e_n, c0, c1, c2, clear, reach):
+    """:func:`_block_gap` on the components of ``p_i``, ``sh`` and ``c``.
+
+    Hot-loop twin of the array form, kept because :func:`blocking_direction_tuple` asks it of
+    every other vehicle, the leader and every obstacle in each position step outside the
+    fields (the array form's (3,) temporaries and arguments cost allocations and reference
+    counts per body); the same operations in the same order (tests/test_kernel_forms.py).
+    """
+    d0 = c0 - p0
+    d1 = c1 - p1
+    d2 = c2 - p2
+    along = d0 * sh0 + d1 * sh1 + d2 * sh2
     if along <= 0.0 or along >= e_n + clear:
         return np.inf
-    q = d - along * sh
-    if q[0] * q[0] + q[1] * q[1] + q[2] * q[2] >= clear * clear:
+    # q = d - (d . s) s: the ball's offset from the path
+    q0 = d0 - along * sh0
+    q1 = d1 - along * sh1
+    q2 = d2 - along * sh2
+    if q0 * q0 + q1 * q1 + q2 * q2 >= clear * clear:
         return np.inf
-    gap = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) - clear
+    gap = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) - clear
     if gap > reach:
         return np.inf
     return gap
@@ -295,37 +341,64 @@ def blocking_direction(i, p_W, p_slot, p_t, obs, d_uav, d_leader, d_obs, reach, 
     vehicle off a body from farther away (braking distance); a slot behind a body then stalls the
     vehicle outside every field, where Eq. (42)'s switch does not see it. This finds that body.
     """
-    n_out = np.zeros(3)
-    p_i = p_W[i]
-    e = p_slot - p_i
-    e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    n0, n1, n2, engaged = blocking_direction_tuple(i, p_W, p_slot[0], p_slot[1], p_slot[2],
+                                                   p_t, obs, d_uav, d_leader, d_obs, reach, sp)
+    return np.array([n0, n1, n2]), engaged
+
+
+def blocking_direction_tuple(i, p_W, ps0, ps1, ps2, p_t, obs, d_uav, d_leader, d_obs,  # noqa: N803
+                             reach, sp):
+    """:func:`blocking_direction` with the slot's components: ``(n0, n1, n2, engaged)``.
+
+    Hot-loop twin of the array form, kept because the position step asks it of every vehicle
+    outside the fields (most of a flight) in every step, and the array form's temporaries (the
+    path's unit, a copy per nearer body) and :func:`_block_gap`'s array arguments cost
+    allocations and reference counts per body; the same operations in the same order
+    (tests/test_kernel_forms.py). ``p_t`` may be a 3-tuple.
+    """
+    p0 = p_W[i, 0]
+    p1 = p_W[i, 1]
+    p2 = p_W[i, 2]
+    e0 = ps0 - p0
+    e1 = ps1 - p1
+    e2 = ps2 - p2
+    e_n = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
     if e_n <= sp.e_escape:
-        return n_out, 0.0
-    sh = e / e_n
+        return 0.0, 0.0, 0.0, 0.0
+    sh0 = e0 / e_n
+    sh1 = e1 / e_n
+    sh2 = e2 / e_n
     best = np.inf
-    c_best = np.zeros(3)
+    c0 = 0.0
+    c1 = 0.0
+    c2 = 0.0
     for j in range(p_W.shape[0]):
         if j != i:
-            g = _block_gap(p_i, sh, e_n, p_W[j], d_uav + sp.margin, reach)
+            g = _block_gap_tuple(p0, p1, p2, sh0, sh1, sh2, e_n, p_W[j, 0], p_W[j, 1],
+                                 p_W[j, 2], d_uav + sp.margin, reach)
             if g < best:
                 best = g
-                c_best = p_W[j].copy()
-    g = _block_gap(p_i, sh, e_n, p_t, d_leader + sp.margin, reach)
+                c0, c1, c2 = p_W[j, 0], p_W[j, 1], p_W[j, 2]
+    g = _block_gap_tuple(p0, p1, p2, sh0, sh1, sh2, e_n, p_t[0], p_t[1], p_t[2],
+                         d_leader + sp.margin, reach)
     if g < best:
         best = g
-        c_best = p_t.copy()
+        c0, c1, c2 = p_t[0], p_t[1], p_t[2]
     for m in range(obs.shape[0]):
-        g = _block_gap(p_i, sh, e_n, obs[m, :3], obs[m, 3] + d_obs + sp.margin, reach)
+        g = _block_gap_tuple(p0, p1, p2, sh0, sh1, sh2, e_n, obs[m, 0], obs[m, 1], obs[m, 2],
+                             obs[m, 3] + d_obs + sp.margin, reach)
         if g < best:
             best = g
-            c_best = obs[m, :3].copy()
+            c0, c1, c2 = obs[m, 0], obs[m, 1], obs[m, 2]
     if best == np.inf:
-        return n_out, 0.0
-    d = c_best - p_i
-    d_n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        return 0.0, 0.0, 0.0, 0.0
+    d0 = c0 - p0
+    d1 = c1 - p1
+    d2 = c2 - p2
+    d_n = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
     if d_n < 1e-9:
-        return n_out, 0.0
-    return d / d_n, 1.0
+        return 0.0, 0.0, 0.0, 0.0
+    return d0 / d_n, d1 / d_n, d2 / d_n, 1.0
 
 
 def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axis_prev, sp):
@@ -361,33 +434,56 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axi
     Returns ``(correction (3,), axis (3,))``: the correction to add to ``a_nom`` and the axis
     to pass back as ``axis_prev`` next step (zeros when the escape is off).
     """
-    out = np.zeros(3)
-    axis = np.zeros(3)
+    o, ax = escape_acceleration_tuple((p_i[0], p_i[1], p_i[2]), (v_i[0], v_i[1], v_i[2]),
+                                      (p_slot[0], p_slot[1], p_slot[2]),
+                                      (v_slot[0], v_slot[1], v_slot[2]),
+                                      (grad_U_i[0], grad_U_i[1], grad_U_i[2]), in_any_i,
+                                      (a_nom[0], a_nom[1], a_nom[2]),
+                                      (axis_prev[0], axis_prev[1], axis_prev[2]), sp)
+    return np.array([o[0], o[1], o[2]]), np.array([ax[0], ax[1], ax[2]])
+
+
+def _cross_tuple(a, b):
+    """``a x b`` of two 3-tuples, as numpy's and numba's ``np.cross`` compute it."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def escape_acceleration_tuple(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom,  # noqa: N803
+                              axis_prev, sp):
+    """:func:`escape_acceleration` on 3-tuples: ``(correction, axis)``, two 3-tuples.
+
+    Hot-loop twin of the array form, kept because the position step calls it for every vehicle
+    in every step and the array form's (3,) temporaries (the slot direction, the unit
+    gradient, the axis, the tangent, three cross products) and its seven array arguments cost
+    allocations and reference counts even where it returns at once; the same operations in
+    the same order (tests/test_kernel_forms.py).
+    """
+    zero = (0.0, 0.0, 0.0)
     if in_any_i < 0.5 or sp.v_slide <= 0.0:
-        return out, axis
-    e = p_slot - p_i
+        return zero, zero
+    e = (p_slot[0] - p_i[0], p_slot[1] - p_i[1], p_slot[2] - p_i[2])
     e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     g_n = np.sqrt(grad_U_i[0] ** 2 + grad_U_i[1] ** 2 + grad_U_i[2] ** 2)
     if e_n <= sp.e_escape:
-        return out, axis
-    sh = e / e_n
-    gh = np.zeros(3)
+        return zero, zero
+    sh = (e[0] / e_n, e[1] / e_n, e[2] / e_n)
+    gh = zero
     along = 0.0
     if g_n > 1e-12:
-        gh = grad_U_i / g_n
+        gh = (grad_U_i[0] / g_n, grad_U_i[1] / g_n, grad_U_i[2] / g_n)
         along = sh[0] * gh[0] + sh[1] * gh[1] + sh[2] * gh[2]
     if along < 0.0:
         # the slot lies away from the bodies: repulsion and the field's exit lead there
-        return out, axis_prev.copy()
+        return zero, axis_prev
     # (no gradient: the hysteresis band of Eq. (42)'s switch, sigma = 0 with no field; the
     # slot direction itself is free, and the axis is kept for the next engagement)
-    t = sh.copy()
-    axis = axis_prev.copy()
+    t = sh
+    axis = axis_prev
     if g_n > 1e-12:
         # c = g x s, |c| = sin(angle between body and slot)
-        cr = np.cross(gh, sh)
+        cr = _cross_tuple(gh, sh)
         # a = (a_prev + g x s) / |.|   (committed axis, turned by the geometry)
-        a = axis_prev + cr
+        a = (axis_prev[0] + cr[0], axis_prev[1] + cr[1], axis_prev[2] + cr[2])
         a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
         if a_n < 0.5:
             # no axis yet, or the slot swung to the other side: the geometry's own axis
@@ -395,35 +491,34 @@ def escape_acceleration(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axi
             a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
         if a_n < 0.2:
             # first engagement, slot straight behind the body: t = g x z (else g x x)
-            t[0] = gh[1]
-            t[1] = -gh[0]
-            t[2] = 0.0
+            t = (gh[1], -gh[0], 0.0)
             if t[0] * t[0] + t[1] * t[1] < 0.04:
-                t[0] = 0.0
-                t[1] = gh[2]
-                t[2] = -gh[1]
-            a = np.cross(gh, t)
+                t = (0.0, gh[2], -gh[1])
+            a = _cross_tuple(gh, t)
             a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-        axis = a / a_n
+        axis = (a[0] / a_n, a[1] / a_n, a[2] / a_n)
         # t = a x g: the tangent of the slide about the axis
-        t = np.cross(axis, gh)
+        t = _cross_tuple(axis, gh)
     t_n = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
     if t_n < 1e-9:
-        return out, axis
-    t = t / t_n
+        return zero, axis
+    t = (t[0] / t_n, t[1] / t_n, t[2] / t_n)
     speed = sp.v_slide * min(1.0, e_n / (4.0 * sp.e_escape))
-    v_rel = v_i - v_slot
+    v_rel = (v_i[0] - v_slot[0], v_i[1] - v_slot[1], v_i[2] - v_slot[2])
     # engaged while the vehicle makes no headway towards its slot (stuck, or held back while
     # the slot runs away), not while the formation law is closing on it: the closing speed
     closing = v_rel[0] * sh[0] + v_rel[1] * sh[1] + v_rel[2] * sh[2]
     w = min(1.0, max(0.0, 1.0 - closing / (2.0 * sp.v_slide)))
     v_t_along = v_rel[0] * gh[0] + v_rel[1] * gh[1] + v_rel[2] * gh[2]
     a_along = a_nom[0] * gh[0] + a_nom[1] * gh[1] + a_nom[2] * gh[2]
-    for c in range(3):
-        # a_D = w (k (v_slide t - (I - g g^T) v_rel) - (I - g g^T) a_nom),
-        # w = clip(1 - (v_rel . s) / (2 v_slide), 0, 1)
-        out[c] = w * (sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
-                      - (a_nom[c] - a_along * gh[c]))
+    # a_D = w (k (v_slide t - (I - g g^T) v_rel) - (I - g g^T) a_nom),
+    # w = clip(1 - (v_rel . s) / (2 v_slide), 0, 1)
+    out = (w * (sp.k_escape * (speed * t[0] - (v_rel[0] - v_t_along * gh[0]))
+                - (a_nom[0] - a_along * gh[0])),
+           w * (sp.k_escape * (speed * t[1] - (v_rel[1] - v_t_along * gh[1]))
+                - (a_nom[1] - a_along * gh[1])),
+           w * (sp.k_escape * (speed * t[2] - (v_rel[2] - v_t_along * gh[2]))
+                - (a_nom[2] - a_along * gh[2])))
     return out, axis
 
 
@@ -679,31 +774,47 @@ def projected_slot(p_i, v_i, p_slot, v_slot, h_i, obs, clear, sp, n_clip=-1):
     vehicle's and the obstacles' motion (a forward difference over 10 ms, bounded to
     ``sp.p_rate_max``).
     """
-    shift = np.zeros(3)
-    rate = np.zeros(3)
+    sh, rate = projected_slot_tuple(p_i, v_i, p_slot[0], p_slot[1], p_slot[2], v_slot[0],
+                                    v_slot[1], v_slot[2], h_i, obs, clear, sp, n_clip)
+    return np.array([sh[0], sh[1], sh[2]]), np.array([rate[0], rate[1], rate[2]])
+
+
+def projected_slot_tuple(p_i, v_i, ps0, ps1, ps2, vs0, vs1, vs2, h_i, obs, clear, sp,
+                         n_clip=-1):
+    """:func:`projected_slot` with the slot's position and velocity as components:
+    ``(shift, shift_rate)``, two 3-tuples.
+
+    Hot-loop twin of the array form, kept because the position step asks it of every vehicle
+    in every step (Extension P) and the slot stays where it is nearly always: here that costs
+    no array (the array form allocated the two results, and the vehicle's slot and its sums);
+    the same operations in the same order (tests/test_kernel_forms.py).
+    """
+    zero = (0.0, 0.0, 0.0)
     if clear <= 0.0 or obs.shape[0] == 0:
-        return shift, rate
+        return zero, zero
     v_max = sp.chi_obs / np.sqrt(3.0)
     if n_clip < 0:
         n_clip = obs.shape[0]
-    o0, o1, o2 = _projected_tuple(p_slot[0], p_slot[1], p_slot[2], v_slot[0], v_slot[1],
-                                  v_slot[2], p_i, obs, 0.0, clear, sp.p_bias, h_i,
-                                  sp.p_horizon, v_max, n_clip)
-    shift[0] = o0 - p_slot[0]
-    shift[1] = o1 - p_slot[1]
-    shift[2] = o2 - p_slot[2]
-    if shift[0] == 0.0 and shift[1] == 0.0 and shift[2] == 0.0:
-        return shift, rate
+    o0, o1, o2 = _projected_tuple(ps0, ps1, ps2, vs0, vs1, vs2, p_i, obs, 0.0, clear,
+                                  sp.p_bias, h_i, sp.p_horizon, v_max, n_clip)
+    sh0 = o0 - ps0
+    sh1 = o1 - ps1
+    sh2 = o2 - ps2
+    if sh0 == 0.0 and sh1 == 0.0 and sh2 == 0.0:
+        return (sh0, sh1, sh2), zero
     eps = 0.01
-    s2 = p_slot + eps * v_slot
+    s2_0 = ps0 + eps * vs0
+    s2_1 = ps1 + eps * vs1
+    s2_2 = ps2 + eps * vs2
     # d(s' - s)/dt ~ ((s' - s)(t + eps) - (s' - s)(t)) / eps, slot, vehicle and bodies moved
-    o0, o1, o2 = _projected_tuple(s2[0], s2[1], s2[2], v_slot[0], v_slot[1], v_slot[2],
-                                  p_i + eps * v_i, obs, eps, clear, sp.p_bias, h_i,
-                                  sp.p_horizon, v_max, n_clip)
-    rate[0] = ((o0 - s2[0]) - shift[0]) / eps
-    rate[1] = ((o1 - s2[1]) - shift[1]) / eps
-    rate[2] = ((o2 - s2[2]) - shift[2]) / eps
-    r_n = np.sqrt(rate[0] ** 2 + rate[1] ** 2 + rate[2] ** 2)
+    o0, o1, o2 = _projected_tuple(s2_0, s2_1, s2_2, vs0, vs1, vs2, p_i + eps * v_i, obs, eps,
+                                  clear, sp.p_bias, h_i, sp.p_horizon, v_max, n_clip)
+    r0 = ((o0 - s2_0) - sh0) / eps
+    r1 = ((o1 - s2_1) - sh1) / eps
+    r2 = ((o2 - s2_2) - sh2) / eps
+    r_n = np.sqrt(r0 ** 2 + r1 ** 2 + r2 ** 2)
     if r_n > sp.p_rate_max:
-        rate = rate * (sp.p_rate_max / r_n)
-    return shift, rate
+        r0 = r0 * (sp.p_rate_max / r_n)
+        r1 = r1 * (sp.p_rate_max / r_n)
+        r2 = r2 * (sp.p_rate_max / r_n)
+    return (sh0, sh1, sh2), (r0, r1, r2)

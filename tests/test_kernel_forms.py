@@ -16,6 +16,7 @@ from flightstack.attitude_law import wrap_pi
 from flightstack.euler import coriolis_matrix, inertia_matrix
 from flightstack.mathutil import sig
 from flightstack.position_law import clip_rows, q_term, q_term_bounded, q_term_rate, remark4_sat
+from flightstack.safety import _obstacle_velocity_tuple, barrier_row_tuple
 from mixers import allocation as al
 from sitl import dynamics as dyn
 
@@ -681,3 +682,344 @@ def test_q_terms_of_components_equal_the_row_forms():
             got = (q(args[0], args[1], args[4], args[6], args[7]), q_rate(*args))
             for a, b in zip(got, want, strict=True):
                 assert a.tobytes() == b.tobytes()
+
+
+# --- the position step's twins (sim100: 3-vectors as tuples down vehicle_position_step) -------
+
+def _escape_reference(p_i, v_i, p_slot, v_slot, grad_U_i, in_any_i, a_nom, axis_prev, sp):  # noqa: N803
+    """escape_acceleration as it was written on (3,) arrays (before its tuple twin)."""
+    out = np.zeros(3)
+    axis = np.zeros(3)
+    if in_any_i < 0.5 or sp.v_slide <= 0.0:
+        return out, axis
+    e = p_slot - p_i
+    e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    g_n = np.sqrt(grad_U_i[0] ** 2 + grad_U_i[1] ** 2 + grad_U_i[2] ** 2)
+    if e_n <= sp.e_escape:
+        return out, axis
+    sh = e / e_n
+    gh = np.zeros(3)
+    along = 0.0
+    if g_n > 1e-12:
+        gh = grad_U_i / g_n
+        along = sh[0] * gh[0] + sh[1] * gh[1] + sh[2] * gh[2]
+    if along < 0.0:
+        return out, axis_prev.copy()
+    t = sh.copy()
+    axis = axis_prev.copy()
+    if g_n > 1e-12:
+        cr = np.cross(gh, sh)
+        a = axis_prev + cr
+        a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        if a_n < 0.5:
+            a = cr
+            a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        if a_n < 0.2:
+            t[0] = gh[1]
+            t[1] = -gh[0]
+            t[2] = 0.0
+            if t[0] * t[0] + t[1] * t[1] < 0.04:
+                t[0] = 0.0
+                t[1] = gh[2]
+                t[2] = -gh[1]
+            a = np.cross(gh, t)
+            a_n = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        axis = a / a_n
+        t = np.cross(axis, gh)
+    t_n = np.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+    if t_n < 1e-9:
+        return out, axis
+    t = t / t_n
+    speed = sp.v_slide * min(1.0, e_n / (4.0 * sp.e_escape))
+    v_rel = v_i - v_slot
+    closing = v_rel[0] * sh[0] + v_rel[1] * sh[1] + v_rel[2] * sh[2]
+    w = min(1.0, max(0.0, 1.0 - closing / (2.0 * sp.v_slide)))
+    v_t_along = v_rel[0] * gh[0] + v_rel[1] * gh[1] + v_rel[2] * gh[2]
+    a_along = a_nom[0] * gh[0] + a_nom[1] * gh[1] + a_nom[2] * gh[2]
+    for c in range(3):
+        out[c] = w * (sp.k_escape * (speed * t[c] - (v_rel[c] - v_t_along * gh[c]))
+                      - (a_nom[c] - a_along * gh[c]))
+    return out, axis
+
+
+def _block_gap_reference(p_i, sh, e_n, c, clear, reach):
+    """_block_gap as it was written on (3,) arrays."""
+    d = c - p_i
+    along = d[0] * sh[0] + d[1] * sh[1] + d[2] * sh[2]
+    if along <= 0.0 or along >= e_n + clear:
+        return np.inf
+    q = d - along * sh
+    if q[0] * q[0] + q[1] * q[1] + q[2] * q[2] >= clear * clear:
+        return np.inf
+    gap = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) - clear
+    if gap > reach:
+        return np.inf
+    return gap
+
+
+def _blocking_reference(i, p_W, p_slot, p_t, obs, d_uav, d_leader, d_obs, reach, sp):  # noqa: N803
+    """blocking_direction as it was written on (3,) arrays."""
+    n_out = np.zeros(3)
+    p_i = p_W[i]
+    e = p_slot - p_i
+    e_n = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    if e_n <= sp.e_escape:
+        return n_out, 0.0
+    sh = e / e_n
+    best = np.inf
+    c_best = np.zeros(3)
+    for j in range(p_W.shape[0]):
+        if j != i:
+            g = _block_gap_reference(p_i, sh, e_n, p_W[j], d_uav + sp.margin, reach)
+            if g < best:
+                best = g
+                c_best = p_W[j].copy()
+    g = _block_gap_reference(p_i, sh, e_n, p_t, d_leader + sp.margin, reach)
+    if g < best:
+        best = g
+        c_best = p_t.copy()
+    for m in range(obs.shape[0]):
+        g = _block_gap_reference(p_i, sh, e_n, obs[m, :3], obs[m, 3] + d_obs + sp.margin, reach)
+        if g < best:
+            best = g
+            c_best = obs[m, :3].copy()
+    if best == np.inf:
+        return n_out, 0.0
+    d = c_best - p_i
+    d_n = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    if d_n < 1e-9:
+        return n_out, 0.0
+    return d / d_n, 1.0
+
+
+def _qp_reference(a_nom, A, b, n_rows, iters):  # noqa: N803
+    """qp_halfspaces as it was written on (3,) arrays."""
+    a = a_nom.copy()
+    lam = np.zeros(n_rows)
+    for _ in range(iters):
+        moved = 0.0
+        for k in range(n_rows):
+            nk2 = A[k, 0] * A[k, 0] + A[k, 1] * A[k, 1] + A[k, 2] * A[k, 2]
+            if nk2 <= 0.0:
+                continue
+            viol = b[k] - (A[k, 0] * a[0] + A[k, 1] * a[1] + A[k, 2] * a[2])
+            new = max(0.0, lam[k] + viol / nk2)
+            dl = new - lam[k]
+            if dl != 0.0:
+                for c in range(3):
+                    a[c] += dl * A[k, c]
+                lam[k] = new
+                moved = max(moved, abs(dl))
+        if moved < 1e-10:
+            break
+    n_active = 0
+    for k in range(n_rows):
+        if lam[k] > 0.0:
+            n_active += 1
+    return a, n_active
+
+
+def _safe_acc_reference(i, a_nom, p_W, v_W, p_t, v_t, a_t, obs, d_uav, d_leader,  # noqa: N803
+                         d_obs, sp):
+    """safe_acceleration as it was written on (3,) arrays (before its tuple twin)."""
+    n = p_W.shape[0]
+    a0 = a_nom.copy()
+    nrm = np.sqrt(a0[0] * a0[0] + a0[1] * a0[1] + a0[2] * a0[2])
+    if nrm > sp.a_max:
+        for c in range(3):
+            a0[c] *= sp.a_max / nrm
+    rows = n + obs.shape[0]
+    A = np.zeros((rows, 3))
+    b = np.zeros(rows)
+    h_min = np.inf
+    k = 0
+    for j in range(n):
+        if j == i or not (np.isfinite(p_W[j, 0]) and np.isfinite(p_W[j, 1])
+                          and np.isfinite(p_W[j, 2]) and np.isfinite(v_W[j, 0])
+                          and np.isfinite(v_W[j, 1]) and np.isfinite(v_W[j, 2])):
+            continue
+        n0, n1, n2, beta, h = barrier_row_tuple(
+            p_W[i, 0] - p_W[j, 0], p_W[i, 1] - p_W[j, 1], p_W[i, 2] - p_W[j, 2],
+            v_W[i, 0] - v_W[j, 0], v_W[i, 1] - v_W[j, 1], v_W[i, 2] - v_W[j, 2], 0.0,
+            d_uav + sp.margin, 2.0 * sp.a_brake, sp.t_react, sp.gamma, 0.0)
+        # each of the pair takes half: n . a_i >= beta / 2 (and n_ji . a_j >= beta / 2)
+        A[k, 0] = n0
+        A[k, 1] = n1
+        A[k, 2] = n2
+        b[k] = 0.5 * beta
+        h_min = min(h_min, h)
+        k += 1
+    n0, n1, n2, beta, h = barrier_row_tuple(
+        p_W[i, 0] - p_t[0], p_W[i, 1] - p_t[1], p_W[i, 2] - p_t[2], v_W[i, 0] - v_t[0],
+        v_W[i, 1] - v_t[1], v_W[i, 2] - v_t[2], 0.0, d_leader + sp.margin, sp.a_brake,
+        sp.t_react, sp.gamma, 0.0)
+    # n . (a_i - a_t) >= beta
+    A[k, 0] = n0
+    A[k, 1] = n1
+    A[k, 2] = n2
+    b[k] = beta + n0 * a_t[0] + n1 * a_t[1] + n2 * a_t[2]
+    h_min = min(h_min, h)
+    k += 1
+    known = obs.shape[1] >= 7
+    for m in range(obs.shape[0]):
+        vo0, vo1, vo2 = _obstacle_velocity_tuple(obs, m, sp.chi_obs / np.sqrt(3.0))
+        # an estimated velocity is trusted to sp.v_obs_margin; an unknown one is taken as
+        # closing at its bound
+        bias = sp.v_obs_margin if known else sp.chi_obs
+        n0, n1, n2, beta, h = barrier_row_tuple(
+            p_W[i, 0] - obs[m, 0], p_W[i, 1] - obs[m, 1], p_W[i, 2] - obs[m, 2],
+            v_W[i, 0] - vo0, v_W[i, 1] - vo1, v_W[i, 2] - vo2, obs[m, 3], d_obs + sp.margin,
+            sp.a_brake, sp.t_react, sp.gamma, bias)
+        A[k, 0] = n0
+        A[k, 1] = n1
+        A[k, 2] = n2
+        b[k] = beta
+        h_min = min(h_min, h)
+        k += 1
+    a, n_active = _qp_reference(a0, A, b, k, sp.iters)
+    # an infeasible set (boxed in from opposite sides) leaves Hildreth's last iterate: bound it
+    nrm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    if nrm > 2.0 * sp.a_max:
+        for c in range(3):
+            a[c] *= 2.0 * sp.a_max / nrm
+    return a, n_active, h_min
+
+
+def _reference_kernel(compiled):
+    """The references above, plain or compiled with numba (each on the others compiled)."""
+    if not compiled:
+        return {f.__name__: f for f in (_escape_reference, _blocking_reference, _qp_reference,
+                                        _safe_acc_reference)}
+    import types
+
+    import numba
+
+    if "pos_refs" not in _ROWS_COMPILED:
+        g = dict(globals())
+        kern = _kern(True)
+        g["barrier_row_tuple"] = kern.barrier_row_tuple
+        g["_obstacle_velocity_tuple"] = kern._obstacle_velocity_tuple
+        out = {}
+        for f in (_block_gap_reference, _blocking_reference, _escape_reference, _qp_reference,
+                  _safe_acc_reference):
+            out[f.__name__] = g[f.__name__] = numba.njit(
+                types.FunctionType(f.__code__, g, f.__name__))
+        _ROWS_COMPILED["pos_refs"] = out
+    return _ROWS_COMPILED["pos_refs"]
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_position_step_safety_twins_equal_the_array_forms(compiled):
+    """GIVEN random vehicles, slots, gradients (zero, along and against the slot, straight
+    behind it), previous axes (none, random, opposite), nominal accelerations past a_max and
+    random half-spaces (zero rows, infeasible boxes)
+    WHEN Extension D's escape, the blocking test and Extension S's QP run as tuple twins and
+    through their array forms THEN both equal the (3,) array forms they replace, bit for bit
+    (CPython and compiled)."""
+    from flightstack.safety import SafetyParams
+    k = _kern(compiled)
+    ref = _reference_kernel(compiled)
+    sp = SafetyParams(True, 3.0, 0.3, 2.0, 0.3, 0.7, 10.0, 1.0, 0.5, 2.0, 60, 0.1, 0.0, 0.5,
+                      0.8, 1.5, 0.0)
+    rng = np.random.default_rng(29)
+    acting = blocked = active = 0
+    for trial in range(300):
+        p_i = rng.uniform(-3.0, 3.0, 3)
+        v_i = rng.normal(size=3)
+        slot = p_i + rng.normal(size=3) * [0.2, 1.0, 4.0][trial % 3]
+        v_slot = rng.normal(size=3) * (trial % 2)
+        kind = trial % 5
+        grad = rng.normal(size=3)
+        if kind == 1:
+            grad = np.zeros(3)
+        elif kind == 2:
+            grad = -(slot - p_i) * rng.uniform(0.1, 2.0)   # straight behind the body
+        elif kind == 3:
+            grad = (slot - p_i) * rng.uniform(0.1, 2.0)
+        axis_prev = [np.zeros(3), rng.normal(size=3), -np.cross(grad, slot - p_i)][trial % 3]
+        a_nom = rng.normal(size=3) * 8.0
+        engaged = float(trial % 7 != 0)
+        want = ref["_escape_reference"](p_i, v_i, slot, v_slot, grad, engaged, a_nom,
+                                        axis_prev, sp)
+        got = k.escape_acceleration(p_i, v_i, slot, v_slot, grad, engaged, a_nom, axis_prev,
+                                    sp)
+        tup = k.escape_acceleration_tuple(tuple(p_i), tuple(v_i), tuple(slot), tuple(v_slot),
+                                          tuple(grad), engaged, tuple(a_nom),
+                                          tuple(axis_prev), sp)
+        for w, g, t in zip(want, got, tup, strict=True):
+            assert _bits(g) == _bits(w) and _bits(t) == _bits(w), trial
+        acting += bool(np.any(want[0] != 0.0))
+        # the blocking test: bodies on and off the path, the leader, obstacles
+        n = 1 + trial % 6
+        p_W = rng.uniform(-3.0, 3.0, size=(n, 3))  # noqa: N806
+        p_W[trial % n] = p_i
+        if n > 1:
+            p_W[(trial + 1) % n] = p_i + 0.5 * (slot - p_i) + rng.normal(size=3) * 0.3
+        p_t = p_i + (slot - p_i) * rng.uniform(0.2, 0.9) * (trial % 3 == 0)
+        obs = np.zeros((trial % 3, 4))
+        obs[:, :3] = p_i + (slot - p_i) * rng.uniform(0.1, 1.0, size=(obs.shape[0], 1))
+        obs[:, 3] = rng.uniform(0.1, 0.6, size=obs.shape[0])
+        args = (trial % n, p_W, slot, p_t, obs, 0.6, 0.8, 0.5, 2.5, sp)
+        want = ref["_blocking_reference"](*args)
+        got = k.blocking_direction(*args)
+        tup = k.blocking_direction_tuple(trial % n, p_W, slot[0], slot[1], slot[2], p_t, obs,
+                                         0.6, 0.8, 0.5, 2.5, sp)
+        assert _bits(got[0]) == _bits(want[0]) and got[1] == want[1], trial
+        assert _bits(tup[:3]) == _bits(want[0]) and tup[3] == want[1], trial
+        blocked += want[1] > 0.5
+        # the QP, its tuple twin and safe_acceleration's bound before it
+        rows = trial % 6
+        A = rng.normal(size=(rows, 3)) * (rng.random((rows, 1)) > 0.2)  # noqa: N806
+        b = rng.normal(size=rows) * 5.0
+        if rows >= 2 and trial % 4 == 0:
+            A[1] = -A[0]   # an infeasible box
+            b[1] = abs(b[0]) + 1.0
+            b[0] = abs(b[0]) + 1.0
+        want = ref["_qp_reference"](a_nom, A, b, rows, sp.iters)
+        got = k.qp_halfspaces(a_nom, A, b, rows, sp.iters)
+        tup = k.qp_halfspaces_tuple(a_nom[0], a_nom[1], a_nom[2], A, b, rows, sp.iters)
+        assert _bits(got[0]) == _bits(want[0]) and got[1] == want[1], trial
+        assert _bits(tup[:3]) == _bits(want[0]) and tup[3] == want[1], trial
+        active += want[1] > 0
+        v_W = rng.normal(size=(n, 3))  # noqa: N806
+        a_t = rng.normal(size=3)
+        want = ref["_safe_acc_reference"](trial % n, a_nom, p_W, v_W, p_t, v_i, a_t, obs, 0.6,
+                                          0.8, 0.5, sp)
+        got = k.safe_acceleration(trial % n, a_nom, p_W, v_W, p_t, v_i, a_t, obs, 0.6, 0.8,
+                                  0.5, sp)
+        tup = k.safe_acceleration_tuple(trial % n, a_nom[0], a_nom[1], a_nom[2], p_W, v_W,
+                                        tuple(p_t), tuple(v_i), tuple(a_t), obs, 0.6, 0.8,
+                                        0.5, sp)
+        assert _bits(got[0]) == _bits(want[0]) and got[1:] == want[1:], trial
+        assert _bits(tup[:3]) == _bits(want[0]) and tup[3:] == want[1:], trial
+    assert acting >= 30 and blocked >= 20 and active >= 30
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "compiled"])
+def test_apf_row_twins_equal_the_row_arrays(compiled):
+    """GIVEN random swarms of 1-7 vehicles inside each other's fields, 0-2 obstacles
+    WHEN vehicle i's APF row and its rate are computed as flat 9-tuples
+    THEN they equal the (3,) arrays of apf_gradients_row / apf_gradient_rates_row (whose
+    equality to the swarm functions tests/test_apf.py and the test above check) bit for bit,
+    with the obstacle velocity as an array or a 3-tuple."""
+    from flightstack.apf import apf_params_paper
+    k = _kern(compiled)
+    par = apf_params_paper()
+    rng = np.random.default_rng(31)
+    for trial in range(100):
+        n = 1 + trial % 7
+        p_W = rng.uniform(-2.0, 2.0, size=(n, 3))  # noqa: N806
+        v_W = rng.normal(size=(n, 3))  # noqa: N806
+        p_t = rng.uniform(-2.0, 2.0, 3)
+        v_t = rng.normal(size=3)
+        obs = np.zeros((trial % 3, 4))
+        obs[:, :3] = rng.uniform(-2.0, 2.0, size=(obs.shape[0], 3))
+        obs[:, 3] = 0.5
+        v_o = rng.normal(size=3) * (trial % 2)
+        i = trial % n
+        g = k.apf_gradients_row(i, p_W, p_t, obs, par)
+        assert _bits(k.apf_gradients_row_tuple(i, p_W, p_t, obs, par)) == _bits(np.hstack(g))
+        dg = k.apf_gradient_rates_row(i, p_W, v_W, p_t, v_t, obs, v_o, par)
+        for vo in (v_o, tuple(v_o)):
+            t = k.apf_gradient_rates_row_tuple(i, p_W, v_W, p_t, v_t, obs, vo, par)
+            assert _bits(t) == _bits(np.hstack(dg)), trial
