@@ -34,7 +34,7 @@ from flightstack.attitude_law import (
 )
 from flightstack.distributed import (
     VehicleLawConfig,
-    vehicle_attitude_step,
+    vehicle_attitude_step_tuple,
     vehicle_position_step,
 )
 from flightstack.euler import body_torque_from_euler
@@ -296,17 +296,21 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                     e_all[i] = po.e_w
                     r_new[i] = po.r
                     x_new[i] = po.x
-                at = vehicle_attitude_step(u_ff[i], d_hat[i], state.Theta[i],
-                                           state.Theta_dot[i], tau_d_hat[i], filt_x[i],
-                                           filt_xd[i], vcfg, att_p, dt)
-                omega_cmd[i] = at.omega_cmd
-                sat[i] = at.sat
-                Theta_d_all[i] = at.Theta_d
-                tau_B_cmd[i] = at.tau_B
-                thrust_cmd[i] = at.thrust
-                filt_x[i] = at.filt_x
-                filt_xd[i] = at.filt_xd
-                u_all[i] = at.u_W
+                # (the attitude step's tuple twin: its outputs written into the rows, no
+                # array per output; Theta_d is the filter state it was given)
+                om, sat_i, u_i, T_i, tau_i, fx, fxd = vehicle_attitude_step_tuple(
+                    u_ff[i], d_hat[i], state.Theta[i], state.Theta_dot[i], tau_d_hat[i],
+                    filt_x[i], filt_xd[i], vcfg, att_p, dt)
+                for c in range(4):
+                    omega_cmd[i, c] = om[c]
+                    sat[i, c] = sat_i[c]
+                for c in range(3):
+                    Theta_d_all[i, c] = filt_x[i, c]
+                    tau_B_cmd[i, c] = tau_i[c]
+                    filt_x[i, c] = fx[c]
+                    filt_xd[i, c] = fxd[c]
+                    u_all[i, c] = u_i[c]
+                thrust_cmd[i] = T_i
             if new_pos:
                 p_prev = state.p_W.copy()
                 v_prev = state.v_W.copy()

@@ -44,7 +44,7 @@ from flightstack.attitude_law import (
     limit_tilt_scalar,
     wrap_pi,
 )
-from flightstack.euler import body_torque_from_euler
+from flightstack.euler import body_torque_tuple_from_euler
 from flightstack.mathutil import sig
 from flightstack.position_law import (
     clip_norm3,
@@ -61,7 +61,7 @@ from flightstack.safety import (
     safe_acceleration_tuple,
     transit_bodies,
 )
-from mixers.allocation import speeds_from_wrench
+from mixers.allocation import speeds_tuple_from_wrench
 
 #: Codes of the two distributed laws (kernel functions take ints, not strings).
 LAW_EXCHANGE = 0
@@ -414,8 +414,29 @@ def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, fi
                           att_p, dt):
     """Vehicle ``cfg.i``'s attitude step: ``u = u_ff - d_hat`` (Eq. (69)), tilt limit and
     Eq. (46), command filter, Eq. (50), ``tau_B = W^-T tau_Theta`` and the Eq. (6) mixer."""
+    om, sat, u_W, T_i, tau_B, fx, fxd = vehicle_attitude_step_tuple(  # noqa: N806
+        u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg, att_p, dt)
+    return AttitudeStepOutput(np.array([om[0], om[1], om[2], om[3]]),
+                              np.array([sat[0], sat[1], sat[2], sat[3]]),
+                              np.array([u_W[0], u_W[1], u_W[2]]), T_i,
+                              np.array([tau_B[0], tau_B[1], tau_B[2]]), filt_x.copy(),
+                              np.array([fx[0], fx[1], fx[2]]), np.array([fxd[0], fxd[1], fxd[2]]))
+
+
+def vehicle_attitude_step_tuple(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd,  # noqa: N803
+                                cfg, att_p, dt):
+    """:func:`vehicle_attitude_step` with its outputs as tuples: ``(omega_cmd (4), sat (4),
+    u_W (3), thrust, tau_B (3), filt_x (3), filt_xd (3))`` (the next filter state; the
+    command used this step, ``Theta_d``, is the ``filt_x`` passed in).
+
+    Hot-loop twin of the array form, kept because the chain runs it for every vehicle in every
+    control step and the array form allocated its seven outputs and a dozen temporaries (the
+    filter's rows, the wrench, the mixer's arrays) per call (docs/performance.md); the same
+    operations in the same order (tests/test_kernel_forms.py). Eq. (50) keeps its arrays (its
+    products go through BLAS, whose last bit a written-out product does not reproduce).
+    """
     # u_i = (u_i + d_hat_i) - d_hat_i      (Eq. (69)'s last term, at the loop rate)
-    u_W = u_ff_W - d_hat
+    u_W = (u_ff_W[0] - d_hat[0], u_ff_W[1] - d_hat[1], u_ff_W[2] - d_hat[2])  # noqa: N806
     # Eq. (46) with the tilt limit, command filter; thrust T = ||u|| (Eq. (7)); on scalars,
     # the operations of limit_tilt, desired_attitude and command_filter_step
     m = cfg.mass
@@ -425,20 +446,16 @@ def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, fi
     # unwrap the yaw command next to the filter state
     r2 = filt_x[2] + wrap_pi(r2 - filt_x[2])
     ex = np.exp(-att_p.wn * dt)
-    fx = np.empty(3)
-    fxd = np.empty(3)
-    fxdd = np.empty(3)
-    fx[0], fxd[0], fxdd[0] = command_filter_axis(filt_x[0], filt_xd[0], r0, att_p.wn, dt, ex)
-    fx[1], fxd[1], fxdd[1] = command_filter_axis(filt_x[1], filt_xd[1], r1, att_p.wn, dt, ex)
-    fx[2], fxd[2], fxdd[2] = command_filter_axis(filt_x[2], filt_xd[2], r2, att_p.wn, dt, ex)
+    fx0, fxd0, fxdd0 = command_filter_axis(filt_x[0], filt_xd[0], r0, att_p.wn, dt, ex)
+    fx1, fxd1, fxdd1 = command_filter_axis(filt_x[1], filt_xd[1], r1, att_p.wn, dt, ex)
+    fx2, fxd2, fxdd2 = command_filter_axis(filt_x[2], filt_xd[2], r2, att_p.wn, dt, ex)
     T_i = cfg.mass * np.sqrt(U0 ** 2 + U1 ** 2 + U2 ** 2)
     T_i = min(max(T_i, cfg.thrust_min), cfg.thrust_max)
     # Eq. (50), then tau_B = W^-T tau_Theta
-    tau_Th, _ = attitude_law(Theta, Theta_dot, filt_x, filt_xd, fxdd, cfg.inertia, tau_d_hat,
-                             att_p)
-    tau_B = body_torque_from_euler(Theta, tau_Th)
+    tau_Th, _ = attitude_law(Theta, Theta_dot, filt_x, filt_xd, np.array([fxdd0, fxdd1, fxdd2]),
+                             cfg.inertia, tau_d_hat, att_p)
+    tau_B = body_torque_tuple_from_euler(Theta, tau_Th)
     # Eq. (6) mixer with the rotor limits
-    wrench = np.array([T_i, tau_B[0], tau_B[1], tau_B[2]])
-    om, sat, _ = speeds_from_wrench(wrench, cfg.kf, cfg.ktau, cfg.arm_l, cfg.omega_min,
-                                    cfg.omega_max)
-    return AttitudeStepOutput(om, sat, u_W, T_i, tau_B, filt_x.copy(), fx, fxd)
+    om, sat, _ = speeds_tuple_from_wrench(T_i, tau_B[0], tau_B[1], tau_B[2], cfg.kf, cfg.ktau,
+                                          cfg.arm_l, cfg.omega_min, cfg.omega_max)
+    return om, sat, u_W, T_i, tau_B, (fx0, fx1, fx2), (fxd0, fxd1, fxd2)

@@ -206,6 +206,21 @@ def body_torque_from_euler(Theta, tau_Theta):  # noqa: N803
 
     Singular at cos(theta) = 0 (Remark 1); see :func:`solve3` for what is returned there.
     """
+    b0, b1, b2 = body_torque_tuple_from_euler(Theta, tau_Theta)
+    out = np.empty(3)
+    out[0] = b0
+    out[1] = b1
+    out[2] = b2
+    return out
+
+
+def body_torque_tuple_from_euler(Theta, tau_Theta):  # noqa: N803
+    """:func:`body_torque_from_euler` as a 3-tuple (``Theta``, ``tau_Theta``: (3,) or 3-tuples).
+
+    Hot-loop twin of the array form, kept because the attitude step runs it for every vehicle
+    in every control step (the returned (3,) cost an allocation); the same operations
+    (tests/test_kernel_forms.py).
+    """
     c_phi = np.cos(Theta[0])
     s_phi = np.sin(Theta[0])
     c_th = np.cos(Theta[1])
@@ -213,13 +228,8 @@ def body_torque_from_euler(Theta, tau_Theta):  # noqa: N803
     # W^T tau_B = tau_Theta, W^T = [[1, 0, 0], [0, C phi, -S phi],
     #                               [-S theta, S phi C theta, C phi C theta]]
     # (the entries of euler_rate_matrix, solved by solve3's operations on scalars)
-    b0, b1, b2 = solve3_scalar(1.0, 0.0, 0.0, 0.0, c_phi, -s_phi, -s_th, s_phi * c_th,
-                               c_phi * c_th, tau_Theta[0], tau_Theta[1], tau_Theta[2])
-    out = np.empty(3)
-    out[0] = b0
-    out[1] = b1
-    out[2] = b2
-    return out
+    return solve3_scalar(1.0, 0.0, 0.0, 0.0, c_phi, -s_phi, -s_th, s_phi * c_th, c_phi * c_th,
+                         tau_Theta[0], tau_Theta[1], tau_Theta[2])
 
 
 def euler_matvec3(A, x):  # noqa: N803

@@ -96,18 +96,33 @@ def squared_speeds_from_wrench(wrench, kf, ktau, arm_l):
     ``w1^2 = (a+b)/4 + c/2``, ``w3^2 = (a+b)/4 - c/2``, ``w2^2 = (a-b)/4 + d/2``,
     ``w4^2 = (a-b)/4 - d/2``. Entries may be negative (infeasible demand).
     """
-    a = wrench[0] / kf
-    b = wrench[3] / ktau
-    c = wrench[1] / (kf * arm_l)
-    d = wrench[2] / (kf * arm_l)
+    s0, s1, s2, s3 = squared_speeds_tuple_from_wrench(wrench[0], wrench[1], wrench[2],
+                                                      wrench[3], kf, ktau, arm_l)
     s = np.zeros(4)
-    # w1^2 = (a + b)/4 + c/2,  w3^2 = (a + b)/4 - c/2
-    s[0] = 0.25 * (a + b) + 0.5 * c
-    s[2] = 0.25 * (a + b) - 0.5 * c
-    # w2^2 = (a - b)/4 + d/2,  w4^2 = (a - b)/4 - d/2
-    s[1] = 0.25 * (a - b) + 0.5 * d
-    s[3] = 0.25 * (a - b) - 0.5 * d
+    s[0] = s0
+    s[1] = s1
+    s[2] = s2
+    s[3] = s3
     return s
+
+
+def squared_speeds_tuple_from_wrench(thrust, tau1, tau2, tau3, kf, ktau, arm_l):
+    """:func:`squared_speeds_from_wrench` on the wrench's components: ``(w1^2 .. w4^2)``.
+
+    Hot-loop twin of the array form (for :func:`speeds_tuple_from_wrench`, once per vehicle
+    and control step); the same operations in the same order (tests/test_kernel_forms.py).
+    """
+    a = thrust / kf
+    b = tau3 / ktau
+    c = tau1 / (kf * arm_l)
+    d = tau2 / (kf * arm_l)
+    # w1^2 = (a + b)/4 + c/2,  w3^2 = (a + b)/4 - c/2
+    s0 = 0.25 * (a + b) + 0.5 * c
+    s2 = 0.25 * (a + b) - 0.5 * c
+    # w2^2 = (a - b)/4 + d/2,  w4^2 = (a - b)/4 - d/2
+    s1 = 0.25 * (a - b) + 0.5 * d
+    s3 = 0.25 * (a - b) - 0.5 * d
+    return s0, s1, s2, s3
 
 
 def speeds_from_wrench(wrench, kf, ktau, arm_l, omega_min, omega_max):
@@ -131,23 +146,45 @@ def speeds_from_wrench(wrench, kf, ktau, arm_l, omega_min, omega_max):
     rotor j's unconstrained Eq. (6) solution lay outside ``[omega_min^2, omega_max^2]``;
     ``achieved`` is the wrench Eq. (6) gives for the returned speeds.
     """
+    omega_t, sat_t, ach_t = speeds_tuple_from_wrench(wrench[0], wrench[1], wrench[2], wrench[3],
+                                                     kf, ktau, arm_l, omega_min, omega_max)
+    omega = np.zeros(4)
+    saturated = np.zeros(4, dtype=np.bool_)
+    achieved = np.zeros(4)
+    for j in range(4):
+        omega[j] = omega_t[j]
+        saturated[j] = sat_t[j]
+        achieved[j] = ach_t[j]
+    return omega, saturated, achieved
+
+
+def speeds_tuple_from_wrench(thrust, tau1, tau2, tau3, kf, ktau, arm_l, omega_min,
+                             omega_max):
+    """:func:`speeds_from_wrench` on the wrench's components: ``(omega, saturated,
+    achieved)``, three 4-tuples.
+
+    Hot-loop twin of the array form, kept because the attitude step runs it for every vehicle
+    in every control step and the array form's five small arrays (the unconstrained and the
+    limited squares, the flags, the speeds, the achieved wrench) cost an allocation each
+    (docs/performance.md); the same operations in the same order (tests/test_kernel_forms.py).
+    """
     s_min = omega_min * omega_min
     s_max = omega_max * omega_max
     # unconstrained solution, for the saturation flags
-    s_free = squared_speeds_from_wrench(wrench, kf, ktau, arm_l)
-    saturated = np.zeros(4, dtype=np.bool_)
-    for j in range(4):
-        saturated[j] = s_free[j] < s_min or s_free[j] > s_max
+    f0, f1, f2, f3 = squared_speeds_tuple_from_wrench(thrust, tau1, tau2, tau3, kf, ktau,
+                                                      arm_l)
+    saturated = (f0 < s_min or f0 > s_max, f1 < s_min or f1 > s_max,
+                 f2 < s_min or f2 > s_max, f3 < s_min or f3 > s_max)
 
     # 1. thrust: a = T / kf clamped to [4 s_min, 4 s_max]; mean = a / 4
-    a = wrench[0] / kf
+    a = thrust / kf
     a = min(max(a, 4.0 * s_min), 4.0 * s_max)
     mean = 0.25 * a
     lo_room = max(mean - s_min, 0.0)  # room below the mean
     hi_room = max(s_max - mean, 0.0)  # room above the mean
 
     # demanded yaw offset y_d = tau_B3 / (4 ktau) and the segment [seg_lo, seg_hi] it spans with 0
-    y_d = 0.25 * wrench[3] / ktau
+    y_d = 0.25 * tau3 / ktau
     seg_lo = min(y_d, 0.0)
     seg_hi = max(y_d, 0.0)
 
@@ -157,8 +194,8 @@ def speeds_from_wrench(wrench, kf, ktau, arm_l, omega_min, omega_max):
     #    1, 3 against 2, 4: kc + kd <= 2 lo_room and kc + kd <= 2 hi_room;
     #    against the segment: kc <= seg_hi + lo_room, kd <= seg_hi + hi_room,
     #                         kc <= hi_room - seg_lo, kd <= lo_room - seg_lo.
-    kc = 0.5 * abs(wrench[1] / (kf * arm_l))
-    kd = 0.5 * abs(wrench[2] / (kf * arm_l))
+    kc = 0.5 * abs(tau1 / (kf * arm_l))
+    kd = 0.5 * abs(tau2 / (kf * arm_l))
     span = s_max - s_min
     alpha = 1.0
     if 2.0 * kc > span:
@@ -177,8 +214,8 @@ def speeds_from_wrench(wrench, kf, ktau, arm_l, omega_min, omega_max):
         alpha = min(alpha, (hi_room - seg_lo) / kc)
     if kd > lo_room - seg_lo:
         alpha = min(alpha, (lo_room - seg_lo) / kd)
-    c = alpha * wrench[1] / (kf * arm_l)
-    d = alpha * wrench[2] / (kf * arm_l)
+    c = alpha * tau1 / (kf * arm_l)
+    d = alpha * tau2 / (kf * arm_l)
 
     # 3. yaw: rotors 1, 3 need s_min <= mean + y +- c/2 <= s_max, rotors 2, 4 need
     #    s_min <= mean - y +- d/2 <= s_max; take the feasible y closest to y_d in the segment
@@ -188,16 +225,13 @@ def speeds_from_wrench(wrench, kf, ktau, arm_l, omega_min, omega_max):
     y_hi = min(y_hi, seg_hi)
     y = min(max(y_d, y_lo), y_hi)
 
-    s = np.zeros(4)
     # w1^2 = a/4 + y + c/2, w3^2 = a/4 + y - c/2, w2^2 = a/4 - y + d/2, w4^2 = a/4 - y - d/2
-    s[0] = mean + y + 0.5 * c
-    s[2] = mean + y - 0.5 * c
-    s[1] = mean - y + 0.5 * d
-    s[3] = mean - y - 0.5 * d
-    omega = np.zeros(4)
-    for j in range(4):
-        # rounding only: the construction keeps s_j inside [s_min, s_max]
-        sj = min(max(s[j], s_min), s_max)
-        omega[j] = np.sqrt(sj)
-    achieved = wrench_from_speeds(omega, kf, ktau, arm_l)
+    s0 = mean + y + 0.5 * c
+    s2 = mean + y - 0.5 * c
+    s1 = mean - y + 0.5 * d
+    s3 = mean - y - 0.5 * d
+    # rounding only: the construction keeps s_j inside [s_min, s_max]
+    omega = (np.sqrt(min(max(s0, s_min), s_max)), np.sqrt(min(max(s1, s_min), s_max)),
+             np.sqrt(min(max(s2, s_min), s_max)), np.sqrt(min(max(s3, s_min), s_max)))
+    achieved = wrench_tuple_from_speeds(omega, kf, ktau, arm_l)
     return omega, saturated, achieved

@@ -1023,3 +1023,137 @@ def test_apf_row_twins_equal_the_row_arrays(compiled):
         for vo in (v_o, tuple(v_o)):
             t = k.apf_gradient_rates_row_tuple(i, p_W, v_W, p_t, v_t, obs, vo, par)
             assert _bits(t) == _bits(np.hstack(dg)), trial
+
+
+# --- the attitude step's twins (sim100: the chain writes the outputs into its rows) -----------
+
+def _squared_speeds_reference(wrench, kf, ktau, arm_l):
+    """squared_speeds_from_wrench as it was written on arrays (before its twin)."""
+    a = wrench[0] / kf
+    b = wrench[3] / ktau
+    c = wrench[1] / (kf * arm_l)
+    d = wrench[2] / (kf * arm_l)
+    s = np.zeros(4)
+    # w1^2 = (a + b)/4 + c/2,  w3^2 = (a + b)/4 - c/2
+    s[0] = 0.25 * (a + b) + 0.5 * c
+    s[2] = 0.25 * (a + b) - 0.5 * c
+    # w2^2 = (a - b)/4 + d/2,  w4^2 = (a - b)/4 - d/2
+    s[1] = 0.25 * (a - b) + 0.5 * d
+    s[3] = 0.25 * (a - b) - 0.5 * d
+    return s
+
+
+def _speeds_reference(wrench, kf, ktau, arm_l, omega_min, omega_max):
+    """speeds_from_wrench as it was written on arrays (before its tuple twin)."""
+    s_min = omega_min * omega_min
+    s_max = omega_max * omega_max
+    # unconstrained solution, for the saturation flags
+    s_free = _squared_speeds_reference(wrench, kf, ktau, arm_l)
+    saturated = np.zeros(4, dtype=np.bool_)
+    for j in range(4):
+        saturated[j] = s_free[j] < s_min or s_free[j] > s_max
+
+    # 1. thrust: a = T / kf clamped to [4 s_min, 4 s_max]; mean = a / 4
+    a = wrench[0] / kf
+    a = min(max(a, 4.0 * s_min), 4.0 * s_max)
+    mean = 0.25 * a
+    lo_room = max(mean - s_min, 0.0)  # room below the mean
+    hi_room = max(s_max - mean, 0.0)  # room above the mean
+
+    # demanded yaw offset y_d = tau_B3 / (4 ktau) and the segment [seg_lo, seg_hi] it spans with 0
+    y_d = 0.25 * wrench[3] / ktau
+    seg_lo = min(y_d, 0.0)
+    seg_hi = max(y_d, 0.0)
+
+    # 2. roll/pitch: largest alpha in [0, 1] with a feasible y in the segment. With
+    #    kc = |c|/2, kd = |d|/2 the conditions are (each alpha k <= R, k >= 0, R >= 0):
+    #    rotors 1, 3 alone: 2 kc <= s_max - s_min;  rotors 2, 4 alone: 2 kd <= s_max - s_min;
+    #    1, 3 against 2, 4: kc + kd <= 2 lo_room and kc + kd <= 2 hi_room;
+    #    against the segment: kc <= seg_hi + lo_room, kd <= seg_hi + hi_room,
+    #                         kc <= hi_room - seg_lo, kd <= lo_room - seg_lo.
+    kc = 0.5 * abs(wrench[1] / (kf * arm_l))
+    kd = 0.5 * abs(wrench[2] / (kf * arm_l))
+    span = s_max - s_min
+    alpha = 1.0
+    if 2.0 * kc > span:
+        alpha = min(alpha, span / (2.0 * kc))
+    if 2.0 * kd > span:
+        alpha = min(alpha, span / (2.0 * kd))
+    if kc + kd > 2.0 * lo_room:
+        alpha = min(alpha, 2.0 * lo_room / (kc + kd))
+    if kc + kd > 2.0 * hi_room:
+        alpha = min(alpha, 2.0 * hi_room / (kc + kd))
+    if kc > seg_hi + lo_room:
+        alpha = min(alpha, (seg_hi + lo_room) / kc)
+    if kd > seg_hi + hi_room:
+        alpha = min(alpha, (seg_hi + hi_room) / kd)
+    if kc > hi_room - seg_lo:
+        alpha = min(alpha, (hi_room - seg_lo) / kc)
+    if kd > lo_room - seg_lo:
+        alpha = min(alpha, (lo_room - seg_lo) / kd)
+    c = alpha * wrench[1] / (kf * arm_l)
+    d = alpha * wrench[2] / (kf * arm_l)
+
+    # 3. yaw: rotors 1, 3 need s_min <= mean + y +- c/2 <= s_max, rotors 2, 4 need
+    #    s_min <= mean - y +- d/2 <= s_max; take the feasible y closest to y_d in the segment
+    y_lo = max(s_min - mean + 0.5 * abs(c), -(s_max - mean - 0.5 * abs(d)))
+    y_hi = min(s_max - mean - 0.5 * abs(c), -(s_min - mean + 0.5 * abs(d)))
+    y_lo = max(y_lo, seg_lo)
+    y_hi = min(y_hi, seg_hi)
+    y = min(max(y_d, y_lo), y_hi)
+
+    s = np.zeros(4)
+    # w1^2 = a/4 + y + c/2, w3^2 = a/4 + y - c/2, w2^2 = a/4 - y + d/2, w4^2 = a/4 - y - d/2
+    s[0] = mean + y + 0.5 * c
+    s[2] = mean + y - 0.5 * c
+    s[1] = mean - y + 0.5 * d
+    s[3] = mean - y - 0.5 * d
+    omega = np.zeros(4)
+    for j in range(4):
+        # rounding only: the construction keeps s_j inside [s_min, s_max]
+        sj = min(max(s[j], s_min), s_max)
+        omega[j] = np.sqrt(sj)
+    achieved = al.wrench_from_speeds(omega, kf, ktau, arm_l)
+    return omega, saturated, achieved
+
+
+def test_attitude_step_tuple_twins_equal_the_array_forms():
+    """GIVEN random wrenches (feasible, past every rotor limit, negative thrust, huge yaw) and
+    random attitude-step inputs (tilts past the limit, yaw across +-pi)
+    WHEN the mixer, W^-T and the whole attitude step run as tuple twins (compiled and CPython)
+    THEN the mixer equals its array form as it was written (before the twin), and the attitude
+    step's tuples equal vehicle_attitude_step's arrays, bit for bit."""
+    from flightstack.attitude_law import AttitudeParams
+    from flightstack.distributed import VehicleLawConfig
+    rng = np.random.default_rng(37)
+    kf, ktau, arm_l, w_min, w_max = 8.5e-6, 1.4e-7, 0.17, 100.0, 1100.0
+    for k in (_kern(False), _kern(True)):
+        for trial in range(300):
+            scale = [0.1, 1.0, 10.0][trial % 3]
+            w = np.array([rng.uniform(-5.0, 40.0), *(rng.normal(size=3) * scale)])
+            want = _speeds_reference(w, kf, ktau, arm_l, w_min, w_max)
+            got = k.speeds_from_wrench(w, kf, ktau, arm_l, w_min, w_max)
+            tup = k.speeds_tuple_from_wrench(w[0], w[1], w[2], w[3], kf, ktau, arm_l, w_min,
+                                             w_max)
+            for a, b, t in zip(got, want, tup, strict=True):
+                assert _bits(a) == _bits(b) and _bits(t) == _bits(b), (trial, w)
+            th = rng.uniform(-1.2, 1.2, 3)
+            tau = rng.normal(size=3)
+            assert _bits(k.body_torque_tuple_from_euler(th, tau)) == _bits(
+                k.body_torque_from_euler(th, tau))
+        att = AttitudeParams(1.5, 1.2, 0.8, 2.0, 1.0, 0.7, 2.0, 12.0, 0.6, 1.0)
+        for trial in range(100):
+            n = 3
+            cfg = VehicleLawConfig(trial % n, 0, rng.normal(size=(n, 3)), np.eye(n), np.eye(n),
+                                   1.2, rng.uniform(0.01, 0.03, 3), 9.81, 0.1, 1.0, 30.0, kf,
+                                   ktau, arm_l, w_min, w_max)
+            args = (rng.normal(size=3) * 8.0 + [0.0, 0.0, 11.0], rng.normal(size=3),
+                    rng.uniform(-0.8, 0.8, 3), rng.normal(size=3), rng.normal(size=3) * 0.1,
+                    rng.uniform(-0.5, 0.5, 3) + [0.0, 0.0, rng.uniform(-4.0, 4.0)],
+                    rng.normal(size=3), cfg, att, 0.002)
+            arr = k.vehicle_attitude_step(*args)
+            om, sat, u_w, thrust, tau_b, fx, fxd = k.vehicle_attitude_step_tuple(*args)
+            assert _bits(om) == _bits(arr.omega_cmd) and tuple(sat) == tuple(arr.sat)
+            assert _bits(u_w) == _bits(arr.u_W) and thrust == arr.thrust
+            assert _bits(tau_b) == _bits(arr.tau_B) and _bits(args[5]) == _bits(arr.Theta_d)
+            assert _bits(fx) == _bits(arr.filt_x) and _bits(fxd) == _bits(arr.filt_xd)
