@@ -169,6 +169,13 @@ def attitude_law(Theta, Theta_dot, Theta_d, dTheta_d, ddTheta_d, I_diag, tau_d_h
                     + params.eta5 * sig(s[c], params.alpha2))
     J = inertia_matrix(Theta, I_diag)
     C = coriolis_matrix(Theta, Theta_dot, I_diag)
-    # tau = -J inner + J Theta_ddot_d + C Theta_dot - tau_hat_d                 (50)
-    tau_Theta = -J @ inner + J @ ddTheta_d + C @ Theta_dot - tau_d_hat
+    # (the three products through BLAS as before; their sum component by component, in the
+    # array expression's order, into one array instead of three temporaries)
+    t_in = -J @ inner
+    t_dd = J @ ddTheta_d
+    t_c = C @ Theta_dot
+    tau_Theta = np.empty(3)
+    for c in range(3):
+        # tau = -J inner + J Theta_ddot_d + C Theta_dot - tau_hat_d                 (50)
+        tau_Theta[c] = t_in[c] + t_dd[c] + t_c[c] - tau_d_hat[c]
     return tau_Theta, s

@@ -166,19 +166,19 @@ def coriolis_matrix(Theta, Theta_dot, I_diag):  # noqa: N803
     ``C_kj = sum_i dJ_kj/dTheta_i Theta_dot_i - 1/2 sum_i Theta_dot_i dJ_ij/dTheta_k``
     gives the same ``C Theta_dot`` (tests check both).
     """
-    dJ0 = inertia_matrix_partial(Theta, I_diag, 0)  # noqa: N806
-    dJ1 = inertia_matrix_partial(Theta, I_diag, 1)  # noqa: N806
-    dJ2 = np.zeros((3, 3))  # noqa: N806 - J does not depend on psi
+    # (the entries of dJ/dphi, dJ/dtheta, dJ/dpsi = 0 as scalars: inertia_partial_entry gives
+    # inertia_matrix_partial's values, so no (3, 3) temporary per partial)
+    d_phi, d_theta = inertia_partial_entries(np.cos(Theta[0]), np.sin(Theta[0]),
+                                             np.cos(Theta[1]), np.sin(Theta[1]), I_diag)
     C = np.zeros((3, 3))  # noqa: N806
     for k in range(3):
         for j in range(3):
             acc = 0.0
             for i in range(3):
-                dJi = dJ0 if i == 0 else (dJ1 if i == 1 else dJ2)  # noqa: N806
-                dJj = dJ0 if j == 0 else (dJ1 if j == 1 else dJ2)  # noqa: N806
-                dJk = dJ0 if k == 0 else (dJ1 if k == 1 else dJ2)  # noqa: N806
                 # c_kji = 1/2 (dJ_kj/dTheta_i + dJ_ki/dTheta_j - dJ_ij/dTheta_k)
-                acc += 0.5 * (dJi[k, j] + dJj[k, i] - dJk[i, j]) * Theta_dot[i]
+                acc += 0.5 * (inertia_partial_entry(d_phi, d_theta, i, k, j)
+                              + inertia_partial_entry(d_phi, d_theta, j, k, i)
+                              - inertia_partial_entry(d_phi, d_theta, k, i, j)) * Theta_dot[i]
             C[k, j] = acc
     return C
 
