@@ -166,19 +166,19 @@ def coriolis_matrix(Theta, Theta_dot, I_diag):  # noqa: N803
     ``C_kj = sum_i dJ_kj/dTheta_i Theta_dot_i - 1/2 sum_i Theta_dot_i dJ_ij/dTheta_k``
     gives the same ``C Theta_dot`` (tests check both).
     """
-    dJ0 = inertia_matrix_partial(Theta, I_diag, 0)  # noqa: N806
-    dJ1 = inertia_matrix_partial(Theta, I_diag, 1)  # noqa: N806
-    dJ2 = np.zeros((3, 3))  # noqa: N806 - J does not depend on psi
+    # (the entries of dJ/dphi, dJ/dtheta, dJ/dpsi = 0 as scalars: inertia_partial_entry gives
+    # inertia_matrix_partial's values, so no (3, 3) temporary per partial)
+    d_phi, d_theta = inertia_partial_entries(np.cos(Theta[0]), np.sin(Theta[0]),
+                                             np.cos(Theta[1]), np.sin(Theta[1]), I_diag)
     C = np.zeros((3, 3))  # noqa: N806
     for k in range(3):
         for j in range(3):
             acc = 0.0
             for i in range(3):
-                dJi = dJ0 if i == 0 else (dJ1 if i == 1 else dJ2)  # noqa: N806
-                dJj = dJ0 if j == 0 else (dJ1 if j == 1 else dJ2)  # noqa: N806
-                dJk = dJ0 if k == 0 else (dJ1 if k == 1 else dJ2)  # noqa: N806
                 # c_kji = 1/2 (dJ_kj/dTheta_i + dJ_ki/dTheta_j - dJ_ij/dTheta_k)
-                acc += 0.5 * (dJi[k, j] + dJj[k, i] - dJk[i, j]) * Theta_dot[i]
+                acc += 0.5 * (inertia_partial_entry(d_phi, d_theta, i, k, j)
+                              + inertia_partial_entry(d_phi, d_theta, j, k, i)
+                              - inertia_partial_entry(d_phi, d_theta, k, i, j)) * Theta_dot[i]
             C[k, j] = acc
     return C
 
@@ -206,6 +206,21 @@ def body_torque_from_euler(Theta, tau_Theta):  # noqa: N803
 
     Singular at cos(theta) = 0 (Remark 1); see :func:`solve3` for what is returned there.
     """
+    b0, b1, b2 = body_torque_tuple_from_euler(Theta, tau_Theta)
+    out = np.empty(3)
+    out[0] = b0
+    out[1] = b1
+    out[2] = b2
+    return out
+
+
+def body_torque_tuple_from_euler(Theta, tau_Theta):  # noqa: N803
+    """:func:`body_torque_from_euler` as a 3-tuple (``Theta``, ``tau_Theta``: (3,) or 3-tuples).
+
+    Hot-loop twin of the array form, kept because the attitude step runs it for every vehicle
+    in every control step (the returned (3,) cost an allocation); the same operations
+    (tests/test_kernel_forms.py).
+    """
     c_phi = np.cos(Theta[0])
     s_phi = np.sin(Theta[0])
     c_th = np.cos(Theta[1])
@@ -213,13 +228,8 @@ def body_torque_from_euler(Theta, tau_Theta):  # noqa: N803
     # W^T tau_B = tau_Theta, W^T = [[1, 0, 0], [0, C phi, -S phi],
     #                               [-S theta, S phi C theta, C phi C theta]]
     # (the entries of euler_rate_matrix, solved by solve3's operations on scalars)
-    b0, b1, b2 = solve3_scalar(1.0, 0.0, 0.0, 0.0, c_phi, -s_phi, -s_th, s_phi * c_th,
-                               c_phi * c_th, tau_Theta[0], tau_Theta[1], tau_Theta[2])
-    out = np.empty(3)
-    out[0] = b0
-    out[1] = b1
-    out[2] = b2
-    return out
+    return solve3_scalar(1.0, 0.0, 0.0, 0.0, c_phi, -s_phi, -s_th, s_phi * c_th, c_phi * c_th,
+                         tau_Theta[0], tau_Theta[1], tau_Theta[2])
 
 
 def euler_matvec3(A, x):  # noqa: N803
