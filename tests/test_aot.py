@@ -228,12 +228,17 @@ def test_no_c_compiler_is_a_clear_refusal(tmp_path, monkeypatch):
     the reason before compiling anything (`run` then says so and flies numba's JIT core)."""
     from flightstack.firmware import Firmware
 
+    _, probe = aot._import_pycc()
     monkeypatch.setenv("FLIGHTSTACK_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     fw = Firmware(load_scenario("paper"), 0, firmware_kernel(False), noise=False,
                   duration_s=0.01)
-    with pytest.raises(RuntimeError, match="no working C compiler"):
-        aot.build(fw.kern, *fw.core_arguments())
+    probe.cache_clear()   # numba keeps the probe's first answer for the process
+    try:
+        with pytest.raises(RuntimeError, match="no working C compiler"):
+            aot.build(fw.kern, *fw.core_arguments())
+    finally:
+        probe.cache_clear()
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("*.so"))
 
 
