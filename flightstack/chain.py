@@ -35,7 +35,7 @@ from flightstack.attitude_law import (
 from flightstack.distributed import (
     VehicleLawConfig,
     vehicle_attitude_step_tuple,
-    vehicle_position_step,
+    vehicle_position_step_tuple,
 )
 from flightstack.euler import body_torque_from_euler
 from flightstack.observers import (
@@ -242,14 +242,14 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
     d0, dm, d1, q0, qm, q1 = work[0], work[1], work[2], work[3], work[4], work[5]
     p_known = np.empty((n, 3))
     v_known = np.empty((n, 3))
+    d_W = np.empty((n, 3))
     k_stop = min(k_end, cfg.n_steps + 1)
     for k in range(carry.k, k_stop):
         t = k * dt
         base = 2 * k * cfg.substeps
         d_now = traj.d_half[base]
         taud_now = traj.taud_half[base]
-        d_W = np.empty((n, 3))
-        for i in range(n):
+        for i in range(n):   # (d_W: one buffer, refilled; the log copies it)
             d_W[i] = d_now
         # 1. measurements
         u_app, T_app, tauB_app = applied_wrench(state, plant)
@@ -284,18 +284,21 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                     v_known[:] = v_prev
                     p_known[i] = state.p_W[i]
                     v_known[i] = state.v_W[i]
-                    po = vehicle_position_step(p_known, v_known, p_known, v_known,
-                                               LeaderState(p_t, v_t, a_t), obs, in_any[i],
-                                               in_obs[i], slide[i], r_prev, x_prev, vcfg,
-                                               apf_p, pos_p, saf_p)
-                    u_ff[i] = po.u_ff_W
-                    in_any[i] = po.in_any
-                    slide[i] = po.slide_axis
-                    in_obs[i] = po.in_obs
-                    sig_all[i] = po.sigma
-                    e_all[i] = po.e_w
-                    r_new[i] = po.r
-                    x_new[i] = po.x
+                    # (the position step's tuple twin: its outputs written into the rows)
+                    u_i, ia_i, io_i, r_i, x_i, ew_i, sg_i, _, _, sl_i = (
+                        vehicle_position_step_tuple(p_known, v_known, p_known, v_known,
+                                                    LeaderState(p_t, v_t, a_t), obs, in_any[i],
+                                                    in_obs[i], slide[i], r_prev, x_prev, vcfg,
+                                                    apf_p, pos_p, saf_p))
+                    for c in range(3):
+                        u_ff[i, c] = u_i[c]
+                        slide[i, c] = sl_i[c]
+                        e_all[i, c] = ew_i[c]
+                        r_new[i, c] = r_i[c]
+                        x_new[i, c] = x_i[c]
+                    in_any[i] = ia_i
+                    in_obs[i] = io_i
+                    sig_all[i] = sg_i
                 # (the attitude step's tuple twin: its outputs written into the rows, no
                 # array per output; Theta_d is the filter state it was given)
                 om, sat_i, u_i, T_i, tau_i, fx, fxd = vehicle_attitude_step_tuple(
@@ -312,10 +315,11 @@ def fly_steps(carry, k_end, cfg, traj, plant, apf_p, fobs_p, tobs_p, pos_p, att_
                     u_all[i, c] = u_i[c]
                 thrust_cmd[i] = T_i
             if new_pos:
-                p_prev = state.p_W.copy()
-                v_prev = state.v_W.copy()
-                r_prev = r_new.copy()
-                x_prev = x_new.copy()
+                # the bus step's states and terms, refilled (the carry's own buffers)
+                p_prev[:] = state.p_W
+                v_prev[:] = state.v_W
+                r_prev[:] = r_new
+                x_prev[:] = x_new
             pos = PositionOutput(u_all, u_all, e_all, e_all, sig_all, in_obs, u_all)
         else:
             # the swarm's fields, Eq. (16)

@@ -294,7 +294,30 @@ class AttitudeStepOutput(NamedTuple):
 
 def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_obs_prev,
                           slide_prev, r_all, x_all, cfg, apf_p, pos_p, saf_p):
-    """Vehicle ``cfg.i``'s position step: APF (Eq. (16)), switches (Eq. (42)) and the
+    """Vehicle ``cfg.i``'s position step as :class:`PositionStepOutput` (its arrays made from
+    :func:`vehicle_position_step_tuple`'s 3-tuples; the arguments are that function's)."""
+    u, in_any_i, in_obs_i, r, x_i, e_w, sigma, n_active, h_min, slide_axis = (
+        vehicle_position_step_tuple(p_W, v_W, p_form, v_form, lead, obs, in_any_prev,
+                                    in_obs_prev, slide_prev, r_all, x_all, cfg, apf_p, pos_p,
+                                    saf_p))
+    return PositionStepOutput(np.array([u[0], u[1], u[2]]), in_any_i, in_obs_i,
+                              np.array([r[0], r[1], r[2]]),
+                              np.array([x_i[0], x_i[1], x_i[2]]),
+                              np.array([e_w[0], e_w[1], e_w[2]]), sigma, n_active, h_min,
+                              np.array([slide_axis[0], slide_axis[1], slide_axis[2]]))
+
+
+def vehicle_position_step_tuple(p_W, v_W, p_form, v_form, lead, obs, in_any_prev,  # noqa: N803
+                                in_obs_prev, slide_prev, r_all, x_all, cfg, apf_p, pos_p,
+                                saf_p):
+    """Vehicle ``cfg.i``'s position step, the fields of :class:`PositionStepOutput` in its
+    order with 3-tuples for its (3,) arrays.
+
+    Hot-loop twin of :func:`vehicle_position_step` (made of it), kept because the chain runs
+    it for every vehicle at every position step and writes the outputs into its rows: five
+    arrays per call fewer (docs/performance.md).
+
+    The step: APF (Eq. (16)), switches (Eq. (42)) and the
     distributed Eq. (69) without its ``-d_hat`` term, which the attitude step subtracts at the
     loop rate (so the observer's estimate is applied as fresh as it is); then, when
     ``saf_p.enabled``, the deadlock escape and the braking-aware safety filter
@@ -402,12 +425,10 @@ def vehicle_position_step(p_W, v_W, p_form, v_form, lead, obs, in_any_prev, in_o
         u2 = cfg.mass * as2
         u2 += cfg.mass * cfg.g
     # the formation error as flown is to the slot itself (not the projected one)
-    e_w = np.array([p_W[i, 0] - p_t[0] - cfg.h[i, 0], p_W[i, 1] - p_t[1] - cfg.h[i, 1],
-                    p_W[i, 2] - p_t[2] - cfg.h[i, 2]])
-    return PositionStepOutput(np.array([u0, u1, u2]), in_any_i, in_obs_i,
-                              np.array([r[0], r[1], r[2]]),
-                              np.array([x_i[0], x_i[1], x_i[2]]), e_w, sigma, n_active, h_min,
-                              np.array([slide_axis[0], slide_axis[1], slide_axis[2]]))
+    e_w = (p_W[i, 0] - p_t[0] - cfg.h[i, 0], p_W[i, 1] - p_t[1] - cfg.h[i, 1],
+           p_W[i, 2] - p_t[2] - cfg.h[i, 2])
+    return ((u0, u1, u2), in_any_i, in_obs_i, (r[0], r[1], r[2]), (x_i[0], x_i[1], x_i[2]),
+            e_w, sigma, n_active, h_min, (slide_axis[0], slide_axis[1], slide_axis[2]))
 
 
 def vehicle_attitude_step(u_ff_W, d_hat, Theta, Theta_dot, tau_d_hat, filt_x, filt_xd, cfg,
