@@ -222,8 +222,9 @@ def fly(mode: str, scn: Path, n: int, duration: float, work: Path, env: dict) ->
 
 
 def cold_start(duration: float, work: Path) -> dict:
-    """``run`` of the paper scenario from a copy of ``git archive HEAD`` (empty numba cache),
-    then again in that copy (its cache now warm): command start to the first step, s."""
+    """``run`` of the paper scenario from a copy of ``git archive HEAD`` with an empty cache of
+    its own (``FLIGHTSTACK_CACHE_DIR``), then again in that copy (its cache now warm): command
+    start to the first step, s."""
     tree = work / "cold-tree"
     shutil.rmtree(tree, ignore_errors=True)
     tree.mkdir(parents=True)
@@ -233,7 +234,9 @@ def cold_start(duration: float, work: Path) -> dict:
     left = [str(p) for p in tree.rglob("*.nbi")]
     if left:
         raise RuntimeError(f"the copy holds numba cache files: {left[:3]}")
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    # an empty cache of its own: numba's and the core built ahead of time (flightstack.aot,
+    # keyed on the sources' content: a copy of the tree would find this tree's)
+    env = dict(os.environ, PYTHONPATH=str(tree), FLIGHTSTACK_CACHE_DIR=str(tree / "cache"))
     res: dict = {"tree": "git archive HEAD", "commit": subprocess.run(
         ["git", "-C", str(HERE), "rev-parse", "--short", "HEAD"], capture_output=True,
         text=True).stdout.strip()}
