@@ -1,5 +1,6 @@
-"""Helpers the multi-process flight tests share: a paper scenario on test ports, stopping
-every process a flight started (by PID), and waiting for a `flightstack run` to end."""
+"""Helpers the flight tests share: a paper scenario on test ports or with its obstacle beside
+the start, a plan of mode changes for in-process flights, stopping every process a flight
+started (by PID), and waiting for a `flightstack run` to end."""
 
 from __future__ import annotations
 
@@ -104,3 +105,27 @@ def assert_records_cover_the_flight(out: Path, n: int = 4, within_s: float = 0.1
         assert abs(t_i[-1] - t_sitl[-1]) <= within_s + 1e-9, (i, t_i[-1], t_sitl[-1])
     tel = np.load(out / "telemetry.npz")
     assert abs(tel["t"][-1] - t_sitl[-1]) <= within_s + 1e-9
+
+
+def near_obstacle_scenario(d: Path, repo_root: Path) -> Path:
+    """paper.toml with its sphere moved beside the start (0.4 m radius at [1, 1.5, 0.8]: inside
+    vehicle 3's sensing radius from t = 0), and its vehicle file, in ``d``."""
+    text = (repo_root / "scenarios" / "paper.toml").read_text()
+    start = text.index("[obstacle]")
+    end = text.index("[apf]")
+    text = text[:start] + ('[obstacle]\nradius_m = 0.4\nposition_m = ["1.0", "1.5", "0.8"]\n'
+                           'chi_mps = 0.4\n\n') + text[end:]
+    shutil.copy(repo_root / "scenarios" / "quad_1200g.toml", d / "quad_1200g.toml")
+    (d / "near.toml").write_text(text)
+    return d / "near.toml"
+
+
+def mode_plan(plan, skip: int = 3):
+    """A ``lockstep(before=...)`` hook: at each ``(t_s, mode)`` of ``plan`` every vehicle but
+    ``skip`` is switched to ``mode`` by its autopilot."""
+    def before(i, v, imu):
+        t = imu.t_usec * 1e-6
+        for t_m, mode in plan:
+            if abs(t - t_m) < 1e-4 and i != skip:
+                v.autopilot.set_mode(t, mode)
+    return before

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import itertools
 import json
-import shutil
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import pytest
+from flights import mode_plan, near_obstacle_scenario
 
 from flightstack import aot, kcache
 from flightstack.autopilot import Mode
@@ -65,18 +65,6 @@ def test_fingerprint_refuses_what_the_core_does_not_take(value):
         aot.type_fingerprint(value)
 
 
-def _near_obstacle(d: Path) -> Path:
-    """paper.toml with its sphere beside the start (inside vehicle 3's sensing radius from
-    t = 0), and its vehicle file, in ``d``."""
-    text = (REPO / "scenarios" / "paper.toml").read_text()
-    start, end = text.index("[obstacle]"), text.index("[apf]")
-    text = text[:start] + ('[obstacle]\nradius_m = 0.4\nposition_m = ["1.0", "1.5", "0.8"]\n'
-                           'chi_mps = 0.4\n\n') + text[end:]
-    shutil.copy(REPO / "scenarios" / "quad_1200g.toml", d / "quad_1200g.toml")
-    (d / "near.toml").write_text(text)
-    return d / "near.toml"
-
-
 def _flight(scn, duration: float, core_module):
     """The firmware path in one process (noisy sensors), vehicles 0-2 through HOLD,
     TAKEOFF, LAND and back to FORMATION."""
@@ -84,14 +72,8 @@ def _flight(scn, duration: float, core_module):
     from flightstack.replay import lockstep
     from sitl.core import SitlCore
 
-    plan = [(0.2, Mode.HOLD), (0.5, Mode.TAKEOFF), (0.9, Mode.LAND), (1.3, Mode.FORMATION)]
-
-    def before(i, v, imu):
-        t = imu.t_usec * 1e-6
-        for t_m, mode in plan:
-            if abs(t - t_m) < 1e-4 and i != 3:
-                v.autopilot.set_mode(t, mode)
-
+    before = mode_plan([(0.2, Mode.HOLD), (0.5, Mode.TAKEOFF), (0.9, Mode.LAND),
+                        (1.3, Mode.FORMATION)])
     sitl = SitlCore(scn, duration_s=duration, noise=True)
     vs = [VehicleCore(scn, i, firmware_kernel(True), duration_s=duration, noise=True,
                       core_module=core_module) for i in range(sitl.n)]
@@ -116,7 +98,7 @@ def test_ahead_of_time_core_flies_the_jit_flight_bit_for_bit(tmp_path, core_modu
     once by the module built ahead of time
     THEN every vehicle flew the module, and every array of every firmware log is equal bit for
     bit (NaN where NaN)."""
-    scn = load_scenario(_near_obstacle(tmp_path))
+    scn = load_scenario(near_obstacle_scenario(tmp_path, REPO))
     jit, pre = _flight(scn, 1.8, None), _flight(scn, 1.8, core_module)
     assert all(v.firmware.core_source == "jit" for v in jit)
     assert all(v.firmware.core_source.startswith("ahead of time") for v in pre)

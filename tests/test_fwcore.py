@@ -4,12 +4,12 @@ flown on the same inputs (modes, a lost neighbour, obstacles, noisy sensors)."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
+from flights import mode_plan, near_obstacle_scenario
 
 from flightstack import fwcore
 from flightstack.autopilot import Mode
@@ -131,23 +131,10 @@ def _assert_close(a_vs, b_vs, tol):
             assert np.allclose(la[k], lb[k], rtol=0.0, atol=tol), (k, np.max(np.abs(la[k] - lb[k])))
 
 
-def _near_obstacle(d: Path) -> Path:
-    """paper.toml with its sphere moved beside the start (0.4 m radius at [1, 1.5, 0.8]: inside
-    vehicle 3's sensing radius from t = 0), and its vehicle file, in ``d``."""
-    text = (REPO / "scenarios" / "paper.toml").read_text()
-    start = text.index("[obstacle]")
-    end = text.index("[apf]")
-    text = text[:start] + ('[obstacle]\nradius_m = 0.4\nposition_m = ["1.0", "1.5", "0.8"]\n'
-                           'chi_mps = 0.4\n\n') + text[end:]
-    shutil.copy(REPO / "scenarios" / "quad_1200g.toml", d / "quad_1200g.toml")
-    (d / "near.toml").write_text(text)
-    return d / "near.toml"
-
-
 def test_core_flies_the_stages_flight_with_noise(tmp_path):
     """The paper flight with noisy sensors (KF, GPS updates, low-passed observers) and its
     obstacle sensed, 2 s: the core's log equals the stages' to rounding."""
-    scn = load_scenario(_near_obstacle(tmp_path))
+    scn = load_scenario(near_obstacle_scenario(tmp_path, REPO))
     a, b = _flight(scn, 2.0, True), _flight(scn, 2.0, False)
     assert any((v.firmware.obstacle_t >= 0.0).any() for v in b)   # the obstacle was sensed
     assert all(v.firmware.last_gps is not None for v in b)        # GPS fixes were taken
@@ -158,13 +145,8 @@ def test_core_flies_the_stages_modes_and_a_lost_neighbour():
     """HOLD, TAKEOFF, LAND and back to FORMATION, with vehicle 3's bus messages frozen
     after 0.3 s (stale, then lost): both paths fly the same."""
     scn = load_scenario("paper")
-    plan = [(0.2, Mode.HOLD), (0.5, Mode.TAKEOFF), (0.9, Mode.LAND), (1.3, Mode.FORMATION)]
-
-    def before(i, v, imu):
-        t = imu.t_usec * 1e-6
-        for t_m, mode in plan:
-            if abs(t - t_m) < 1e-4 and i != 3:
-                v.autopilot.set_mode(t, mode)
+    before = mode_plan([(0.2, Mode.HOLD), (0.5, Mode.TAKEOFF), (0.9, Mode.LAND),
+                        (1.3, Mode.FORMATION)])
 
     def flight(stages):
         from flightstack.firmware import VehicleCore
