@@ -198,7 +198,7 @@ def _import_pycc():
 
 
 #: The core's callee compiled in a second process during `run`'s first warm-up (the largest:
-#: ~9 of the core's ~23 s of numba compiling; docs/performance.md).
+#: ~8 of the core's ~25 s of compiling, one process, fresh cache; docs/performance.md).
 ASIDE_CALLEES = ("vehicle_position_step",)
 
 
@@ -212,7 +212,7 @@ def traced_callees(core_args: tuple) -> dict[str, list[tuple]]:
     numba types a compiled call's arguments from the caller's code, the same types for every
     value; compiling a callee for these values' types ahead of the caller puts the caller's
     signature in numba's cache when the two typings agree (tests/test_aot.py checks that they
-    do for :data:`ASIDE_CALLEES`), and costs nothing else when they do not."""
+    do for every direct callee), and costs nothing else when they do not."""
     import types
 
     from flightstack import fwcore as fc
