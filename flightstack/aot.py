@@ -146,8 +146,14 @@ def module_path(fingerprint: str) -> Path:
     return kcache.cache_base() / firmware_digest() / "aot" / key[:16] / f"{name}{suffix}"
 
 
-def _sidecar(path: Path) -> Path:
-    return path.with_name(path.name.split(".")[0] + ".json")
+def module_name(path: Path) -> str:
+    """The module's import name: its file name up to the first dot (``fwcore_<key>``)."""
+    return path.name.split(".")[0]
+
+
+def sidecar(path: Path) -> Path:
+    """The module's sidecar, ``fwcore_<key>.json`` beside it (fingerprint, versions, build)."""
+    return path.with_name(module_name(path) + ".json")
 
 
 def load(path: str | os.PathLike) -> CoreModule:
@@ -155,11 +161,11 @@ def load(path: str | os.PathLike) -> CoreModule:
     ImportError when it is missing or does not load, ValueError when its sidecar is unreadable."""
     path = Path(path)
     try:
-        side = json.loads(_sidecar(path).read_text())
+        side = json.loads(sidecar(path).read_text())
         fingerprint = side["fingerprint"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{_sidecar(path)}: not a core module's sidecar ({exc})") from None
-    name = path.name.split(".")[0]
+        raise ValueError(f"{sidecar(path)}: not a core module's sidecar ({exc})") from None
+    name = module_name(path)
     mod = sys.modules.get(name)
     if mod is None or getattr(mod, "__file__", None) != str(path):
         spec = importlib.util.spec_from_file_location(name, path)
@@ -256,16 +262,13 @@ def _copy_writeable(value):
     return value
 
 
-def compile_callees(kern, traced: dict[str, list[tuple]], names) -> list[str]:
+def compile_callees(kern, traced: dict[str, list[tuple]], names) -> None:
     """Compile (or load) the kernel functions ``names`` of ``kern`` for the traced argument
-    types (:func:`traced_callees`); returns the names compiled for."""
-    done = []
+    types (:func:`traced_callees`)."""
     for name in names:
         disp = getattr(kern, name)
         for args in traced.get(name, []):
             disp.compile(tuple(disp.typeof_pyval(a) for a in args))
-            done.append(name)
-    return done
 
 
 def compiler_missing() -> str | None:
@@ -297,7 +300,7 @@ def build(kern, core_args: tuple, kf_args: tuple) -> CoreModule:
 
     fp = core_fingerprint(core_args, kf_args)
     path = module_path(fp)
-    name = path.name.split(".")[0]
+    name = module_name(path)
     cc = CC(name, source_module="flightstack.fwcore")
     cc.target_cpu = "host"   # the JIT's machine code is for the host: the same instructions
     cc.verbose = False
@@ -333,9 +336,9 @@ def build(kern, core_args: tuple, kf_args: tuple) -> CoreModule:
                 "opt": kcache.opt_level(), "host": host_id(), "format": FORMAT,
                 "built_s": round(time.perf_counter() - t0, 2),
                 "built_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        (work / _sidecar(path).name).write_text(json.dumps(side, indent=1) + "\n")
+        (work / sidecar(path).name).write_text(json.dumps(side, indent=1) + "\n")
         # the sidecar first: a module in place always has its sidecar
-        os.replace(work / _sidecar(path).name, _sidecar(path))
+        os.replace(work / sidecar(path).name, sidecar(path))
         os.replace(out, path)
     finally:
         shutil.rmtree(work, ignore_errors=True)

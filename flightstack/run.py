@@ -116,13 +116,9 @@ def warm_core_callees(scenario_path: str, noise: bool | None, marker: str) -> No
     the file ``marker``: the parent compiles the core's other callees meanwhile and the core
     once the marker is there, finding these in numba's cache."""
     from flightstack import aot
-    from flightstack.firmware import Firmware
-    from flightstack.kernels import firmware_kernel
     from flightstack.scenario import load_scenario
 
-    scn = load_scenario(scenario_path)
-    noisy = bool(scn.sitl.noise if noise is None else noise)
-    fw = Firmware(scn, 0, firmware_kernel(True), noise=noisy, duration_s=0.01, stages=True)
+    fw = _vehicle0_firmware(load_scenario(scenario_path), noise)
     core_args, kf_args = fw.core_arguments()
     if aot.find(core_args, kf_args) is None:   # else the core needs no compiling
         aot.compile_callees(fw.kern, aot.traced_callees(core_args), aot.ASIDE_CALLEES)
@@ -194,32 +190,38 @@ def _join_aside(proc: subprocess.Popen, log, progress: bool) -> None:
               flush=True)
 
 
-def _firmware_probe(scn, noise: bool | None):
-    """Vehicle 0's firmware (its core not compiled) and the core module cached for its
-    arguments' types (None: none is, or ``$FLIGHTSTACK_AOT`` is ``0``)."""
-    from flightstack import aot
-    from flightstack.firmware import VehicleCore
+def _vehicle0_firmware(scn, noise: bool | None):
+    """Vehicle 0's firmware with the compiled kernel set, its core not compiled (the stages
+    path): what the warm-up takes the core's argument types from. ``noise``: as told, else the
+    scenario's ``sitl.noise``."""
+    from flightstack.firmware import Firmware
     from flightstack.kernels import firmware_kernel
 
     noisy = bool(scn.sitl.noise if noise is None else noise)
-    fw = VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy,
-                     stages=True).firmware
+    return Firmware(scn, 0, firmware_kernel(True), noise=noisy, duration_s=0.01, stages=True)
+
+
+def _firmware_probe(scn, noise: bool | None):
+    """Vehicle 0's firmware (:func:`_vehicle0_firmware`) and the core module cached for its
+    arguments' types (None: none is, or ``$FLIGHTSTACK_AOT`` is ``0``)."""
+    from flightstack import aot
+
+    fw = _vehicle0_firmware(scn, noise)
     return fw, aot.find(*fw.core_arguments())
 
 
-def _firmware_core(fw, scn, noise: bool | None, progress: bool,
-                   aside: subprocess.Popen | None = None, marker: Path | None = None):
+def _firmware_core(fw, progress: bool, aside: subprocess.Popen | None = None,
+                   marker: Path | None = None):
     """The vehicles' firmware core (``fw``: :func:`_firmware_probe`'s): built ahead of time
     (:mod:`flightstack.aot`; its callees compile with numba first, reported by the caller's
     progress) and returned, or, when it cannot be built or ``$FLIGHTSTACK_AOT`` is ``0``,
-    compiled by numba's JIT here (the vehicles load it from numba's cache) and None returned.
-    The core's direct callees compile first, but for :data:`flightstack.aot.ASIDE_CALLEES`,
-    which the second process ``aside`` compiles meanwhile (:func:`_wait_aside`)."""
+    compiled by numba's JIT here for ``fw``'s arguments (the vehicles load it from numba's
+    cache) and None returned. The core's direct callees compile first, but for
+    :data:`flightstack.aot.ASIDE_CALLEES`, which the second process ``aside`` compiles
+    meanwhile (:func:`_wait_aside`)."""
     from flightstack import aot
-    from flightstack.firmware import VehicleCore
-    from flightstack.kernels import firmware_kernel
+    from flightstack.kernels import entry_point
 
-    noisy = bool(scn.sitl.noise if noise is None else noise)
     core_args, kf_args = fw.core_arguments()
     traced = aot.traced_callees(core_args)
     aot.compile_callees(fw.kern, traced, [n for n in traced if n not in aot.ASIDE_CALLEES])
@@ -237,7 +239,8 @@ def _firmware_core(fw, scn, noise: bool | None, progress: bool,
             if progress:
                 print(f"  the firmware core was not built ahead of time ({exc}); the vehicles "
                       "load numba's JIT core", file=sys.stderr, flush=True)
-    VehicleCore(scn, 0, firmware_kernel(True), duration_s=0.01, noise=noisy)
+    entry_point(fw.kern.firmware_core_step, core_args)
+    entry_point(fw.kern.kf_propagate, kf_args)
     return None
 
 
@@ -656,8 +659,7 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                         marker = Path(aside_dir) / "callees"
                         aside = _compile_aside(scn, noise, _child_env(), aside_log, marker)
                         try:
-                            core_module = _firmware_core(fw, scn, noise, progress, aside,
-                                                         marker)
+                            core_module = _firmware_core(fw, progress, aside, marker)
                         except BaseException:   # interrupted (or failed): the aside stops too
                             aside.kill()
                             aside.wait()

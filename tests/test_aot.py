@@ -127,8 +127,7 @@ def test_module_is_found_again_and_sidecar_says_what_it_is(core_module):
     assert fw2.core_source == f"ahead of time ({core_module.path.name})"
     assert fw2._kern is None   # numba's kernels never asked for
     assert core_module.path.is_relative_to(kcache.cache_base() / aot.firmware_digest())
-    side = json.loads(core_module.path.with_name(
-        core_module.path.name.split(".")[0] + ".json").read_text())
+    side = json.loads(aot.sidecar(core_module.path).read_text())
     assert side["fingerprint"] == core_module.fingerprint
     assert side["exports"] == list(aot.EXPORTS)
 
@@ -189,7 +188,7 @@ def test_load_refuses_what_is_not_a_built_module(tmp_path, monkeypatch):
     path = aot.module_path(fp)
     path.parent.mkdir(parents=True)
     path.write_bytes(b"not an ELF file")
-    path.with_name(path.name.split(".")[0] + ".json").write_text(json.dumps({"fingerprint": fp}))
+    aot.sidecar(path).write_text(json.dumps({"fingerprint": fp}))
     assert aot.find(core_args, kf_args) is None
 
 
