@@ -19,21 +19,62 @@ import numpy as np
 
 
 class ChunkedLog:
-    """Mixin: ``self.log`` (dict of arrays, rows = samples), ``self.n_logged``, ``self.sink``."""
+    """Mixin: ``self.log`` (dict of arrays, rows = samples), ``self.n_logged``, ``self.sink``.
+
+    The owner writes row ``self.n_logged`` between :meth:`make_room` and :meth:`row_logged`
+    (which counts it)."""
 
     sink = None
+    _chunk_limit = 0
+    _deferred = False
 
-    def attach_sink(self, sink, chunk: int) -> None:
+    def attach_sink(self, sink, chunk: int, *, first: int | None = None,
+                    deferred: bool = False) -> None:
         """Keep only ``chunk`` samples in memory and hand every full chunk to ``sink.append(log,
-        n)`` (a :class:`flightstack.record.RecordWriter`); :meth:`flush_log` hands the rest."""
+        n)`` (a :class:`flightstack.record.RecordWriter`); :meth:`flush_log` hands the rest.
+
+        ``first``: the first chunk's size (1..``chunk``, default ``chunk``). Processes that log
+        in step with each other (the SITL and the vehicles of one `run`) give theirs different
+        sizes, so that their chunks are written at different steps, not all at once.
+        ``deferred``: the row that fills a chunk does not write it; :meth:`flush_if_due` does
+        (the owner calls it when it has the time: a vehicle after its answer is sent, the SITL
+        while the vehicles compute), at the latest the next row's :meth:`make_room`.
+        """
+        if first is not None and not 1 <= first <= chunk:
+            raise ValueError(f"first chunk of {first} samples: must be in 1..{chunk}")
         self.log = {k: np.zeros((chunk, *v.shape[1:])) for k, v in self.log.items()}
         self.n_logged = 0
         self.sink = sink
+        self._chunk_limit = chunk if first is None else int(first)
+        self._deferred = bool(deferred)
+
+    @property
+    def flush_due(self) -> bool:
+        """True when the chunk held in memory is full and not yet handed to the sink."""
+        return self.sink is not None and self.n_logged >= self._chunk_limit
+
+    def make_room(self) -> None:
+        """Before a row is written: hand a full chunk whose write was deferred to the sink."""
+        if self._deferred and self.flush_due:
+            self.flush_log()
+
+    def row_logged(self) -> None:
+        """After a row is written: count it; hand the chunk it fills to the sink unless
+        deferred."""
+        self.n_logged += 1
+        if not self._deferred and self.flush_due:
+            self.flush_log()
+
+    def flush_if_due(self) -> None:
+        """Hand the chunk to the sink if it is full (a deferred write's moment)."""
+        if self.flush_due:
+            self.flush_log()
 
     def flush_log(self) -> None:
         """Hand the samples held in memory to the sink (no-op without one)."""
         if self.sink is not None and self.n_logged:
             n, self.n_logged = self.n_logged, 0
+            self._chunk_limit = len(next(iter(self.log.values())))
             self.sink.append(self.log, n)
 
 

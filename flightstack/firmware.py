@@ -934,6 +934,7 @@ class Firmware(ChunkedLog):
     def _log_row(self, t, Theta_d, u_W, thrust, tau_B, sat, d_hat,  # noqa: N803
                  tau_d_hat, p_W, v_W, Theta) -> None:  # noqa: N803
         """One sample of `FIRMWARE_FIELDS` into the log (flushed when the chunk is full)."""
+        self.make_room()
         j = self.n_logged
         lg = self.log
         lg["t"][j] = t
@@ -954,10 +955,8 @@ class Firmware(ChunkedLog):
         lg["out_norm"][j] = self.out_norm
         lg["armed"][j] = float(self.armed)
         lg["mode"][j] = float(self.mode)
-        self.n_logged += 1
         self.n_recorded += 1
-        if self.sink is not None and self.n_logged == len(lg["t"]):
-            self.flush_log()
+        self.row_logged()
 
     def firmware_log(self) -> dict[str, np.ndarray]:
         """The recorded channels, trimmed to the samples logged so far."""

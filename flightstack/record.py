@@ -45,6 +45,19 @@ def chunk_samples(dt_log_s: float) -> int:
     return max(1, int(CHUNK_S / dt_log_s + 1e-9))
 
 
+def first_chunk(chunk: int, slot: int, slots: int) -> int:
+    """The first chunk's size (samples) of the process in ``slot`` of ``slots`` processes
+    that log in step with each other (a `run`: the SITL slot 0, vehicle i slot i + 1).
+
+    ``chunk - slot * chunk // slots``, at least 1: the processes' chunk writes fall at
+    ``slots`` different phases of the chunk period instead of all at the same step, where the
+    processes of a realtime `run` woke together and stole each other's CPU (docs/performance.md).
+    """
+    if not 0 <= slot < slots:
+        raise ValueError(f"slot {slot} not in 0..{slots - 1}")
+    return max(1, chunk - slot * chunk // slots)
+
+
 class RecordWriter:
     """Append-only record file; ``append(log, n)`` writes rows ``0..n-1`` of ``log``.
 

@@ -43,6 +43,7 @@ from flightstack.record import (
     StopError,
     StopSignals,
     chunk_samples,
+    first_chunk,
     is_no_space,
     loaded_modules,
     record_to_npz,
@@ -217,7 +218,10 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         ap = core.autopilot
         timing = LoopTiming(fw.dt_nominal)
         rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})
-        fw.attach_sink(rec, chunk_samples(fw.dt_nominal * fw.log_every))
+        # written after the answer, not in the step (deferred), and at its own phase: the
+        # SITL and the vehicles do not all write a chunk at the same step (record_phase)
+        chunk = chunk_samples(fw.dt_nominal * fw.log_every)
+        fw.attach_sink(rec, chunk, first=first_chunk(chunk, i + 1, fw.n + 1), deferred=True)
         if params_file:
             refused = load_params(fw.params, params_file)
             info["params_file"] = {"path": str(params_file), "refused": refused}
@@ -283,6 +287,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                             sock.sendall(res.actuator_bytes)
                             t_done = time.perf_counter()
                             timing.add(t_arr, t_done)
+                            fw.flush_if_due()
                             snap = core.snapshot(imu.t_usec, (t_done - t_arr) / fw.dt_nominal)
                             ap.watch(snap)
                             for b in ap.pack(ap.telemetry(snap, wall_s=time.monotonic())):

@@ -58,7 +58,9 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
     except OSError as exc:
         print(f"sitl: cannot write the record in {out}: {exc}", file=sys.stderr, flush=True)
         return EXIT_NO_SPACE if is_no_space(exc) else 1
-    world.attach_sink(rec, chunk_samples(world.info["dt_log_s"]))
+    # a full chunk is written while the vehicles compute, not before the step's messages
+    # leave (deferred: flush_if_due below)
+    world.attach_sink(rec, chunk_samples(world.info["dt_log_s"]), deferred=True)
     no_space = False
     n = core.n
     base = scn.firmware.hil_base_port
@@ -123,6 +125,14 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                 except OSError as exc:
                     raise StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
                                      f"{exc}") from None
+            # the SITL's own writes while the vehicles compute the step: a full chunk of the
+            # truth record and, 4 times a second, the status file
+            with sigs.deferred():
+                world.flush_if_due()
+            now = time.perf_counter() - t_fly0
+            if now >= next_status:
+                _write_status(out, core.world.t, core.world.info["duration_s"], now)
+                next_status = now + 0.25
             pending = set(range(n))
             for fd in fds:
                 poller.register(fd, select.POLLIN)
@@ -158,14 +168,10 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             if not stepped:
                 info["reason"] = f"non-finite state at t = {core.world.t:.3f} s"
                 break
-            now = time.perf_counter() - t_fly0
             if realtime:
-                lag = core.world.t - now
+                lag = core.world.t - (time.perf_counter() - t_fly0)
                 if lag > 0:
                     time.sleep(lag)
-            if now >= next_status:
-                _write_status(out, core.world.t, core.world.info["duration_s"], now)
-                next_status = now + 0.25
     except StopError as exc:
         info["reason"] = info["reason"] or str(exc)
     except OSError as exc:

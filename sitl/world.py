@@ -153,6 +153,7 @@ class World(ChunkedLog):
         """Log the ground truth of the current sample when it falls on the telemetry grid."""
         if self.k % self.cfg.log_every != 0 or self.n_recorded >= self.n_log:
             return
+        self.make_room()
         j = self.n_logged
         st = self.state
         d_W, tau_d = self._disturbance_now()
@@ -171,10 +172,8 @@ class World(ChunkedLog):
         lg["u_applied_W"][j] = u_app
         lg["thrust"][j] = T_app
         lg["tau_applied_B"][j] = tauB_app
-        self.n_logged += 1
         self.n_recorded += 1
-        if self.sink is not None and self.n_logged == len(lg["t"]):
-            self.flush_log()
+        self.row_logged()
 
     def step(self, omega_cmd: np.ndarray) -> bool:
         """Integrate every plant from ``t_k`` to ``t_{k+1}`` with ``omega_cmd`` (N, 4) held.
