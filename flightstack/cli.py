@@ -43,6 +43,13 @@ def _nonneg_int(text: str) -> int:
     return x
 
 
+def _fifo_priority(text: str) -> int:
+    x = _nonneg_int(text)
+    if not 1 <= x <= 99:
+        raise argparse.ArgumentTypeError(f"must be in 1..99 (SCHED_FIFO), got {text!r}")
+    return x
+
+
 def _instance(text: str) -> int:
     from flightstack.ports import MAX_INSTANCE
 
@@ -84,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=_positive_float, metavar="S")
     r.add_argument("--realtime", action="store_true",
                    help="pace the SITL to the wall clock (default: lockstep, as fast as it goes)")
+    r.add_argument("--no-rt-priority", action="store_true",
+                   help="with --realtime: leave the SITL and the vehicles at normal priority "
+                        "(default: their loops in SCHED_FIFO where the kernel allows it)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--params", metavar="FILE",
                    help="parameter file for every vehicle (NAME VALUE, MAVProxy's `param save`)")
@@ -156,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--duration", type=_positive_float, metavar="S")
     si.add_argument("--realtime", action="store_true")
     si.add_argument("--ground", action="store_true", help="a ground plane at z = 0")
+    si.add_argument("--rt-priority", type=_fifo_priority, metavar="P",
+                    help="step in SCHED_FIFO at priority P (1-99) once the vehicles are "
+                         "connected (`run --realtime` sets it)")
     si.add_argument("--instance", type=_instance, default=0, metavar="K",
                    help="move every port by 100 K (HIL, GCS, bus, router) so that runs with "
                         "different instances fly side by side (default 0)")
@@ -185,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing key file of the ground-station link (64 hex "
                         "digits, mode 0600; default: the scenario's firmware.gcs_key, else "
                         "unsigned)")
+    v.add_argument("--rt-priority", type=_fifo_priority, metavar="P",
+                   help="fly the loop and the bus in SCHED_FIFO at priority P (1-99) "
+                        "(`run --realtime` sets it)")
     v.add_argument("--core-module", metavar="FILE",
                    help="the firmware core built ahead of time (`run` builds it and passes it; "
                         "default: the one cached for this vehicle's core, else numba's JIT "
@@ -308,7 +324,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                           realtime=args.realtime, progress=not args.no_progress,
                           wait_gcs=args.wait_gcs, bus_mode=args.bus, params_file=args.params,
                           instance=args.instance, bus_key=args.bus_key,
-                          gcs_key=args.gcs_key, csv=args.csv, plots=not args.no_plots)
+                          gcs_key=args.gcs_key, csv=args.csv, plots=not args.no_plots,
+                          rt_priority=not args.no_rt_priority)
     print(f"flightstack run: scenario {scenario.name}, run folder {out}")
     if metrics is not None:
         print(format_summary(metrics))
@@ -412,13 +429,15 @@ def _child(args: argparse.Namespace) -> int:
         from sitl.server import serve
 
         return serve(scn, args.out, duration_s=args.duration, noise=args.noise,
-                     realtime=args.realtime, ground=True if args.ground else None)
+                     realtime=args.realtime, ground=True if args.ground else None,
+                     rt_priority=args.rt_priority)
     from flightstack.vehicle import vehicle_main
 
     return vehicle_main(scn, args.id, args.out, duration_s=args.duration, noise=args.noise,
                         zenoh_config=args.zenoh_config, wait_gcs=args.wait_gcs,
                         params_file=args.params, bus_mode=args.bus, bus_key=args.bus_key,
-                        gcs_key=args.gcs_key, core_module=args.core_module)
+                        gcs_key=args.gcs_key, core_module=args.core_module,
+                        rt_priority=args.rt_priority)
 
 
 def stop_in_chain(exc: BaseException | None) -> bool:

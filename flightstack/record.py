@@ -434,3 +434,35 @@ def die_with_parent() -> None:
         return
     if os.getppid() != int(ppid):
         os._exit(1)
+
+
+#: Highest SCHED_FIFO priority Linux accepts.
+FIFO_PRIORITY_MAX = 99
+
+
+def request_fifo(priority: int, *, inherit: bool = True) -> str:
+    """Put the calling thread in Linux's ``SCHED_FIFO`` class at ``priority`` (1..99).
+
+    What a fixed-rate flight loop asks of the kernel (PX4 on Linux schedules its tasks so):
+    the thread runs as soon as it is woken, ahead of every normal thread, and is not
+    time-sliced. Only the calling thread changes, and the threads it starts from then on
+    (``inherit``): a vehicle asks before it opens its Zenoh session, whose threads carry the
+    neighbours' states its loop waits for. ``inherit=False`` sets ``SCHED_RESET_ON_FORK``:
+    threads and processes started later begin in the normal class.
+
+    Returns what was set (``"SCHED_FIFO 50"``) or, when the kernel refuses (no
+    ``CAP_SYS_NICE``, a container's limit, not Linux), why (``"normal (refused: ...)"``): the
+    caller flies on either way and reports it.
+    """
+    if not 1 <= int(priority) <= FIFO_PRIORITY_MAX:
+        raise ValueError(f"real-time priority {priority}: must be in 1..{FIFO_PRIORITY_MAX}")
+    policy = getattr(os, "SCHED_FIFO", None)
+    if policy is None or not hasattr(os, "sched_setscheduler"):
+        return "normal (refused: no SCHED_FIFO on this platform)"
+    if not inherit:
+        policy |= getattr(os, "SCHED_RESET_ON_FORK", 0)
+    try:
+        os.sched_setscheduler(0, policy, os.sched_param(int(priority)))
+    except OSError as exc:
+        return f"normal (refused: {exc.strerror or exc})"
+    return f"SCHED_FIFO {int(priority)}"

@@ -56,6 +56,10 @@ RECOVER_HINT = ("no metrics.json here means the run's parent was killed (kill -9
 #: Ctrl-C must leave no child after 5 s: SIGINT, this long to finish and write the records,
 #: then SIGKILL (the remaining second covers the kill and the reaping).
 STOP_GRACE_S = 4.0
+#: SCHED_FIFO priorities of a realtime run's processes (run(rt_priority=True)); measured in
+#: docs/performance.md ("Realtime"): the vehicles above the SITL.
+VEHICLE_RT_PRIORITY = 50
+SITL_RT_PRIORITY = 40
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -565,8 +569,14 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
         realtime: bool = False, progress: bool = True, wait_gcs: bool = False,
         bus_mode: str | None = None, params_file: str | None = None,
         instance: int = 0, bus_key: str | None = None, gcs_key: str | None = None,
-        csv: bool = False, plots: bool = True) -> tuple[int, dict | None]:
+        csv: bool = False, plots: bool = True,
+        rt_priority: bool = True) -> tuple[int, dict | None]:
     """Fly ``scn`` as N+1 processes; return ``(exit status, metrics or None)``.
+
+    ``rt_priority``: with ``realtime``, the vehicles' loops and the SITL's step in
+    ``SCHED_FIFO`` (`VEHICLE_RT_PRIORITY`, `SITL_RT_PRIORITY`; each process falls back to
+    normal priority and says so where the kernel refuses). Lockstep runs stay normal: they run
+    flat out, and in SCHED_FIFO would leave the machine's other work 5 % of the CPU.
 
     ``csv``: also write ``telemetry.csv``; ``plots``: draw the report (else ``flightstack report
     DIR`` draws it later).
@@ -681,6 +691,9 @@ def run(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = N
                 ["--ground"] if wait_gcs else [])
             veh_extra = extra + (["--wait-gcs"] if wait_gcs else []) + [
                 "--bus", bus_mode, "--bus-key", str(key_file)]
+            if realtime and rt_priority:
+                sitl_extra += ["--rt-priority", str(SITL_RT_PRIORITY)]
+                veh_extra += ["--rt-priority", str(VEHICLE_RT_PRIORITY)]
             if core_module is not None:
                 veh_extra += ["--core-module", str(core_module.path)]
             if params_file:

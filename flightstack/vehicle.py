@@ -47,6 +47,7 @@ from flightstack.record import (
     is_no_space,
     loaded_modules,
     record_to_npz,
+    request_fifo,
     write_text_atomic,
 )
 
@@ -160,7 +161,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
                  peer_timeout_s: float = 120.0, wait_gcs: bool = False,
                  params_file: str | None = None, bus_mode: str | None = None,
                  bus_key: str | None = None, gcs_key: str | None = None,
-                 core_module: str | None = None) -> int:
+                 core_module: str | None = None, rt_priority: int | None = None) -> int:
     """Fly vehicle ``vehicle_id`` until the SITL ends the flight; return the exit status.
 
     ``core_module``: the firmware core built ahead of time (:mod:`flightstack.aot`; `run`
@@ -173,6 +174,9 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
     the scenario's folder). Without either the vehicle refuses to start (ConfigError).
     ``gcs_key``: the MAVLink 2 signing key file of the ground-station link; default the
     scenario's ``firmware.gcs_key``; without either the link is unsigned.
+    ``rt_priority``: fly the loop's thread in ``SCHED_FIFO`` at this priority
+    (`record.request_fifo`; `run --realtime` asks it), set before the bus opens so that Zenoh's
+    threads inherit it. Refused by the kernel, the vehicle flies at normal priority, says so.
     """
     # the SITL's port, or the one $FLIGHTSTACK_HIL_DIAL_BASE_PORT names (a relay's); a bad
     # value is refused before anything is written (ConfigError: exit 2)
@@ -249,6 +253,10 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         if signing:
             print(f"gcs: MAVLink 2 signing on (key {signing.fingerprint}): unsigned or badly "
                   f"signed frames are dropped", flush=True)
+        if rt_priority is not None:
+            # before the bus opens: Zenoh's threads, started by this one, inherit the class
+            info["sched"] = request_fifo(rt_priority)
+            print(f"vehicle {i}: loop and bus scheduled {info['sched']}", flush=True)
         with Bus(i, cfg, needed, key=key, period_s=fw.dt_nominal * fw.pos_div) as bus, gcs:
             if not bus.wait_peers(peer_timeout_s):
                 raise StopError(f"peers {needed} not reachable on the bus within "

@@ -28,6 +28,7 @@ from flightstack.record import (
     is_no_space,
     loaded_modules,
     record_to_npz,
+    request_fifo,
     write_text_atomic,
 )
 from sitl.core import SitlCore
@@ -45,8 +46,12 @@ def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> No
 
 def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
           realtime: bool = False, connect_timeout_s: float = 180.0,
-          ground: bool | None = None) -> int:
-    """Run the SITL until the flight ends; return the exit status (0 ok, 1 failure)."""
+          ground: bool | None = None, rt_priority: int | None = None) -> int:
+    """Run the SITL until the flight ends; return the exit status (0 ok, 1 failure).
+
+    ``rt_priority``: step in ``SCHED_FIFO`` at this priority once every vehicle is connected
+    (`record.request_fifo`; `run --realtime` asks it); refused, at normal priority, said so.
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sigs = StopSignals().install()
@@ -104,6 +109,9 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             # socket poll found readable (no per-step switch of the blocking mode: two
             # syscalls per vehicle and step)
             c.setblocking(True)
+        if rt_priority is not None:
+            info["sched"] = request_fifo(rt_priority, inherit=False)
+            print(f"sitl: stepping {info['sched']}", flush=True)
         print(f"sitl: {n} vehicles connected, flying {core.world.info['duration_s']:g} s "
               f"({'realtime' if realtime else 'lockstep'})", flush=True)
         info["fly_start_wall_s"] = time.perf_counter() - t_wall0
@@ -114,11 +122,16 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
         # the sockets still to answer the step are registered (a poll object is built once:
         # select.select rebuilt its fd sets from a list of sockets at every call)
         poller = select.poll()
+        # compiled kernels run deferred: a stop signal raises only in the blocking calls
+        # (sendall, poll, recv, sleep; record.StopSignals)
+        with sigs.deferred():
+            outs = core.begin_step()
         while True:
-            # compiled kernels run deferred: a stop signal raises only in the blocking
-            # calls (sendall, poll, recv; record.StopSignals)
-            with sigs.deferred():
-                outs = core.begin_step()
+            if realtime:
+                # the step's messages are ready (built before the wait): they leave at its tick
+                lag = core.world.t - (time.perf_counter() - t_fly0)
+                if lag > 0:
+                    time.sleep(lag)
             for i, c in enumerate(conns):
                 try:
                     c.sendall(outs[i])
@@ -168,10 +181,8 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             if not stepped:
                 info["reason"] = f"non-finite state at t = {core.world.t:.3f} s"
                 break
-            if realtime:
-                lag = core.world.t - (time.perf_counter() - t_fly0)
-                if lag > 0:
-                    time.sleep(lag)
+            with sigs.deferred():
+                outs = core.begin_step()
     except StopError as exc:
         info["reason"] = info["reason"] or str(exc)
     except OSError as exc:
