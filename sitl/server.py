@@ -16,6 +16,7 @@ import os
 import select
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +43,47 @@ SITL_JSON = "sitl.json"
 def _write_status(out: Path, t_s: float, duration_s: float, wall_s: float) -> None:
     write_text_atomic(out / STATUS_JSON,
                       json.dumps({"t_s": t_s, "duration_s": duration_s, "wall_s": wall_s}))
+
+
+class StatusWriter:
+    """``status.json`` (`run`'s progress bar) written every ``period_s`` by a thread of its own.
+
+    The step loop only hands over the figures (:meth:`update`): writing the file through a
+    rename costs ~0.2 ms on ext4, which a realtime step cannot spare, and the thread starts
+    after the loop's thread asked for SCHED_FIFO without inheritance, so it writes in the
+    normal class, when a core is free. A write that fails (full disk) is raised by the next
+    :meth:`update`, as the loop's own write did.
+    """
+
+    def __init__(self, out: Path, duration_s: float, period_s: float = 0.25) -> None:
+        self._out, self._duration_s, self._period_s = out, duration_s, period_s
+        self._latest: tuple[float, float] | None = None
+        self._error: OSError | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sitl-status", daemon=True)
+        self._thread.start()
+
+    def update(self, t_s: float, wall_s: float) -> None:
+        if self._error is not None:
+            raise self._error
+        self._latest = (t_s, wall_s)   # one assignment: the thread reads a whole tuple
+
+    def _run(self) -> None:
+        written = None
+        while not self._stop.wait(self._period_s):
+            latest = self._latest
+            if latest is None or latest is written:
+                continue
+            try:
+                _write_status(self._out, latest[0], self._duration_s, latest[1])
+            except OSError as exc:
+                self._error = exc
+                return
+            written = latest
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
 
 
 def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None = None,
@@ -72,6 +114,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
     timeout = scn.sitl.step_timeout_s
     listeners: list[socket.socket] = []
     conns: list[socket.socket] = []
+    status: StatusWriter | None = None
     info: dict = {"ok": False, "reason": "", "n_vehicles": n, "realtime": realtime,
                   "noise": core.world.noise, "pid": os.getpid()}
     t_wall0 = time.perf_counter()
@@ -116,7 +159,7 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
               f"({'realtime' if realtime else 'lockstep'})", flush=True)
         info["fly_start_wall_s"] = time.perf_counter() - t_wall0
         t_fly0 = time.perf_counter()
-        next_status = 0.0
+        status = StatusWriter(out, core.world.info["duration_s"])
         fds = [c.fileno() for c in conns]
         fd_to_i = {fd: i for i, fd in enumerate(fds)}
         # the sockets still to answer the step are registered (a poll object is built once:
@@ -138,14 +181,11 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
                 except OSError as exc:
                     raise StopError(f"vehicle {i} link error at t = {core.world.t:.3f} s: "
                                      f"{exc}") from None
-            # the SITL's own writes while the vehicles compute the step: a full chunk of the
-            # truth record and, 4 times a second, the status file
+            # the SITL's own work while the vehicles compute the step: a full chunk of the
+            # truth record, the figures of the status file (written by its thread)
             with sigs.deferred():
                 world.flush_if_due()
-            now = time.perf_counter() - t_fly0
-            if now >= next_status:
-                _write_status(out, core.world.t, core.world.info["duration_s"], now)
-                next_status = now + 0.25
+            status.update(core.world.t, time.perf_counter() - t_fly0)
             pending = set(range(n))
             for fd in fds:
                 poller.register(fd, select.POLLIN)
@@ -203,6 +243,8 @@ def serve(scn, out_dir, *, duration_s: float | None = None, noise: bool | None =
             sigs.begin_writing()
         except StopError:
             sigs.begin_writing()
+        if status is not None:
+            status.close()
         for c in conns + listeners:
             c.close()
         wall = time.perf_counter() - t_wall0

@@ -138,6 +138,25 @@ def test_lockstep_is_load_independent(scenario_file, idle_run, tmp_path):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
+def test_realtime_run_flies_its_loops_in_sched_fifo(scenario_file, idle_run, tmp_path):
+    """GIVEN a `run --realtime` (this machine lets root ask for SCHED_FIFO)
+    THEN every vehicle says its loop and bus flew in SCHED_FIFO 50 and the SITL its steps in
+    SCHED_FIFO 40, or, where the kernel refuses, why; a lockstep run asks for nothing."""
+    from flightstack.run import SITL_RT_PRIORITY, VEHICLE_RT_PRIORITY
+
+    code, stdout = _run(scenario_file, tmp_path, "--realtime")
+    assert code == 0, stdout
+    may = os.geteuid() == 0
+    for i in range(4):
+        sched = json.loads((tmp_path / f"vehicle_{i}.json").read_text())["sched"]
+        assert sched == f"SCHED_FIFO {VEHICLE_RT_PRIORITY}" if may else "refused" in sched
+        assert "sched" not in json.loads((idle_run / f"vehicle_{i}.json").read_text())
+    sched = json.loads((tmp_path / "sitl.json").read_text())["sched"]
+    assert sched == f"SCHED_FIFO {SITL_RT_PRIORITY}" if may else "refused" in sched
+    assert "sched" not in json.loads((idle_run / "sitl.json").read_text())
+    assert (tmp_path / "status.json").is_file()
+
+
 def test_router_bus_gives_the_same_flight(scenario_file, idle_run, tmp_path):
     """GIVEN the same lockstep flight with the vehicles as Zenoh clients of a router process
     (`--bus router`) instead of a peer mesh
