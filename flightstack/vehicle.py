@@ -223,7 +223,7 @@ def vehicle_main(scn, vehicle_id: int, out_dir, *, duration_s: float | None = No
         timing = LoopTiming(fw.dt_nominal)
         rec = RecordWriter(rec_path, {k: v.shape[1:] for k, v in fw.log.items()})
         # written after the answer, not in the step (deferred), and at its own phase: the
-        # SITL and the vehicles do not all write a chunk at the same step (record_phase)
+        # SITL and the vehicles do not all write a chunk at the same step (record.first_chunk)
         chunk = chunk_samples(fw.dt_nominal * fw.log_every)
         fw.attach_sink(rec, chunk, first=first_chunk(chunk, i + 1, fw.n + 1), deferred=True)
         if params_file:

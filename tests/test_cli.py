@@ -66,6 +66,9 @@ def test_missing_scenario_exits_2(tmp_path):
     ["sim", "--dt", "abc"],
     ["sim", "--variant", "fast"],
     ["vehicle", "--id", "-1"],
+    ["vehicle", "--id", "0", "--rt-priority", "0"],
+    ["sitl", "--rt-priority", "100"],
+    ["sitl", "--rt-priority", "high"],
     ["frobnicate"],
     [],
 ])
