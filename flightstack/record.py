@@ -344,6 +344,25 @@ def compiling_now() -> bool:
     return lock is not None and lock.global_compiler_lock.is_locked()
 
 
+def compiler_lock_held_elsewhere() -> bool:
+    """True while another thread than the calling one holds numba's compiler lock (the main
+    thread compiling, asked from a watcher thread). False without numba. Imports nothing."""
+    mod = sys.modules.get("numba.core.compiler_lock")
+    lock = getattr(getattr(mod, "global_compiler_lock", None), "_lock", None)
+    if lock is None:
+        return False
+    if not lock.acquire(blocking=False):
+        return True
+    lock.release()
+    return False
+
+
+#: A KeyboardInterrupt raised while numba compiles is delivered again this often until the
+#: compile stops (`CommandSignals`), at most `REDELIVER_TRIES` times.
+REDELIVER_S = 0.5
+REDELIVER_TRIES = 60
+
+
 #: Signals that stop a command (SIGINT: Ctrl-C; SIGTERM: kill, systemd; SIGHUP: the terminal).
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
@@ -358,6 +377,12 @@ class CommandSignals:
     :meth:`deferred` it still raises at once while numba compiles or loads a kernel
     (:func:`compiling_now`), so a cold compile stops promptly. Every later signal, and every
     signal once ``raise_now`` is cleared, is only recorded (``received``, signal numbers).
+
+    numba's compile calls back into Python from C (llvmlite's object cache): a KeyboardInterrupt
+    raised inside such a callback is printed and dropped by ctypes, and the compile goes on (a
+    SIGTERM at `compiling kernels: 3/` once took 43 s to stop a `sim`). So a raise during a
+    compile is watched: while numba still compiles `REDELIVER_S` later, the interrupt is
+    delivered again (``_thread.interrupt_main``, not recorded twice) until it lands.
     """
 
     def __init__(self) -> None:
@@ -365,6 +390,7 @@ class CommandSignals:
         self.raise_now = True
         self._defer = 0
         self._held = False
+        self._again = False
         self._previous: dict = {}
         self._guard = _Deferral(self)
 
@@ -380,14 +406,37 @@ class CommandSignals:
         self._previous = {}
 
     def _handler(self, signum, _frame) -> None:
+        if self._again:   # the watcher's delivery of a raise numba's compile dropped
+            self._again = False
+            if compiling_now():   # else the first raise landed after all: nothing to add
+                raise KeyboardInterrupt
+            return
         self.received.append(signum)
         if not self.raise_now:
             return
-        if self._defer and not compiling_now():
+        compiling = compiling_now()
+        if self._defer and not compiling:
             self._held = True
             return
         self.raise_now = False
+        if compiling:
+            self._watch_compile(signum)
         raise KeyboardInterrupt
+
+    def _watch_compile(self, signum: int) -> None:
+        import _thread
+        import threading
+        import time
+
+        def watch() -> None:
+            for _ in range(REDELIVER_TRIES):
+                time.sleep(REDELIVER_S)
+                if not compiler_lock_held_elsewhere():
+                    return   # the compile stopped: the interrupt landed
+                self._again = True
+                _thread.interrupt_main(signum)
+
+        threading.Thread(target=watch, name="stop-watch", daemon=True).start()
 
     def deferred(self) -> _Deferral:
         """Context manager: a stop signal arriving inside is held (unless numba is compiling)

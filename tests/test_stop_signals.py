@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 
 import pytest
 
@@ -38,3 +40,49 @@ def test_deferred_holds_a_signal_and_raises_it_on_leaving():
             signal.signal(s, signal.default_int_handler if s == signal.SIGINT
                           else signal.SIG_DFL)
 
+
+
+DROPPED_CHILD = r"""
+import ctypes, os, signal, sys, time
+from numba.core.compiler_lock import global_compiler_lock
+from flightstack.record import CommandSignals
+
+sigs = CommandSignals().install()
+
+def callback():
+    # what llvmlite's object-cache callback is to numba: Python called from C, where ctypes
+    # prints and drops an exception
+    os.kill(os.getpid(), signal.SIGTERM)
+    t = time.monotonic()
+    while time.monotonic() - t < 0.2:
+        pass
+
+t0 = time.monotonic()
+try:
+    with global_compiler_lock:          # "numba is compiling"
+        ctypes.CFUNCTYPE(None)(callback)()
+        print("dropped", flush=True)
+        while time.monotonic() - t0 < 20.0:   # the rest of a long compile
+            time.sleep(0.01)
+    print("not stopped", flush=True)
+except KeyboardInterrupt:
+    print(f"stopped {time.monotonic() - t0:.2f}", flush=True)
+print("received", sigs.received, flush=True)
+"""
+
+
+def test_a_stop_dropped_inside_a_compile_callback_is_delivered_again():
+    """GIVEN a SIGTERM whose KeyboardInterrupt lands in a Python callback called from C while
+    numba's compiler lock is held (ctypes prints and drops it; seen in CI: a cold-compile SIGTERM
+    took 43 s) THEN CommandSignals delivers it again while the compile goes on: the command
+    stops within a few `REDELIVER_S`, the signal recorded once."""
+    from flightstack.record import REDELIVER_S
+
+    out = subprocess.run([sys.executable, "-c", DROPPED_CHILD], capture_output=True, text=True,
+                         timeout=60)
+    lines = out.stdout.split("\n")
+    assert lines[0] == "dropped", out.stdout + out.stderr
+    assert "Exception ignored" in out.stderr     # the first raise was indeed dropped
+    assert lines[1].startswith("stopped "), out.stdout + out.stderr
+    assert float(lines[1].split()[1]) < 0.2 + 4 * REDELIVER_S
+    assert lines[2] == f"received [{int(signal.SIGTERM)}]"
