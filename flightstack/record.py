@@ -392,11 +392,14 @@ class CommandSignals:
         self._held = False
         self._again = False
         self._previous: dict = {}
+        self._previous_unraisable = None
         self._guard = _Deferral(self)
 
     def install(self) -> CommandSignals:
         for sig in STOP_SIGNALS:
             self._previous[sig] = signal.signal(sig, self._handler)
+        self._previous_unraisable = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
         return self
 
     def restore(self) -> None:
@@ -404,6 +407,18 @@ class CommandSignals:
         for sig, h in self._previous.items():
             signal.signal(sig, h)
         self._previous = {}
+        if getattr(self, "_previous_unraisable", None) is not None:
+            sys.unraisablehook = self._previous_unraisable
+            self._previous_unraisable = None
+
+    def _unraisable(self, unraisable) -> None:
+        """A stop's KeyboardInterrupt dropped by ctypes (raised in a callback from C) is said
+        by nothing: it is delivered again (:meth:`_watch_compile`), and the command says in
+        one line what it stopped. Everything else goes to the hook this one replaced."""
+        if (self.received and unraisable.exc_type is not None
+                and issubclass(unraisable.exc_type, KeyboardInterrupt)):
+            return
+        (self._previous_unraisable or sys.__unraisablehook__)(unraisable)
 
     def _handler(self, signum, _frame) -> None:
         if self._again:   # the watcher's delivery of a raise numba's compile dropped

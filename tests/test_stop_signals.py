@@ -75,14 +75,16 @@ def test_a_stop_dropped_inside_a_compile_callback_is_delivered_again():
     """GIVEN a SIGTERM whose KeyboardInterrupt lands in a Python callback called from C while
     numba's compiler lock is held (ctypes prints and drops it; seen in CI: a cold-compile SIGTERM
     took 43 s) THEN CommandSignals delivers it again while the compile goes on: the command
-    stops within a few `REDELIVER_S`, the signal recorded once."""
+    stops within a few `REDELIVER_S`, the signal recorded once, and no traceback is printed."""
     from flightstack.record import REDELIVER_S
 
     out = subprocess.run([sys.executable, "-c", DROPPED_CHILD], capture_output=True, text=True,
                          timeout=60)
     lines = out.stdout.split("\n")
     assert lines[0] == "dropped", out.stdout + out.stderr
-    assert "Exception ignored" in out.stderr     # the first raise was indeed dropped
+    # the first raise was dropped ("dropped" printed after the callback), and not said:
+    # ctypes' "Exception ignored ... Traceback" goes nowhere (the command says one line)
+    assert "Traceback" not in out.stderr and "Exception ignored" not in out.stderr, out.stderr
     assert lines[1].startswith("stopped "), out.stdout + out.stderr
     assert float(lines[1].split()[1]) < 0.2 + 4 * REDELIVER_S
     assert lines[2] == f"received [{int(signal.SIGTERM)}]"
