@@ -250,7 +250,8 @@ def fly(n: int, steps: int, bus: bool, rx_threads: int | None, topology: str,
             if p.poll() is None:
                 p.kill()
                 p.wait()
-    bad = [p.args[3] for p in procs if p.returncode != 0]
+    names = ["sitl"] + [f"vehicle {i}" for i in range(n)]
+    bad = [name for name, p in zip(names, procs, strict=True) if p.returncode != 0]
     if bad:
         raise SystemExit(f"floor: the {', '.join(bad)} process(es) failed")
     sitl = json.loads((folder / "sitl.json").read_text())
